@@ -1,0 +1,13 @@
+"""opticnav: low-cost optical tracking for surgical navigation.
+
+Two methods, one geometry core:
+
+* markerless skin-feature localization (MSER and SURF features, scan-line stereo
+  matching over every camera pair, MSAC surface fit, skin area), and
+* stereo webcam ArUco marker tracking (checkerboard calibration, 6-DoF poses,
+  the thesis' evaluation).
+
+Units are millimetres and pixels; conventions are in ``docs/conventions.md``.
+"""
+
+__version__ = "0.1.0"
