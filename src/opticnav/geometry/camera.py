@@ -15,6 +15,7 @@ import cv2
 import numpy as np
 
 from opticnav._checks import as_array, as_points
+from opticnav.geometry._distortion_kernels import undistort_newton
 from opticnav.geometry.rigid import Rigid3
 
 NAME_RE = re.compile(r"^[A-Za-z0-9_-]+$")
@@ -32,41 +33,16 @@ def distort_normalized(xy: np.ndarray, dist: np.ndarray) -> np.ndarray:
 
 
 def undistort_normalized(xyd: np.ndarray, dist: np.ndarray, *, iterations: int = 50,
-                         tol: float = 1e-14) -> np.ndarray:
-    """Invert ``distort_normalized`` by Newton's method (exact to ~1e-14).
+                         tol: float = 1e-15) -> np.ndarray:
+    """Invert ``distort_normalized`` by Newton's method per point (exact to ~1e-15).
 
-    Points where Newton does not converge (outside the model's invertible region)
-    come back NaN.
+    Points where Newton does not converge to a true inverse (outside the model's
+    invertible region, where it folds over) come back NaN.
     """
-    k1, k2, p1, p2, k3 = dist
-    xyd = np.asarray(xyd, dtype=np.float64)
+    xyd = np.ascontiguousarray(xyd, dtype=np.float64)
     if not np.any(dist):
         return xyd.copy()
-    x = xyd[:, 0].copy()
-    y = xyd[:, 1].copy()
-    # A fixed-point start (as cv2.undistortPoints) then Newton steps.
-    for _ in range(iterations):
-        r2 = x * x + y * y
-        radial = 1 + r2 * (k1 + r2 * (k2 + r2 * k3))
-        dr = 2 * k1 + r2 * (4 * k2 + 6 * k3 * r2)  # d(radial)/d(r2) * 2
-        fx = x * radial + 2 * p1 * x * y + p2 * (r2 + 2 * x * x) - xyd[:, 0]
-        fy = y * radial + p1 * (r2 + 2 * y * y) + 2 * p2 * x * y - xyd[:, 1]
-        a = radial + dr * x * x + 2 * p1 * y + 6 * p2 * x
-        b = dr * x * y + 2 * p1 * x + 2 * p2 * y
-        d = radial + dr * y * y + 6 * p1 * y + 2 * p2 * x
-        det = a * d - b * b
-        with np.errstate(divide="ignore", invalid="ignore"):
-            sx = (d * fx - b * fy) / det
-            sy = (a * fy - b * fx) / det
-        x -= sx
-        y -= sy
-        if np.nanmax(np.abs(sx) + np.abs(sy), initial=0.0) < tol:
-            break
-    out = np.stack([x, y], axis=1)
-    back = distort_normalized(out, dist)
-    bad = ~(np.abs(back - xyd).max(axis=1) < 1e-9)
-    out[bad] = np.nan
-    return out
+    return undistort_newton(xyd, np.asarray(dist, dtype=np.float64), iterations, tol)
 
 
 @dataclass(frozen=True, eq=False)

@@ -1,0 +1,268 @@
+"""SURF: Speeded-Up Robust Features (Bay, Ess, Tuytelaars, Van Gool, CVIU 2008).
+
+OpenCV's pip builds do not ship SURF (``cv2.xfeatures2d.SURF_create`` is "nonfree"), so this
+is a from-scratch implementation with numba kernels (``_surf_kernels.py``):
+
+* integral image (float64, exact for 8-bit images of any practical size);
+* Fast-Hessian detector: box filters Dxx, Dyy, Dxy of size L (9, 15, 21, 27 in octave 1;
+  15, 27, 39, 51 in octave 2; 27, 51, 75, 99; ... i.e. ``L = 3 (2**(o+1) (i+1) + 1)``),
+  each divided by the filter area L**2, ``det = Dxx Dyy - (0.9 Dxy)**2``, evaluated on a grid
+  of step ``initial_step_px * 2**o`` (grid point (r, c) is pixel (r*step, c*step));
+* threshold, strict 3x3x3 non-maximum suppression in (x, y, scale), then quadratic
+  interpolation in (x, y, scale) as Brown & Lowe (2002): fit, and while an offset exceeds
+  half a sample move to the neighbouring sample and refit (at most 5 fits), else reject;
+* scale ``s = 1.2 L / 9`` for the interpolated filter size L: the Gaussian-equivalent sigma;
+* Laplacian sign ``sign(Dxx + Dyy)``: +1 for a dark blob on a bright background;
+* orientation: Haar wavelets of size 4s at the points of a radius-6s disc sampled with step s,
+  Gaussian weighted (sigma 2s); the summed response vector inside a sliding 60-degree sector
+  (tried starting at every sample's angle) that is longest gives the angle;
+* descriptor: 20s x 20s window aligned with the angle, 4 x 4 sub-regions of 5 x 5 samples,
+  Haar wavelets of size 2s, responses expressed in the keypoint frame, Gaussian weighted
+  (sigma 3.3s); sum dx, sum dy, sum |dx|, sum |dy| per sub-region -> 64-D, unit length
+  (extended: 128-D, sums of dx, |dx| split by the sign of dy and sums of dy, |dy| by the sign
+  of dx).
+
+The orientation and descriptor sample the Haar wavelets at continuous positions and sizes
+(bilinear interpolation of the integral image), so they do not round the sample grid to
+pixels; this keeps them accurate at small scales and under arbitrary rotations.
+
+Intensity scale: the detector works on intensities in 0..255. uint8 images are used as they
+are, uint16 images are multiplied by 255/65535, bool images map to 0/255, and float images
+are taken to be in [0, 1] and multiplied by 255. ``hessian_threshold`` applies to det(H) of
+the area-normalised box filters on that 0..255 scale (a blob of contrast C and sigma s gives
+det of roughly (0.07 C / s**2 ... ) -- see ``SurfOptions``).
+
+Angles are radians in image axes (x right, y down), i.e. measured clockwise on screen.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from opticnav._checks import as_gray_image
+from opticnav.features import _surf_kernels as _k
+from opticnav.features.keypoints import Keypoints
+
+__all__ = [
+    "SurfOptions",
+    "integral_image",
+    "filter_sizes",
+    "detect_surf",
+    "describe_surf",
+    "detect_and_describe_surf",
+]
+
+_MAX_FIT_ITER = 5
+
+
+@dataclass(frozen=True)
+class SurfOptions:
+    """Parameters of the SURF detector (and of ``detect_and_describe_surf``'s descriptor).
+
+    hessian_threshold:   minimum det(H) of a maximum, box filters divided by their area,
+                         intensities on the 0..255 scale (see the module docstring). The
+                         default 4.0 suits low-contrast 8-bit skin images (hundreds to a few
+                         thousand features on a 5 MP dermoscopy-like image); raise it (e.g.
+                         20-50) for high-contrast scenes. Equivalent to OpenSURF's 0.0004 x
+                         255**2 / 4 ~ 6.5 in OpenSURF's [0, 1] units x 4.
+    n_octaves:           number of octaves (octaves whose filters do not fit are skipped).
+    n_scales_per_octave: filter sizes per octave (>= 3): 9, 15, 21, 27 in octave 1, 15, 27, 39,
+                         51 in octave 2, ...; maxima are searched in the inner ones.
+    initial_step_px:     sampling step of octave 1 in pixels, doubling each octave.
+    upright:             U-SURF: no orientation, angle 0.
+    extended:            128-D descriptors instead of 64-D.
+    max_keypoints:       keep only the strongest ``max_keypoints`` (None = all).
+    """
+
+    hessian_threshold: float = 4.0
+    n_octaves: int = 4
+    n_scales_per_octave: int = 4
+    initial_step_px: int = 1
+    upright: bool = False
+    extended: bool = False
+    max_keypoints: int | None = None
+
+    def __post_init__(self):
+        t = self.hessian_threshold
+        if isinstance(t, bool) or not isinstance(t, (int, float)) or not math.isfinite(t) \
+                or t < 0:
+            raise ValueError(f"SurfOptions.hessian_threshold: expected a finite number >= 0, "
+                             f"got {t!r}")
+        for name, lo, hi in (("n_octaves", 1, 10), ("n_scales_per_octave", 3, 16),
+                             ("initial_step_px", 1, 64)):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or not lo <= v <= hi:
+                raise ValueError(f"SurfOptions.{name}: expected an integer in [{lo}, {hi}], "
+                                 f"got {v!r}")
+        for name in ("upright", "extended"):
+            if not isinstance(getattr(self, name), (bool, np.bool_)):
+                raise ValueError(f"SurfOptions.{name}: expected a bool, got "
+                                 f"{getattr(self, name)!r}")
+        m = self.max_keypoints
+        if m is not None and (isinstance(m, bool) or not isinstance(m, (int, np.integer))
+                              or m < 0):
+            raise ValueError(f"SurfOptions.max_keypoints: expected None or an integer >= 0, "
+                             f"got {m!r}")
+
+
+def filter_sizes(octave: int, n_scales: int = 4) -> np.ndarray:
+    """Box-filter sizes L of ``octave`` (0-based): ``3 (2**(octave+1) (i+1) + 1)``."""
+    i = np.arange(n_scales)
+    return (3 * (2 ** (octave + 1) * (i + 1) + 1)).astype(np.int64)
+
+
+def integral_image(img) -> np.ndarray:
+    """Integral image, float64 of shape (H+1, W+1): ``ii[r, c] = img[:r, :c].sum()``.
+
+    The intensities are used as given (no rescaling). Exact for integer images whose total
+    sum stays below 2**53 (any 8-bit image up to ~3.5e13 pixels).
+    """
+    a = as_gray_image(img, "img")
+    ii = np.zeros((a.shape[0] + 1, a.shape[1] + 1), np.float64)
+    np.cumsum(a, axis=0, dtype=np.float64, out=ii[1:, 1:])
+    np.cumsum(ii[1:, 1:], axis=1, out=ii[1:, 1:])
+    return ii
+
+
+def _to_255(img) -> np.ndarray:
+    a = as_gray_image(img, "image")
+    if a.dtype == np.uint8:
+        return a
+    if a.dtype == np.bool_:
+        return a.astype(np.float64) * 255.0
+    if a.dtype == np.uint16:
+        return a.astype(np.float64) * (255.0 / 65535.0)
+    if np.issubdtype(a.dtype, np.floating):
+        if not np.all(np.isfinite(a)):
+            raise ValueError("image: contains NaN or infinite values")
+        return a.astype(np.float64) * 255.0
+    raise ValueError(f"image: expected uint8, uint16, bool or float pixels, got {a.dtype}")
+
+
+def _check_mask(mask, shape):
+    if mask is None:
+        return None
+    m = np.asarray(mask)
+    if m.shape != tuple(shape):
+        raise ValueError(f"mask: expected shape {tuple(shape)} (same as image), got {m.shape}")
+    if not (m.dtype == np.bool_ or m.dtype == np.uint8):
+        raise ValueError(f"mask: expected uint8 or bool, got {m.dtype}")
+    return m != 0
+
+
+def _detect(ii, shape, options: SurfOptions, mask) -> Keypoints:
+    h, w = shape
+    thr = float(options.hessian_threshold)
+    parts = []
+    for o in range(options.n_octaves):
+        sizes = filter_sizes(o, options.n_scales_per_octave)
+        step = options.initial_step_px * 2 ** o
+        # the middle layers need layer k+1 and a 3x3 neighbourhood inside the image
+        if sizes[2] + 2 * step > min(h, w):
+            break
+        n_rows = (h - 1) // step + 1
+        n_cols = (w - 1) // step + 1
+        det = np.empty((len(sizes), n_rows, n_cols), np.float32)
+        _k.hessian_octave(ii, sizes, step, det)
+        counts = _k.count_maxima(det, sizes, step, thr, h, w)
+        if counts.sum() == 0:
+            continue
+        xs, ys, ls, resp, sign, keep = _k.refine_maxima(ii, det, sizes, step, thr, counts,
+                                                       _MAX_FIT_ITER)
+        parts.append((xs[keep], ys[keep], ls[keep], resp[keep], sign[keep]))
+    if not parts:
+        return Keypoints.empty()
+    xs, ys, ls, resp, sign = (np.concatenate(p) for p in zip(*parts))
+    ok = (xs >= 0) & (xs <= w - 1) & (ys >= 0) & (ys <= h - 1)
+    if mask is not None:
+        xi = np.clip(np.rint(xs), 0, w - 1).astype(np.intp)
+        yi = np.clip(np.rint(ys), 0, h - 1).astype(np.intp)
+        ok &= mask[yi, xi]
+    idx = np.flatnonzero(ok)
+    order = np.argsort(-resp[idx], kind="stable")
+    idx = idx[order]
+    if options.max_keypoints is not None:
+        idx = idx[: options.max_keypoints]
+    return Keypoints(np.column_stack([xs[idx], ys[idx]]), 1.2 * ls[idx] / 9.0,
+                     np.zeros(len(idx)), resp[idx], sign[idx])
+
+
+def detect_surf(image, *, options: SurfOptions = SurfOptions(), mask=None) -> Keypoints:
+    """Fast-Hessian keypoints of a 2-D grey image, strongest first.
+
+    ``mask`` (uint8 or bool, same shape as ``image``): keep only keypoints whose rounded
+    position has a non-zero mask value. Angles are 0 (see ``describe_surf`` to compute them).
+    """
+    if not isinstance(options, SurfOptions):
+        raise ValueError(f"options: expected SurfOptions, got {type(options).__name__}")
+    img = _to_255(image)
+    m = _check_mask(mask, img.shape)
+    return _detect(integral_image(img), img.shape, options, m)
+
+
+def _describe(ii, keypoints: Keypoints, upright, orient, extended):
+    xy = np.ascontiguousarray(keypoints.xy, np.float64)
+    scale = np.ascontiguousarray(keypoints.scale, np.float64)
+    if upright:
+        angle = np.zeros(len(keypoints))
+    elif orient:
+        angle = _k.orientations(ii, xy, scale) if len(keypoints) else np.zeros(0)
+    else:
+        angle = np.ascontiguousarray(keypoints.angle, np.float64)
+    if len(keypoints):
+        desc, valid = _k.descriptors(ii, xy, scale, angle, bool(extended))
+    else:
+        desc, valid = np.zeros((0, 128 if extended else 64), np.float32), np.zeros(0, bool)
+    kp = Keypoints(xy, scale, angle, keypoints.response, keypoints.sign)
+    return kp, desc, valid
+
+
+def describe_surf(image, keypoints: Keypoints, *, upright: bool = False, orient: bool = True,
+                  extended: bool = False) -> tuple[Keypoints, np.ndarray, np.ndarray]:
+    """SURF descriptors of any keypoints (SURF's, MSER's, ...), in the input order.
+
+    ``keypoints.scale`` is taken as the SURF scale s (Gaussian-equivalent sigma, px).
+    Angle: ``upright=True`` -> 0 (U-SURF); else ``orient=True`` -> the dominant orientation is
+    computed; ``orient=False`` -> ``keypoints.angle`` is used as given.
+
+    Returns ``(keypoints_with_angles, descriptors, valid)``:
+      keypoints_with_angles: the input keypoints with ``angle`` set as above;
+      descriptors: (N, 64) float32 (N, 128 if ``extended``), unit length (all-zero only if the
+        window is perfectly flat);
+      valid: (N,) bool, False where some Haar wavelet of the descriptor window leaves the image.
+        Those descriptors are still computed, treating the image as 0 outside its border, and
+        are usually unreliable: drop them (``detect_and_describe_surf`` does).
+    """
+    img = _to_255(image)
+    if not isinstance(keypoints, Keypoints):
+        raise ValueError(f"keypoints: expected Keypoints, got {type(keypoints).__name__}")
+    if len(keypoints) and not (np.all(np.isfinite(keypoints.xy))
+                               and np.all(np.isfinite(keypoints.scale))
+                               and np.all(keypoints.scale > 0)):
+        raise ValueError("keypoints: xy and scale must be finite, scale > 0")
+    return _describe(integral_image(img), keypoints, upright, orient, extended)
+
+
+def detect_and_describe_surf(image, *, options: SurfOptions = SurfOptions(),
+                             mask=None) -> tuple[Keypoints, np.ndarray]:
+    """Detect SURF keypoints and describe them (``options.upright``, ``options.extended``).
+
+    Returns ``(keypoints, descriptors)`` with angles filled in, strongest first; keypoints
+    whose descriptor window leaves the image are dropped. ``max_keypoints`` counts the kept
+    keypoints.
+    """
+    if not isinstance(options, SurfOptions):
+        raise ValueError(f"options: expected SurfOptions, got {type(options).__name__}")
+    img = _to_255(image)
+    m = _check_mask(mask, img.shape)
+    ii = integral_image(img)
+    det_opts = SurfOptions(**{**options.__dict__, "max_keypoints": None})
+    kp = _detect(ii, img.shape, det_opts, m)
+    kp, desc, valid = _describe(ii, kp, options.upright, True, options.extended)
+    idx = np.flatnonzero(valid)
+    if options.max_keypoints is not None:
+        idx = idx[: options.max_keypoints]
+    return kp.subset(idx), desc[idx]

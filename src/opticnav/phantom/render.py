@@ -1,0 +1,123 @@
+"""Per-pixel ray casting through the opticnav camera model, and the sensor model.
+
+Every output pixel is integrated over ``supersample x supersample`` sub-pixel rays.
+Each ray is cast through the *same* ``Camera`` the pipeline uses: the sub-pixel's
+distorted pixel position is undistorted exactly (Newton's method per sub-pixel,
+``Camera.rays``), so lens distortion is rendered as the inverse of the model the
+pipeline inverts. No image warping is involved.
+
+The scene is a callable ``shade(origin, dirs, rows) -> radiance``:
+
+* ``origin`` (3,) camera centre in world mm, ``dirs`` (M, 3) unit world directions,
+* ``rows`` (M,) int, the output image row of each ray (for rolling shutter),
+* returns (M,) float radiance, 0 (black) to 1 (white at the nominal exposure), or
+  (M, 3) for a colour (BGR, as OpenCV) image.
+
+The sensor then applies, in order: pixel integration (box average of the
+sub-pixels), optical blur (Gaussian PSF, sigma in output pixels), vignetting,
+exposure, shot noise (Poisson in electrons), read noise (Gaussian electrons) and
+8-bit quantization.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from opticnav.geometry.camera import Camera
+
+Shade = Callable[[np.ndarray, np.ndarray, np.ndarray], np.ndarray]
+
+
+@dataclass(frozen=True)
+class SensorOptions:
+    """Sensor and optics of a rendered camera (validated)."""
+
+    supersample: int = 3
+    blur_sigma_px: float = 0.6
+    vignetting: float = 0.2  # relative loss of gain at the image corner
+    full_well_e: float = 6000.0  # electrons at radiance 1
+    read_noise_e: float = 6.0
+    exposure: float = 1.0  # radiance multiplier before saturation
+    black_level_dn: float = 2.0
+
+    def __post_init__(self):
+        if int(self.supersample) != self.supersample or not 1 <= self.supersample <= 8:
+            raise ValueError("SensorOptions.supersample: integer in [1, 8]")
+        for f in ("blur_sigma_px", "read_noise_e", "black_level_dn"):
+            if not getattr(self, f) >= 0:
+                raise ValueError(f"SensorOptions.{f}: must be >= 0")
+        if not 0 <= self.vignetting < 1:
+            raise ValueError("SensorOptions.vignetting: in [0, 1)")
+        if not self.full_well_e > 0 or not self.exposure > 0:
+            raise ValueError("SensorOptions.full_well_e/exposure: must be > 0")
+
+
+def _subpixel_offsets(s: int) -> np.ndarray:
+    """Sub-pixel centre offsets within a pixel whose centre is at 0."""
+    return (np.arange(s) + 0.5) / s - 0.5
+
+
+def camera_rays_band(camera: Camera, row0: int, row1: int, supersample: int):
+    """World rays for the sub-pixels of output rows [row0, row1).
+
+    Returns origin (3,), dirs (M, 3) unit, rows (M,) with M = (row1-row0)*s * W*s,
+    ordered row-major over the sub-pixel grid of the band.
+    """
+    s = supersample
+    off = _subpixel_offsets(s)
+    us = (np.arange(camera.width)[:, None] + off[None, :]).ravel()
+    vs = (np.arange(row0, row1)[:, None] + off[None, :]).ravel()
+    uu, vv = np.meshgrid(us, vs)
+    px = np.stack([uu.ravel(), vv.ravel()], axis=1)
+    origin = camera.center_world
+    _, dirs = camera.rays(px)
+    rows = np.repeat(np.arange(row0, row1), s * camera.width * s)
+    return origin, dirs, rows
+
+
+def render_radiance(camera: Camera, shade: Shade, *, supersample: int = 3,
+                    band_rows: int = 32) -> np.ndarray:
+    """Pixel-integrated radiance (H, W) or (H, W, 3) float32 of the scene seen by ``camera``."""
+    s = supersample
+    out = None
+    for r0 in range(0, camera.height, band_rows):
+        r1 = min(camera.height, r0 + band_rows)
+        origin, dirs, rows = camera_rays_band(camera, r0, r1, s)
+        rad = np.asarray(shade(origin, dirs, rows), dtype=np.float32)
+        rad = np.where(np.isfinite(rad), rad, 0.0).astype(np.float32)
+        channels = rad.shape[1:]
+        if out is None:
+            out = np.empty((camera.height, camera.width, *channels), np.float32)
+        out[r0:r1] = rad.reshape(r1 - r0, s, camera.width, s, *channels).mean(axis=(1, 3))
+    return out
+
+
+def sensor(radiance: np.ndarray, *, options: SensorOptions, rng: np.random.Generator,
+           ) -> np.ndarray:
+    """Turn pixel-integrated radiance (H, W[, 3]) into an 8-bit image with blur and noise."""
+    img = radiance.astype(np.float32)
+    if options.blur_sigma_px > 0:
+        img = cv2.GaussianBlur(img, (0, 0), options.blur_sigma_px, borderType=cv2.BORDER_REFLECT)
+    h, w = img.shape[:2]
+    if options.vignetting > 0:
+        yy, xx = np.mgrid[0:h, 0:w].astype(np.float32)
+        r2 = ((xx - (w - 1) / 2) ** 2 + (yy - (h - 1) / 2) ** 2) / (((w - 1) / 2) ** 2
+                                                                    + ((h - 1) / 2) ** 2)
+        gain = 1.0 - options.vignetting * r2
+        img = img * (gain if img.ndim == 2 else gain[:, :, None])
+    electrons = np.clip(img * options.exposure, 0, None) * options.full_well_e
+    electrons = rng.poisson(electrons).astype(np.float32)
+    electrons += rng.normal(0.0, options.read_noise_e, size=electrons.shape).astype(np.float32)
+    dn = electrons * (255.0 / options.full_well_e) + options.black_level_dn
+    return np.clip(np.rint(dn), 0, 255).astype(np.uint8)
+
+
+def render(camera: Camera, shade: Shade, *, options: SensorOptions = SensorOptions(),
+           rng: np.random.Generator, band_rows: int = 32) -> np.ndarray:
+    """Render one camera's 8-bit grey image of the scene."""
+    rad = render_radiance(camera, shade, supersample=options.supersample, band_rows=band_rows)
+    return sensor(rad, options=options, rng=rng)
