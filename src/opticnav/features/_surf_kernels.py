@@ -238,6 +238,9 @@ def refine_maxima(ii, det, sizes, step, threshold, counts, max_iter):
                 good = False
                 x = np.zeros(3)
                 value = v
+                pk = np.int64(-1)
+                pr = np.int64(-1)
+                pc = np.int64(-1)
                 for _ in range(max_iter):
                     ok, x, value = _fit(det, kk, rr, cc)
                     if not ok:
@@ -245,12 +248,19 @@ def refine_maxima(ii, det, sizes, step, threshold, counts, max_iter):
                     if abs(x[0]) <= 0.5 and abs(x[1]) <= 0.5 and abs(x[2]) <= 0.5:
                         good = True
                         break
-                    if abs(x[0]) > 0.5:
-                        cc = cc + 1 if x[0] > 0 else cc - 1
-                    if abs(x[1]) > 0.5:
-                        rr = rr + 1 if x[1] > 0 else rr - 1
-                    if abs(x[2]) > 0.5:
-                        kk = kk + 1 if x[2] > 0 else kk - 1
+                    nc = cc + 1 if x[0] > 0.5 else (cc - 1 if x[0] < -0.5 else cc)
+                    nr = rr + 1 if x[1] > 0.5 else (rr - 1 if x[1] < -0.5 else rr)
+                    nk = kk + 1 if x[2] > 0.5 else (kk - 1 if x[2] < -0.5 else kk)
+                    if nk == pk and nr == pr and nc == pc:
+                        # oscillating between two samples (peak half-way): keep this fit
+                        good = abs(x[0]) < 1.0 and abs(x[1]) < 1.0 and abs(x[2]) < 1.0
+                        break
+                    pk = kk
+                    pr = rr
+                    pc = cc
+                    kk = nk
+                    rr = nr
+                    cc = nc
                     if kk < 1 or kk > n_layers - 2:
                         break
                     lo_r2, hi_r2, lo_c2, hi_c2 = _row_limits(sizes, kk, step, n_rows, n_cols,
@@ -311,58 +321,65 @@ def _inside(x, y, h, w_img, h_img):
     return (x - h >= -0.5 and y - h >= -0.5 and x + h <= w_img - 0.5 and y + h <= h_img - 0.5)
 
 
-# orientation samples: (i, j) in [-6, 6]^2 with i^2 + j^2 < 36 (109 points)
-_ORI_N = 109
+_ORI_BINS = 360  # angular bins of the sliding-sector search (1 degree)
+_ORI_SECTOR_BINS = 60  # 60-degree sector
 
 
 @njit(cache=True, parallel=True)
-def orientations(ii, xy, scale):
+def orientations(ii, xy, scale, density):
     """Dominant orientation (radians, image axes: x right, y down) of each keypoint.
 
-    Haar responses of size 4s at the points of a radius-6s disc sampled with step s, weighted
-    by a Gaussian of sigma 2s; the 60-degree sector (starting at any sample's angle) with the
-    longest summed response vector gives the angle.
+    Haar responses of size 4s at the points of a radius-6s disc sampled with step
+    ``s / density`` (Bay: density 1), weighted by a Gaussian of sigma 2s. The responses are
+    accumulated in 1-degree bins of their angle; the 60-degree sector with the longest summed
+    response vector gives the angle (the angle of that vector).
     """
     n = xy.shape[0]
     out = np.zeros(n)
-    sector = math.pi / 3.0
-    two_pi = 2.0 * math.pi
+    nb = _ORI_BINS
+    wb = _ORI_SECTOR_BINS
+    bin_per_rad = nb / (2.0 * math.pi)
+    lim = 6 * density
     for p in prange(n):
         s = scale[p]
         x0 = xy[p, 0]
         y0 = xy[p, 1]
-        rx = np.empty(_ORI_N)
-        ry = np.empty(_ORI_N)
-        th = np.empty(_ORI_N)
-        m = 0
-        for i in range(-6, 7):
-            for j in range(-6, 7):
+        hx = np.zeros(nb + wb)
+        hy = np.zeros(nb + wb)
+        step = s / density
+        for i in range(-lim, lim + 1):
+            for j in range(-lim, lim + 1):
                 d2 = i * i + j * j
-                if d2 >= 36:
+                if d2 >= lim * lim:
                     continue
-                wgt = math.exp(-d2 / 8.0)  # sigma = 2 s
-                dx, dy = _haar(ii, x0 + i * s, y0 + j * s, 2.0 * s)
-                rx[m] = wgt * dx
-                ry[m] = wgt * dy
-                t = math.atan2(ry[m], rx[m])
-                th[m] = t + two_pi if t < 0.0 else t
-                m += 1
-        best = -1.0
-        bx = 0.0
-        by = 0.0
-        for a in range(m):
-            if rx[a] == 0.0 and ry[a] == 0.0:
-                continue
-            sx = 0.0
-            sy = 0.0
-            ta = th[a]
-            for b in range(m):
-                d = th[b] - ta
-                if d < 0.0:
-                    d += two_pi
-                if d < sector:
-                    sx += rx[b]
-                    sy += ry[b]
+                wgt = math.exp(-d2 / (8.0 * density * density))  # sigma = 2 s
+                dx, dy = _haar(ii, x0 + i * step, y0 + j * step, 2.0 * s)
+                dx *= wgt
+                dy *= wgt
+                if dx == 0.0 and dy == 0.0:
+                    continue
+                t = math.atan2(dy, dx)
+                if t < 0.0:
+                    t += 2.0 * math.pi
+                b = int(t * bin_per_rad)
+                if b >= nb:
+                    b = nb - 1
+                hx[b] += dx
+                hy[b] += dy
+        for b in range(wb):
+            hx[nb + b] = hx[b]
+            hy[nb + b] = hy[b]
+        sx = 0.0
+        sy = 0.0
+        for b in range(wb):
+            sx += hx[b]
+            sy += hy[b]
+        best = sx * sx + sy * sy
+        bx = sx
+        by = sy
+        for b in range(1, nb):
+            sx += hx[b + wb - 1] - hx[b - 1]
+            sy += hy[b + wb - 1] - hy[b - 1]
             v = sx * sx + sy * sy
             if v > best:
                 best = v

@@ -56,6 +56,15 @@ __all__ = [
 ]
 
 _MAX_FIT_ITER = 5
+_ORI_DENSITY = 1
+
+#: Gaussian-equivalent sigma per box-filter size L: a Gaussian blob of sigma ``L / 5.5`` gives
+#: the strongest (interpolated) det response at filter size L (measured over sigma 2..12 px;
+#: the continuous limit is L / 5.07). Bay's filter scale ``1.2 L / 9`` is 0.733 x this sigma.
+SIGMA_PER_FILTER_SIZE = 1.0 / 5.5
+#: SURF's own scale s (``1.2 L / 9``, which sizes the orientation disc and descriptor window)
+#: per unit of Gaussian-equivalent sigma.
+BAY_S_PER_SIGMA = (1.2 / 9.0) / SIGMA_PER_FILTER_SIZE
 
 
 @dataclass(frozen=True)
@@ -84,6 +93,7 @@ class SurfOptions:
     upright: bool = False
     extended: bool = False
     max_keypoints: int | None = None
+    extra_fine_layer: bool = True
 
     def __post_init__(self):
         t = self.hessian_threshold
@@ -97,7 +107,7 @@ class SurfOptions:
             if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or not lo <= v <= hi:
                 raise ValueError(f"SurfOptions.{name}: expected an integer in [{lo}, {hi}], "
                                  f"got {v!r}")
-        for name in ("upright", "extended"):
+        for name in ("upright", "extended", "extra_fine_layer"):
             if not isinstance(getattr(self, name), (bool, np.bool_)):
                 raise ValueError(f"SurfOptions.{name}: expected a bool, got "
                                  f"{getattr(self, name)!r}")
@@ -108,9 +118,12 @@ class SurfOptions:
                              f"got {m!r}")
 
 
-def filter_sizes(octave: int, n_scales: int = 4) -> np.ndarray:
-    """Box-filter sizes L of ``octave`` (0-based): ``3 (2**(octave+1) (i+1) + 1)``."""
-    i = np.arange(n_scales)
+def filter_sizes(octave: int, n_scales: int = 4, *, extra_fine: bool = False) -> np.ndarray:
+    """Box-filter sizes L of ``octave`` (0-based): ``3 (2**(octave+1) (i+1) + 1)``.
+
+    ``extra_fine``: prepend L = 3 (the same formula with i = -1) to octave 0.
+    """
+    i = np.arange(-1 if (extra_fine and octave == 0) else 0, n_scales)
     return (3 * (2 ** (octave + 1) * (i + 1) + 1)).astype(np.int64)
 
 
@@ -158,7 +171,8 @@ def _detect(ii, shape, options: SurfOptions, mask) -> Keypoints:
     thr = float(options.hessian_threshold)
     parts = []
     for o in range(options.n_octaves):
-        sizes = filter_sizes(o, options.n_scales_per_octave)
+        sizes = filter_sizes(o, options.n_scales_per_octave,
+                             extra_fine=options.extra_fine_layer)
         step = options.initial_step_px * 2 ** o
         # the middle layers need layer k+1 and a 3x3 neighbourhood inside the image
         if sizes[2] + 2 * step > min(h, w):
@@ -186,7 +200,7 @@ def _detect(ii, shape, options: SurfOptions, mask) -> Keypoints:
     idx = idx[order]
     if options.max_keypoints is not None:
         idx = idx[: options.max_keypoints]
-    return Keypoints(np.column_stack([xs[idx], ys[idx]]), 1.2 * ls[idx] / 9.0,
+    return Keypoints(np.column_stack([xs[idx], ys[idx]]), SIGMA_PER_FILTER_SIZE * ls[idx],
                      np.zeros(len(idx)), resp[idx], sign[idx])
 
 
@@ -205,18 +219,18 @@ def detect_surf(image, *, options: SurfOptions = SurfOptions(), mask=None) -> Ke
 
 def _describe(ii, keypoints: Keypoints, upright, orient, extended):
     xy = np.ascontiguousarray(keypoints.xy, np.float64)
-    scale = np.ascontiguousarray(keypoints.scale, np.float64)
+    scale = np.ascontiguousarray(keypoints.scale * BAY_S_PER_SIGMA, np.float64)
     if upright:
         angle = np.zeros(len(keypoints))
     elif orient:
-        angle = _k.orientations(ii, xy, scale) if len(keypoints) else np.zeros(0)
+        angle = _k.orientations(ii, xy, scale, _ORI_DENSITY) if len(keypoints) else np.zeros(0)
     else:
         angle = np.ascontiguousarray(keypoints.angle, np.float64)
     if len(keypoints):
         desc, valid = _k.descriptors(ii, xy, scale, angle, bool(extended))
     else:
         desc, valid = np.zeros((0, 128 if extended else 64), np.float32), np.zeros(0, bool)
-    kp = Keypoints(xy, scale, angle, keypoints.response, keypoints.sign)
+    kp = Keypoints(xy, keypoints.scale, angle, keypoints.response, keypoints.sign)
     return kp, desc, valid
 
 

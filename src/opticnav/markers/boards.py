@@ -260,6 +260,9 @@ class Detection:
     ids: np.ndarray            # (N,) int, corner ids of the board
     image_size: tuple[int, int]  # (width, height)
     sharpness_px: float = float("nan")  # edge width (10-90 % rise), NaN if not measured
+    # True for a chessboard: its corner grid maps onto itself under a 180-degree turn,
+    # so the detector's order may be reversed between cameras (see ``reversed``).
+    symmetric: bool = False
 
     def __post_init__(self):
         ip = np.ascontiguousarray(self.image_points, dtype=np.float64).reshape(-1, 2)
@@ -275,6 +278,13 @@ class Detection:
 
     def __len__(self) -> int:
         return len(self.ids)
+
+    def reversed(self) -> Detection:
+        """The same corners in the other (180-degree turned) order; symmetric boards only."""
+        if not self.symmetric:
+            raise ValueError("Detection.reversed: only for symmetric (chessboard) detections")
+        return Detection(self.image_points[::-1], self.object_points, self.ids,
+                         self.image_size, self.sharpness_px, True)
 
 
 def _gray(image) -> np.ndarray:
@@ -317,25 +327,19 @@ def _subpix_half_window(points: np.ndarray, cols: int) -> int:
     return int(np.clip(np.floor(0.4 * spacing), 2, 11))
 
 
-def _canonical_order(points: np.ndarray, cols: int, rows: int) -> np.ndarray:
-    """Resolve the 180-degree ambiguity of the grid order: first corner top-left.
-
-    The corner grid maps onto itself under a 180-degree turn of the board, so
-    either order fits the object points; fixing it by the image direction makes
-    cameras of a rig (similar roll) agree on which corner is which.
-    """
-    d = points[-1] - points[0]
-    return points[::-1].copy() if d[0] + d[1] < 0 else points
-
-
 def detect_chessboard(gray, spec: ChessboardSpec, *, method: str = "classic",
-                      max_detect_px: int = 1280) -> Detection | None:
+                      max_detect_px: int = 1280,
+                      subpix_half_px: int | None = None) -> Detection | None:
     """Find all inner corners of a chessboard; None if not found.
 
     ``classic``: ``findChessboardCorners`` (on a copy scaled down to at most
     ``max_detect_px`` on the long side, for speed) then ``cornerSubPix`` at
-    full resolution, window 11 px half-size (OpenCV's calibration sample) or
-    less when corners are closer. ``sb``: ``findChessboardCornersSB`` with
+    full resolution. The ``cornerSubPix`` half window is ``subpix_half_px`` or,
+    by default, 11 px (OpenCV's calibration sample) reduced to 0.4 x the
+    smallest corner spacing, so that the window never reaches a neighbouring
+    corner (a fixed 11 px window biases small boards: on OpenCV's stereo sample
+    the fixed window gives a mono RMS of 0.41 px, the adaptive one 0.18 px).
+    ``sb``: ``findChessboardCornersSB`` with
     ``CALIB_CB_ACCURACY`` (slower).
     """
     if method not in CHESSBOARD_METHODS:
@@ -361,13 +365,13 @@ def detect_chessboard(gray, spec: ChessboardSpec, *, method: str = "classic",
         pts = c.reshape(-1, 2).astype(np.float64)
         if scale != 1.0:
             pts = (pts + 0.5) / scale - 0.5
-        hw = _subpix_half_window(pts, spec.cols)
+        hw = subpix_half_px or _subpix_half_window(pts, spec.cols)
         crit = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_MAX_ITER, 50, 1e-3)
         pts = cv2.cornerSubPix(g, pts.astype(np.float32).reshape(-1, 1, 2), (hw, hw),
                                (-1, -1), crit).reshape(-1, 2).astype(np.float64)
-    pts = _canonical_order(pts, spec.cols, spec.rows)
     sharp = edge_width_px(g, ps, pts)
-    return Detection(pts, spec.object_points(), np.arange(spec.n_corners), (w, h), sharp)
+    return Detection(pts, spec.object_points(), np.arange(spec.n_corners), (w, h), sharp,
+                     symmetric=True)
 
 
 def detect_charuco(gray, spec: CharucoSpec, *, min_corners: int = 6) -> Detection | None:
@@ -390,10 +394,14 @@ def detect_charuco(gray, spec: CharucoSpec, *, min_corners: int = 6) -> Detectio
     return Detection(pts, obj, ids, (w, h), sharp)
 
 
-def detect_board(image, spec: BoardSpec, *, method: str = "classic") -> Detection | None:
-    """Detect ``spec`` in a grey or BGR image; None when the board is not found."""
+def detect_board(image, spec: BoardSpec, *, method: str = "classic",
+                 subpix_half_px: int | None = None) -> Detection | None:
+    """Detect ``spec`` in a grey or BGR image; None when the board is not found.
+
+    ``method`` and ``subpix_half_px`` apply to chessboards (see ``detect_chessboard``).
+    """
     if isinstance(spec, ChessboardSpec):
-        return detect_chessboard(image, spec, method=method)
+        return detect_chessboard(image, spec, method=method, subpix_half_px=subpix_half_px)
     if isinstance(spec, CharucoSpec):
         return detect_charuco(image, spec)
     raise ValueError(f"spec: expected ChessboardSpec or CharucoSpec, got {type(spec).__name__}")

@@ -1,0 +1,424 @@
+"""Robust model fitting: MSAC (Torr & Zisserman, 2000), generic over models.
+
+MSAC is RANSAC with a truncated quadratic cost: a sample's model is scored by
+``sum(min(r_i**2, T**2))`` over all data, where ``r_i`` are the model's residuals
+and ``T`` is the inlier threshold (in the model's residual units). The inliers
+of the best model are the data with ``r_i <= T``; optionally the model is refitted
+on them (least squares) until the inlier set stops changing.
+
+A model is anything satisfying the ``Model`` protocol: ``min_samples``,
+``fit(data) -> params | None`` (``None`` for a degenerate sample) and
+``residuals(params, data) -> (N,)``. Data is an array whose first axis indexes
+the observations (e.g. (N, 3) points, or (N, 4) stacked correspondences).
+
+Models here: ``PlaneModel`` (residual: point-plane distance, mm) and
+``QuadricModel`` (general quadric, residual: first-order geometric distance, mm).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any, Generic, Protocol, TypeVar
+
+import numpy as np
+
+from opticnav._checks import as_array, as_points
+
+P = TypeVar("P")
+
+
+class Model(Protocol[P]):
+    """What ``msac`` needs from a model."""
+
+    min_samples: int
+
+    def fit(self, data: np.ndarray) -> P | None:
+        """Least-squares fit to ``len(data) >= min_samples`` observations; None if degenerate."""
+        ...
+
+    def residuals(self, params: P, data: np.ndarray) -> np.ndarray:
+        """(N,) non-negative residuals in the model's units."""
+        ...
+
+
+@dataclass(frozen=True)
+class MsacOptions:
+    """Options of ``msac``.
+
+    threshold: inlier threshold in the model's residual units (mm for planes and
+        quadrics, px for the fundamental matrix's Sampson error); > 0.
+    max_iterations: hard cap on the number of random samples; >= 1.
+    confidence: probability of drawing at least one all-inlier sample, used for
+        the adaptive iteration count; in (0, 1).
+    min_inliers: fewest inliers for success (None: the model's min_samples).
+    refit: refit the best model on its inliers (least squares), repeatedly, until the
+        inlier set stops changing or ``max_refits`` is reached.
+    max_refits: >= 1.
+    """
+
+    threshold: float
+    max_iterations: int = 1000
+    confidence: float = 0.999
+    min_inliers: int | None = None
+    refit: bool = True
+    max_refits: int = 5
+
+    def __post_init__(self):
+        t = float(self.threshold)
+        if not (math.isfinite(t) and t > 0):
+            raise ValueError(
+                f"MsacOptions.threshold: must be finite and > 0, got {self.threshold!r}")
+        object.__setattr__(self, "threshold", t)
+        if int(self.max_iterations) != self.max_iterations or self.max_iterations < 1:
+            raise ValueError(
+                f"MsacOptions.max_iterations: must be an integer >= 1, got {self.max_iterations!r}")
+        object.__setattr__(self, "max_iterations", int(self.max_iterations))
+        c = float(self.confidence)
+        if not (0.0 < c < 1.0):
+            raise ValueError(f"MsacOptions.confidence: must be in (0, 1), got {self.confidence!r}")
+        object.__setattr__(self, "confidence", c)
+        if self.min_inliers is not None:
+            if int(self.min_inliers) != self.min_inliers or self.min_inliers < 1:
+                raise ValueError(
+                    f"MsacOptions.min_inliers: must be an integer >= 1, got {self.min_inliers!r}")
+            object.__setattr__(self, "min_inliers", int(self.min_inliers))
+        if int(self.max_refits) != self.max_refits or self.max_refits < 1:
+            raise ValueError(
+                f"MsacOptions.max_refits: must be an integer >= 1, got {self.max_refits!r}")
+        object.__setattr__(self, "max_refits", int(self.max_refits))
+
+
+@dataclass(frozen=True, eq=False)
+class MsacResult(Generic[P]):
+    """Result of ``msac``; falsy (``ok=False``) when no acceptable model was found."""
+
+    params: P | None
+    inliers: np.ndarray  # (N,) bool
+    residuals: np.ndarray  # (N,) residuals of ``params`` (NaN on failure)
+    n_iterations: int
+    cost: float  # MSAC cost of ``params`` (sum of truncated squared residuals)
+    ok: bool
+    reason: str = ""
+
+    def __bool__(self) -> bool:
+        return self.ok
+
+    @property
+    def n_inliers(self) -> int:
+        return int(np.count_nonzero(self.inliers))
+
+
+def required_iterations(inlier_ratio: float, min_samples: int, confidence: float) -> float:
+    """Samples needed to draw one all-inlier sample with probability ``confidence``."""
+    p_good = inlier_ratio**min_samples
+    if p_good >= 1.0:
+        return 1.0
+    if p_good <= 0.0:
+        return math.inf
+    return math.log(1.0 - confidence) / math.log1p(-p_good)
+
+
+def msac(model: Model[P], data, *, options: MsacOptions, rng: np.random.Generator) -> MsacResult[P]:
+    """Robustly fit ``model`` to ``data`` (first axis = observations) with MSAC.
+
+    The iteration count adapts to the best inlier ratio seen so far (capped at
+    ``options.max_iterations``). Never raises on degenerate data: returns a falsy
+    result with a ``reason``.
+    """
+    if not isinstance(rng, np.random.Generator):
+        raise ValueError("rng: expected a numpy.random.Generator")
+    data = np.asarray(data, dtype=np.float64)
+    if data.ndim < 1:
+        raise ValueError(f"data: expected an array with observations on axis 0, got {data.shape}")
+    n = len(data)
+    s = int(model.min_samples)
+    min_inl = options.min_inliers if options.min_inliers is not None else s
+    t2 = options.threshold**2
+
+    def fail(reason: str, iters: int) -> MsacResult[P]:
+        return MsacResult(None, np.zeros(n, bool), np.full(n, np.nan), iters, math.inf, False,
+                          reason)
+
+    if n < s or n < min_inl:
+        return fail(f"too few observations ({n} < {max(s, min_inl)})", 0)
+    finite = np.all(np.isfinite(data.reshape(n, -1)), axis=1)
+
+    def score(params) -> tuple[float, np.ndarray]:
+        r = np.asarray(model.residuals(params, data), dtype=np.float64)
+        r = np.where(finite & np.isfinite(r), r, np.inf)
+        return float(np.sum(np.minimum(r * r, t2))), r
+
+    best_cost = math.inf
+    best_params = None
+    best_r = None
+    needed = float(options.max_iterations)
+    it = 0
+    while it < min(needed, options.max_iterations):
+        it += 1
+        idx = rng.choice(n, size=s, replace=False)
+        sample = data[idx]
+        if not np.all(np.isfinite(sample)):
+            continue
+        params = model.fit(sample)
+        if params is None:
+            continue
+        cost, r = score(params)
+        if cost < best_cost:
+            best_cost, best_params, best_r = cost, params, r
+            ratio = np.count_nonzero(r <= options.threshold) / n
+            needed = required_iterations(ratio, s, options.confidence)
+    if best_params is None:
+        return fail("every sample was degenerate", it)
+
+    inl = best_r <= options.threshold
+    if options.refit:
+        for _ in range(options.max_refits):
+            if np.count_nonzero(inl) < s:
+                break
+            params = model.fit(data[inl])
+            if params is None:
+                break
+            cost, r = score(params)
+            new_inl = r <= options.threshold
+            if cost > best_cost and np.count_nonzero(new_inl) < np.count_nonzero(inl):
+                break  # the refit made things worse: keep the sample's model
+            best_cost, best_params, best_r = cost, params, r
+            if np.array_equal(new_inl, inl):
+                break
+            inl = new_inl
+        inl = best_r <= options.threshold
+    if np.count_nonzero(inl) < min_inl:
+        return MsacResult(best_params, inl, best_r, it, best_cost, False,
+                          f"too few inliers ({np.count_nonzero(inl)} < {min_inl})")
+    return MsacResult(best_params, inl, best_r, it, best_cost, True)
+
+
+# -- planes -------------------------------------------------------------------
+
+@dataclass(frozen=True, eq=False)
+class Plane:
+    """The plane ``normal . x = offset_mm`` (unit normal).
+
+    Sign convention: ``offset_mm >= 0`` (the normal points away from the origin);
+    for a plane through the origin the normal's largest component is positive.
+    """
+
+    normal: np.ndarray
+    offset_mm: float
+
+    def __post_init__(self):
+        n = as_array(self.normal, (3,), "Plane.normal")
+        norm = float(np.linalg.norm(n))
+        if norm < 1e-12:
+            raise ValueError("Plane.normal: zero vector")
+        n = n / norm
+        d = float(self.offset_mm) / norm
+        if d < 0 or (abs(d) < 1e-12 and n[np.argmax(np.abs(n))] < 0):
+            n, d = -n, -d
+        object.__setattr__(self, "normal", n)
+        object.__setattr__(self, "offset_mm", d)
+
+    @staticmethod
+    def from_point_normal(point_mm, normal) -> Plane:
+        n = as_array(normal, (3,), "normal")
+        n = n / np.linalg.norm(n)
+        return Plane(n, float(n @ as_array(point_mm, (3,), "point_mm")))
+
+    @property
+    def origin_mm(self) -> np.ndarray:
+        """The plane's point nearest the world origin (3,)."""
+        return self.offset_mm * self.normal
+
+    def signed_distance(self, points) -> np.ndarray:
+        """(N,) signed distances (mm), positive on the normal's side."""
+        return as_points(points, 3, "points") @ self.normal - self.offset_mm
+
+    def basis(self) -> np.ndarray:
+        """(2, 3) orthonormal in-plane axes e1, e2 with e1 x e2 = normal."""
+        n = self.normal
+        helper = np.eye(3)[int(np.argmin(np.abs(n)))]
+        e1 = np.cross(helper, n)
+        e1 /= np.linalg.norm(e1)
+        e2 = np.cross(n, e1)
+        return np.stack([e1, e2])
+
+    def to_2d(self, points) -> np.ndarray:
+        """Project (N, 3) points onto the plane: (N, 2) coordinates (mm) in ``basis()``."""
+        p = as_points(points, 3, "points")
+        return (p - self.origin_mm) @ self.basis().T
+
+    def from_2d(self, uv) -> np.ndarray:
+        """(N, 2) in-plane coordinates -> (N, 3) points on the plane."""
+        q = as_points(uv, 2, "uv")
+        return self.origin_mm + q @ self.basis()
+
+    def project(self, points) -> np.ndarray:
+        """Orthogonal projection of (N, 3) points onto the plane."""
+        p = as_points(points, 3, "points")
+        return p - self.signed_distance(p)[:, None] * self.normal
+
+
+def _fit_plane_lsq(points: np.ndarray, *, rel_tol: float = 1e-9) -> Plane | None:
+    if len(points) < 3 or not np.all(np.isfinite(points)):
+        return None
+    c = points.mean(axis=0)
+    _, S, Vt = np.linalg.svd(points - c, full_matrices=False)
+    if S[0] <= 0 or S[1] < rel_tol * S[0]:
+        return None  # coincident or collinear
+    n = Vt[2]
+    return Plane(n, float(n @ c))
+
+
+class PlaneModel:
+    """Plane model for ``msac``: data (N, 3) mm, residual = |point-plane distance| (mm)."""
+
+    min_samples = 3
+
+    def fit(self, data: np.ndarray) -> Plane | None:
+        return _fit_plane_lsq(data)
+
+    def residuals(self, params: Plane, data: np.ndarray) -> np.ndarray:
+        return np.abs(data @ params.normal - params.offset_mm)
+
+
+def fit_plane(points) -> Plane | None:
+    """Total-least-squares plane through (N, 3) points (SVD); None if < 3 or collinear."""
+    return _fit_plane_lsq(as_points(points, 3, "points", allow_nan=False))
+
+
+def fit_plane_msac(points, *, max_distance_mm: float, rng: np.random.Generator,
+                   max_iterations: int = 1000, confidence: float = 0.999,
+                   min_inliers: int | None = None) -> MsacResult[Plane]:
+    """MSAC plane fit of (N, 3) points (mm), inliers within ``max_distance_mm``; falsy on failure."""
+    p = as_points(points, 3, "points")
+    opts = MsacOptions(threshold=max_distance_mm, max_iterations=max_iterations,
+                       confidence=confidence, min_inliers=min_inliers)
+    return msac(PlaneModel(), p, options=opts, rng=rng)
+
+
+# -- quadrics -----------------------------------------------------------------
+
+def _quadric_design(q: np.ndarray) -> np.ndarray:
+    x, y, z = q[:, 0], q[:, 1], q[:, 2]
+    one = np.ones_like(x)
+    return np.stack([x * x, y * y, z * z, 2 * x * y, 2 * x * z, 2 * y * z,
+                     2 * x, 2 * y, 2 * z, one], axis=1)
+
+
+@dataclass(frozen=True, eq=False)
+class Quadric:
+    """The quadric surface ``Q(p) = u^T A u + 2 b . u + c = 0``, ``u = (p - origin_mm) / scale_mm``.
+
+    Stored relative to a centre and scale (the fitted data's centroid and RMS radius)
+    so that evaluating it near the data does not lose precision. The coefficient
+    vector (the fit's unit singular vector) is defined up to scale: only the zero
+    set matters, and ``distance`` is scale-invariant.
+    """
+
+    A: np.ndarray  # (3, 3) symmetric
+    b: np.ndarray  # (3,)
+    c: float
+    origin_mm: np.ndarray  # (3,)
+    scale_mm: float
+
+    def value(self, points) -> np.ndarray:
+        """(N,) algebraic value Q(p) (dimensionless, in the normalised frame)."""
+        u = (as_points(points, 3, "points") - self.origin_mm) / self.scale_mm
+        return np.einsum("ni,ij,nj->n", u, self.A, u) + 2 * u @ self.b + self.c
+
+    def gradient(self, points) -> np.ndarray:
+        """(N, 3) gradient dQ/dp (per mm)."""
+        u = (as_points(points, 3, "points") - self.origin_mm) / self.scale_mm
+        return 2 * (u @ self.A + self.b) / self.scale_mm
+
+    def distance(self, points, *, iterations: int = 1) -> np.ndarray:
+        """(N,) unsigned distance (mm) to the surface.
+
+        ``iterations=1`` is the first-order (Sampson) distance |Q| / |grad Q|, whose
+        relative error is about d / (2 R) for a surface of curvature radius R at
+        distance d. More iterations walk the gradient to the surface (a few steps
+        give the exact foot point distance for points near the surface).
+        """
+        p0 = as_points(points, 3, "points")
+        p = p0.copy()
+        for _ in range(max(1, int(iterations))):
+            q = self.value(p)
+            g = self.gradient(p)
+            g2 = np.sum(g * g, axis=1)
+            with np.errstate(divide="ignore", invalid="ignore"):
+                p = p - (q / g2)[:, None] * g
+        return np.linalg.norm(p - p0, axis=1)
+
+    def normal(self, points) -> np.ndarray:
+        """(N, 3) unit normals (gradient direction) at (or near) the surface."""
+        g = self.gradient(points)
+        return g / np.linalg.norm(g, axis=1, keepdims=True)
+
+
+def _fit_quadric_lsq(points: np.ndarray, *, rel_tol: float = 1e-9) -> Quadric | None:
+    """Algebraic least-squares quadric (smallest right singular vector), normalised data."""
+    if len(points) < 9 or not np.all(np.isfinite(points)):
+        return None
+    o = points.mean(axis=0)
+    s = float(np.sqrt(np.mean(np.sum((points - o) ** 2, axis=1))))
+    if not s > 0:
+        return None
+    D = _quadric_design((points - o) / s)
+    if len(D) < 10:  # a minimal sample: pad so that the SVD yields the null vector
+        D = np.vstack([D, np.zeros((10 - len(D), 10))])
+    _, S, Vt = np.linalg.svd(D, full_matrices=False)
+    if S[-2] < rel_tol * S[0]:
+        return None  # a family of quadrics fits (e.g. coplanar points)
+    v = Vt[-1]
+    A = np.array([[v[0], v[3], v[4]], [v[3], v[1], v[5]], [v[4], v[5], v[2]]])
+    return Quadric(A, v[6:9].copy(), float(v[9]), o, s)
+
+
+class QuadricModel:
+    """General quadric for ``msac``: data (N, 3) mm, residual = first-order distance (mm).
+
+    Choice (measured, see tests): the height-field quadratic z' = f(x', y') over the
+    best plane cannot represent a cylinder (its x^4 / (8 R^3) term is ~0.8 mm over a
+    200 mm patch of R = 250 mm), so the general quadric (10 coefficients, algebraic
+    fit on centred, scaled data) is used; it contains the cylinder exactly.
+    """
+
+    min_samples = 9
+
+    def fit(self, data: np.ndarray) -> Quadric | None:
+        return _fit_quadric_lsq(data)
+
+    def residuals(self, params: Quadric, data: np.ndarray) -> np.ndarray:
+        return params.distance(data, iterations=1)
+
+
+def fit_quadric(points) -> Quadric | None:
+    """Algebraic least-squares quadric through (N >= 9, 3) points; None if degenerate."""
+    return _fit_quadric_lsq(as_points(points, 3, "points", allow_nan=False))
+
+
+def fit_quadric_msac(points, *, max_distance_mm: float, rng: np.random.Generator,
+                     max_iterations: int = 2000, confidence: float = 0.999,
+                     min_inliers: int | None = None) -> MsacResult[Quadric]:
+    """MSAC general-quadric fit of (N, 3) points (mm). Falsy on failure."""
+    p = as_points(points, 3, "points")
+    opts = MsacOptions(threshold=max_distance_mm, max_iterations=max_iterations,
+                       confidence=confidence, min_inliers=min_inliers)
+    return msac(QuadricModel(), p, options=opts, rng=rng)
+
+
+@dataclass(frozen=True)
+class FunctionModel(Generic[P]):
+    """Adapter: a ``Model`` from two plain functions."""
+
+    min_samples: int
+    fit_fn: Callable[[np.ndarray], Any]
+    residuals_fn: Callable[[Any, np.ndarray], np.ndarray]
+
+    def fit(self, data: np.ndarray) -> P | None:
+        return self.fit_fn(data)
+
+    def residuals(self, params: P, data: np.ndarray) -> np.ndarray:
+        return self.residuals_fn(params, data)

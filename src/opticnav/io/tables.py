@@ -1,0 +1,66 @@
+"""Reading the contract's CSV tables into columns, with errors naming file and column."""
+
+from __future__ import annotations
+
+import csv
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+
+from opticnav.errors import InputError
+
+
+def read_table(path: str | Path, *, required: Sequence[str], numeric: Sequence[str] = (),
+               ) -> dict[str, np.ndarray]:
+    """Read a CSV with a header into {column: array}.
+
+    ``required`` columns must be present; ``numeric`` ones are parsed as float64
+    (InputError naming the file, column and line on a bad value). Other columns
+    come back as arrays of str.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise InputError("file not found", path=path)
+    try:
+        with open(path, newline="", encoding="utf-8") as f:
+            rows = list(csv.reader(f))
+    except (OSError, UnicodeDecodeError, csv.Error) as e:
+        raise InputError(f"not a readable CSV file ({e})", path=path) from None
+    if not rows:
+        raise InputError("empty file: no header", path=path)
+    header = [h.strip() for h in rows[0]]
+    missing = [c for c in required if c not in header]
+    if missing:
+        raise InputError(f"missing column(s) {missing}; has {header}", path=path,
+                         field=missing[0])
+    body = [r for r in rows[1:] if r and any(x.strip() for x in r)]
+    for i, r in enumerate(body):
+        if len(r) < len(header):
+            raise InputError(f"line {i + 2}: {len(r)} values for {len(header)} columns",
+                             path=path)
+    out: dict[str, np.ndarray] = {}
+    for j, name in enumerate(header):
+        col = [r[j].strip() for r in body]
+        if name in numeric:
+            try:
+                out[name] = np.array([float(x) if x != "" else np.nan for x in col],
+                                     dtype=np.float64)
+            except ValueError:
+                bad = next(k for k, x in enumerate(col) if not _is_float(x))
+                raise InputError(f"line {bad + 2}: not a number: {col[bad]!r}", path=path,
+                                 field=name) from None
+        else:
+            out[name] = np.array(col, dtype=object)
+    for name in numeric:
+        if name not in out:
+            raise InputError("missing column", path=path, field=name)
+    return out
+
+
+def _is_float(x: str) -> bool:
+    try:
+        float(x)
+        return True
+    except ValueError:
+        return x == ""
