@@ -211,7 +211,7 @@ def print_report(report: CalibrationReport, file=None) -> None:
     from rich.table import Table
 
     con = Console(file=file or sys.stdout, width=140)
-    t = Table(title=f"Cameras ({report.method})")
+    t = Table(title="Cameras (intrinsics after any joint refinement; σ: mono fit)")
     for h in ("camera", "size", "found", "blur", "dup", "used", "RMS px", "hold-out px",
               "coverage", "fx ± σ", "fy ± σ", "cx ± σ", "cy ± σ"):
         t.add_column(h, justify="right" if h != "camera" else "left")
@@ -221,8 +221,8 @@ def print_report(report: CalibrationReport, file=None) -> None:
         t.add_row(c.name, f"{c.width}x{c.height}", f"{c.n_detected}/{c.n_frames}",
                   str(c.n_rejected_blur), str(c.n_rejected_duplicate), str(c.n_used),
                   _fmt(c.rms_px), _fmt(c.holdout_rms_px), f"{100 * c.coverage:.0f} %",
-                  f"{K[0, 0]:.2f} ± {s['fx']:.2f}", f"{K[1, 1]:.2f} ± {s['fy']:.2f}",
-                  f"{K[0, 2]:.2f} ± {s['cx']:.2f}", f"{K[1, 2]:.2f} ± {s['cy']:.2f}")
+                  f"{K[0, 0]:.2f}±{s['fx']:.2f}", f"{K[1, 1]:.2f}±{s['fy']:.2f}",
+                  f"{K[0, 2]:.2f}±{s['cx']:.2f}", f"{K[1, 2]:.2f}±{s['cy']:.2f}")
     con.print(t)
     if report.pairs:
         t = Table(title="Camera pairs")
@@ -234,6 +234,7 @@ def print_report(report: CalibrationReport, file=None) -> None:
                       _fmt(p.baseline_mm, 2), _fmt(p.rotation_deg, 2), _fmt(p.epipolar_rms_px),
                       _fmt(p.epipolar_max_px))
         con.print(t)
+    con.print(f"method: {report.method}")
     con.print(f"rig RMS: {_fmt(report.rms_px)} px over {report.n_frames_used} of "
               f"{report.n_frames} frames")
     for w in report.warnings:

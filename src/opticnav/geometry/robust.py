@@ -291,7 +291,8 @@ def fit_plane(points) -> Plane | None:
 def fit_plane_msac(points, *, max_distance_mm: float, rng: np.random.Generator,
                    max_iterations: int = 1000, confidence: float = 0.999,
                    min_inliers: int | None = None) -> MsacResult[Plane]:
-    """MSAC plane fit of (N, 3) points (mm), inliers within ``max_distance_mm``; falsy on failure."""
+    """MSAC plane fit of (N, 3) points (mm); inliers lie within ``max_distance_mm``. Falsy on
+    failure."""
     p = as_points(points, 3, "points")
     opts = MsacOptions(threshold=max_distance_mm, max_iterations=max_iterations,
                        confidence=confidence, min_inliers=min_inliers)

@@ -147,15 +147,20 @@ def triangulate_dlt(cameras: Sequence[Camera], pixels_per_camera) -> np.ndarray:
     out = np.full((N, 3), np.nan)
     if N == 0:
         return out
-    # Work relative to the mean camera centre to keep the homogeneous system balanced.
-    centre = np.mean([c.center_world for c in cameras], axis=0)
+    # Work relative to the mean camera centre, scaled by the camera spread, to keep the
+    # homogeneous system balanced: X = centre + spread * X'.
+    centres = np.array([c.center_world for c in cameras])
+    centre = centres.mean(axis=0)
+    spread = float(np.sqrt(np.mean(np.sum((centres - centre) ** 2, axis=1))))
+    spread = spread if spread > 1e-9 else 1.0
     A = np.zeros((N, 2 * C, 4))
     obs = np.zeros((C, N), bool)
     for i, cam in enumerate(cameras):
         xy = cam.normalize(px[i])
         ok = np.all(np.isfinite(xy), axis=1)
         obs[i] = ok
-        R, t = cam.cam_from_world.R, cam.cam_from_world.t + cam.cam_from_world.R @ centre
+        R = cam.cam_from_world.R
+        t = (cam.cam_from_world.t + R @ centre) / spread
         P = np.concatenate([R, t[:, None]], axis=1)  # normalized camera, centred world
         x = np.where(ok, xy[:, 0], 0.0)[:, None]
         y = np.where(ok, xy[:, 1], 0.0)[:, None]
@@ -178,7 +183,7 @@ def triangulate_dlt(cameras: Sequence[Camera], pixels_per_camera) -> np.ndarray:
     w = X[:, 3]
     scale = np.linalg.norm(X[:, :3], axis=1)
     with np.errstate(divide="ignore", invalid="ignore"):
-        p = X[:, :3] / w[:, None] + centre
+        p = spread * X[:, :3] / w[:, None] + centre
     bad = ~(np.abs(w) > 1e-12 * scale) | ~(S[:, 2] > 1e-12 * S[:, 0])
     p[bad] = np.nan
     out[use] = p

@@ -1,0 +1,218 @@
+"""MSER skin features (moles): OpenCV's MSER, innermost of nested regions, moment centres.
+
+Polarity: OpenCV's MSER on a grey image finds dark regions first and then, in a second
+pass on the inverted image, bright ones; ``setPass2Only(True)`` gives the second pass
+only. Dark-on-bright regions (moles) are therefore found with pass 2 on the inverted
+image, bright regions (optional) with pass 2 on the image itself, so the polarity of
+every region is known exactly (``Keypoints.sign``: +1 dark blob, -1 bright blob, as
+SURF's Laplacian sign).
+
+Nested regions: MSERs of one polarity form a tree (level sets: nested or disjoint). Of
+nested regions we keep the INNERMOST (a region that contains no other kept-size region):
+measured by the lead's team, the innermost region's centre is the accurate one; outer
+regions leak into the surrounding skin texture. Implementation: regions are painted into
+a label image in order of decreasing area, so each pixel ends up labelled with the
+smallest region covering it; a region is innermost iff all its pixels kept its label.
+
+Centre and scale: the region's pixel moments (mean and covariance of the pixel centres,
+OpenCV's pixel convention). A uniform disc of radius r has per-axis variance r^2 / 4, and
+its Gaussian-equivalent (LoG) scale is r / sqrt(2); so the scale is
+``sigma = sqrt(2) * (det C)^(1/4)`` -- the same unit as SURF's keypoint scale, so that
+``describe_surf`` can describe MSER features as in the study. ``angle`` is the ellipse's
+major axis direction (radians, image axes) and ``response`` the region's area in px
+(larger = more support).
+
+Sizes: ``MserOptions.for_moles`` turns mole diameters (mm) and the working-depth range
+(mm) into MSER's pixel areas: the smallest mole at the farthest depth gives ``min_area``,
+the largest at the nearest depth ``max_area``.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from opticnav._checks import as_gray_image
+from opticnav.features.keypoints import Keypoints
+
+__all__ = ["MserOptions", "detect_mser", "regions_to_keypoints", "innermost"]
+
+
+def _num(v) -> bool:
+    return isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v)
+
+
+@dataclass(frozen=True)
+class MserOptions:
+    """Parameters of ``detect_mser``.
+
+    delta:             MSER's intensity step (grey levels, >= 1).
+    min_area_px:       smallest region area in pixels (>= 1).
+    max_area_px:       largest region area in pixels (> min_area_px).
+    max_variation:     largest relative area change over ``delta`` (> 0).
+    min_diversity:     OpenCV's min_diversity in [0, 1).
+    dark:              detect dark-on-bright regions (moles).
+    bright:            also detect bright-on-dark regions.
+    innermost_only:    of nested regions keep only the innermost (see module docstring).
+    max_eccentricity:  reject elongated regions: ratio of the ellipse axes (>= 1; None = any).
+    """
+
+    delta: int = 4
+    min_area_px: int = 12
+    max_area_px: int = 4000
+    max_variation: float = 0.5
+    min_diversity: float = 0.2
+    dark: bool = True
+    bright: bool = False
+    innermost_only: bool = True
+    max_eccentricity: float | None = 4.0
+
+    def __post_init__(self):
+        for f, lo in (("delta", 1), ("min_area_px", 1), ("max_area_px", 2)):
+            v = getattr(self, f)
+            if isinstance(v, bool) or not isinstance(v, int | np.integer) or v < lo:
+                raise ValueError(f"MserOptions.{f}: expected an integer >= {lo}, got {v!r}")
+            object.__setattr__(self, f, int(v))
+        if self.max_area_px <= self.min_area_px:
+            raise ValueError(f"MserOptions.max_area_px: must exceed min_area_px "
+                             f"({self.min_area_px}), got {self.max_area_px}")
+        if not (_num(self.max_variation) and self.max_variation > 0):
+            raise ValueError(f"MserOptions.max_variation: expected > 0, "
+                             f"got {self.max_variation!r}")
+        if not (_num(self.min_diversity) and 0 <= self.min_diversity < 1):
+            raise ValueError(f"MserOptions.min_diversity: expected in [0, 1), "
+                             f"got {self.min_diversity!r}")
+        for f in ("dark", "bright", "innermost_only"):
+            if not isinstance(getattr(self, f), bool):
+                raise ValueError(f"MserOptions.{f}: expected a bool")
+        if not (self.dark or self.bright):
+            raise ValueError("MserOptions: at least one of dark, bright must be True")
+        e = self.max_eccentricity
+        if e is not None and not (_num(e) and e >= 1):
+            raise ValueError(f"MserOptions.max_eccentricity: expected None or >= 1, got {e!r}")
+
+    @staticmethod
+    def for_moles(*, focal_px: float, min_depth_mm: float, max_depth_mm: float,
+                  min_diameter_mm: float = 0.8, max_diameter_mm: float = 4.0,
+                  **kwargs) -> MserOptions:
+        """Pixel areas from mole diameters (mm) over the working-depth range (mm).
+
+        The area bounds get a 0.6x / 1.5x slack for blur, foreshortening and thresholding.
+        Other ``MserOptions`` fields pass through ``kwargs``.
+        """
+        for name, v in (("focal_px", focal_px), ("min_depth_mm", min_depth_mm),
+                        ("max_depth_mm", max_depth_mm), ("min_diameter_mm", min_diameter_mm),
+                        ("max_diameter_mm", max_diameter_mm)):
+            if not (_num(v) and v > 0):
+                raise ValueError(f"{name}: expected a number > 0, got {v!r}")
+        if max_depth_mm < min_depth_mm or max_diameter_mm < min_diameter_mm:
+            raise ValueError("max_depth_mm/max_diameter_mm must not be below their minimum")
+        d_min_px = focal_px * min_diameter_mm / max_depth_mm
+        d_max_px = focal_px * max_diameter_mm / min_depth_mm
+        a_min = max(5, int(math.floor(0.6 * math.pi / 4 * d_min_px ** 2)))
+        a_max = max(a_min + 1, int(math.ceil(1.5 * math.pi / 4 * d_max_px ** 2)))
+        return MserOptions(min_area_px=a_min, max_area_px=a_max, **kwargs)
+
+
+def innermost(regions, shape: tuple[int, int]) -> np.ndarray:
+    """Indices of the regions (list of (K, 2) x, y pixel arrays) that contain no other.
+
+    Regions of one polarity are nested or disjoint; see the module docstring.
+    """
+    n = len(regions)
+    if n == 0:
+        return np.zeros(0, np.intp)
+    areas = np.fromiter((len(r) for r in regions), np.int64, n)
+    order = np.argsort(-areas, kind="stable")
+    labels = np.full(shape, -1, np.int32)
+    for i in order:
+        r = regions[i]
+        labels[r[:, 1], r[:, 0]] = i
+    kept = np.zeros(n, np.int64)
+    lab = labels[labels >= 0]
+    np.add.at(kept, lab, 1)
+    return np.flatnonzero(kept == areas)
+
+
+def regions_to_keypoints(regions, sign: int) -> tuple[Keypoints, np.ndarray]:
+    """Keypoints from MSER regions (moments), and the (N,) ellipse axis ratios."""
+    n = len(regions)
+    if n == 0:
+        return Keypoints.empty(), np.zeros(0)
+    lengths = np.fromiter((len(r) for r in regions), np.int64, n)
+    pts = np.concatenate(regions).astype(np.float64)
+    seg = np.repeat(np.arange(n), lengths)
+    cnt = lengths.astype(np.float64)
+    mx = np.bincount(seg, pts[:, 0], n) / cnt
+    my = np.bincount(seg, pts[:, 1], n) / cnt
+    dx = pts[:, 0] - mx[seg]
+    dy = pts[:, 1] - my[seg]
+    # + 1/12: the variance of a pixel's uniform footprint (continuous-area moments)
+    cxx = np.bincount(seg, dx * dx, n) / cnt + 1.0 / 12
+    cyy = np.bincount(seg, dy * dy, n) / cnt + 1.0 / 12
+    cxy = np.bincount(seg, dx * dy, n) / cnt
+    tr = cxx + cyy
+    disc = np.sqrt(np.maximum(0.25 * (cxx - cyy) ** 2 + cxy * cxy, 0))
+    l1 = 0.5 * tr + disc
+    l2 = np.maximum(0.5 * tr - disc, 1e-12)
+    sigma = math.sqrt(2.0) * (l1 * l2) ** 0.25
+    angle = 0.5 * np.arctan2(2 * cxy, cxx - cyy)
+    ratio = np.sqrt(l1 / l2)
+    kp = Keypoints(np.column_stack([mx, my]), sigma, angle, cnt, np.full(n, sign, np.int8))
+    return kp, ratio
+
+
+def _detect_one(img: np.ndarray, options: MserOptions, sign: int, mask) -> Keypoints:
+    m = cv2.MSER_create(delta=options.delta, min_area=options.min_area_px,
+                        max_area=options.max_area_px, max_variation=options.max_variation,
+                        min_diversity=options.min_diversity)
+    m.setPass2Only(True)
+    src = 255 - img if sign > 0 else img
+    regions, _ = m.detectRegions(src)
+    regions = list(regions)
+    if options.innermost_only:
+        regions = [regions[i] for i in innermost(regions, img.shape)]
+    kp, ratio = regions_to_keypoints(regions, sign)
+    keep = np.ones(len(kp), bool)
+    if options.max_eccentricity is not None:
+        keep &= ratio <= options.max_eccentricity
+    if mask is not None and len(kp):
+        xi = np.clip(np.rint(kp.xy[:, 0]), 0, img.shape[1] - 1).astype(np.intp)
+        yi = np.clip(np.rint(kp.xy[:, 1]), 0, img.shape[0] - 1).astype(np.intp)
+        keep &= mask[yi, xi] != 0
+    return kp.subset(np.flatnonzero(keep))
+
+
+def detect_mser(image, *, options: MserOptions = MserOptions(), mask=None) -> Keypoints:
+    """MSER keypoints of a uint8 grey image (dark first, then bright, each by area).
+
+    ``mask`` (uint8 or bool, same shape): keep regions whose centre lies in the mask.
+    """
+    if not isinstance(options, MserOptions):
+        raise ValueError(f"options: expected MserOptions, got {type(options).__name__}")
+    img = as_gray_image(image)
+    if img.dtype != np.uint8:
+        raise ValueError(f"image: expected uint8 pixels, got {img.dtype}")
+    if mask is not None:
+        mask = np.asarray(mask)
+        if mask.shape != img.shape:
+            raise ValueError(f"mask: expected shape {img.shape} (same as image), "
+                             f"got {mask.shape}")
+        if not np.any(mask):
+            return Keypoints.empty()
+    img = np.ascontiguousarray(img)
+    parts = []
+    if options.dark:
+        parts.append(_detect_one(img, options, +1, mask))
+    if options.bright:
+        parts.append(_detect_one(img, options, -1, mask))
+    if len(parts) == 1:
+        return parts[0]
+    return Keypoints(np.concatenate([p.xy for p in parts]),
+                     np.concatenate([p.scale for p in parts]),
+                     np.concatenate([p.angle for p in parts]),
+                     np.concatenate([p.response for p in parts]),
+                     np.concatenate([p.sign for p in parts]))
