@@ -113,3 +113,18 @@ def test_info_calibration_recording(tmp_path, capsys):
     assert main(["info", str(root)]) == 0
     out = capsys.readouterr().out
     assert "calibration recording" in out and "left, right" in out
+
+
+def test_info_video_capture(tmp_path, capsys):
+    root = tmp_path / "cap"
+    root.mkdir()
+    save_rig(stereo_rig(), root / "rig.yaml")
+    for cam in ("left", "right"):
+        w = cv2.VideoWriter(str(root / f"{cam}.avi"), cv2.VideoWriter_fourcc(*"MJPG"), 10,
+                            (W, H), True)
+        for i in range(3):
+            w.write(np.full((H, W, 3), 50 * i, np.uint8))
+        w.release()
+    assert main(["info", str(root)]) == 0
+    out = capsys.readouterr().out
+    assert "one video per camera" in out and "3 (frames 0..2)" in out

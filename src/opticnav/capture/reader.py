@@ -519,6 +519,10 @@ class VideoSource:
             raise InputError(f"source {spec!r} is neither a camera index nor a file", field=name)
         if isinstance(spec, int):
             return VideoSource(name, spec)
+        if isinstance(spec, Path):  # a Path is always a file, even one named "0"
+            if not spec.is_file():
+                raise InputError(f"video file for source {name!r} not found", path=spec)
+            return VideoSource(name, str(spec))
         s = str(spec).strip()
         if s.isdigit():
             return VideoSource(name, int(s))

@@ -76,7 +76,7 @@ def capture_table(cap: Capture) -> Table:
 
 
 def roi_table(cap: Capture) -> Table:
-    t = Table(title="Regions of interest (x, y, w, h; raw pixels)")
+    t = Table(title="ROIs [x, y, w, h] px")
     t.add_column("camera")
     t.add_column("boxes", overflow="fold")
     for cam in cap.cameras:

@@ -12,6 +12,34 @@ import numpy as np
 from numba import njit, prange
 
 # ---------------------------------------------------------------------------------------------
+# Integral image
+# ---------------------------------------------------------------------------------------------
+
+
+@njit(cache=True)
+def integral(img, out):
+    """``out[1:, 1:] = img.cumsum(0).cumsum(1)`` (same additions, same order), out[0]=out[:,0]=0."""
+    h, w = img.shape
+    for c in range(w + 1):
+        out[0, c] = 0.0
+    for r in range(h):
+        out[r + 1, 0] = 0.0
+        for c in range(w):
+            out[r + 1, c + 1] = out[r, c + 1] + img[r, c]
+    _cumsum_rows(out)
+
+
+@njit(cache=True, parallel=True)
+def _cumsum_rows(out):
+    h1, w1 = out.shape
+    for r in prange(1, h1):
+        acc = out[r, 1]
+        for c in range(2, w1):
+            acc = acc + out[r, c]
+            out[r, c] = acc
+
+
+# ---------------------------------------------------------------------------------------------
 # Fast-Hessian
 # ---------------------------------------------------------------------------------------------
 
@@ -82,6 +110,21 @@ def hessian_octave(ii, sizes, step, out):
             yf = y + lobe
             yg = y - lobe
             yh = y + lobe + 1
+            if step == 1:
+                for x in range(c_lo, c_hi + 1):
+                    dyy = (_box(ii, ya, x - lobe + 1, yb, x + lobe)
+                           - 3.0 * _box(ii, yc, x - lobe + 1, yd, x + lobe))
+                    dxx = (_box(ii, ye, x - half, yf, x + half + 1)
+                           - 3.0 * _box(ii, ye, x - b, yf, x + b + 1))
+                    dxy = (_box(ii, yg, x - lobe, y, x)
+                           + _box(ii, y + 1, x + 1, yh, x + lobe + 1)
+                           - _box(ii, yg, x + 1, y, x + lobe + 1)
+                           - _box(ii, y + 1, x - lobe, yh, x))
+                    dxx *= inv_area
+                    dyy *= inv_area
+                    dxy *= 0.9 * inv_area
+                    out[k, r, x] = dxx * dyy - dxy * dxy
+                continue
             for c in range(c_lo, c_hi + 1):
                 x = c * step
                 dyy = (_box(ii, ya, x - lobe + 1, yb, x + lobe)
@@ -101,14 +144,21 @@ def hessian_octave(ii, sizes, step, out):
 @njit(cache=True)
 def _is_local_max(det, k, r, c, v):
     """Strict 3x3x3 maximum, ties broken lexicographically (earlier neighbour wins)."""
-    for dk in range(-1, 2):
+    for dr in range(-1, 2):  # same layer first: rejects most candidates
+        for dc in range(-1, 2):
+            if dr == 0 and dc == 0:
+                continue
+            nv = det[k, r + dr, c + dc]
+            if dr < 0 or (dr == 0 and dc < 0):
+                if nv >= v:
+                    return False
+            elif nv > v:
+                return False
+    for dk in (-1, 1):
         for dr in range(-1, 2):
             for dc in range(-1, 2):
-                if dk == 0 and dr == 0 and dc == 0:
-                    continue
                 nv = det[k + dk, r + dr, c + dc]
-                earlier = dk < 0 or (dk == 0 and (dr < 0 or (dr == 0 and dc < 0)))
-                if earlier:
+                if dk < 0:
                     if nv >= v:
                         return False
                 elif nv > v:
@@ -128,8 +178,12 @@ def _row_limits(sizes, k, step, n_rows, n_cols, h_img, w_img):
 
 
 @njit(cache=True, parallel=True)
-def count_maxima(det, sizes, step, threshold, h_img, w_img):
-    """Number of thresholded 3x3x3 maxima per grid row (summed over the middle layers)."""
+def count_maxima(det, sizes, step, threshold, h_img, w_img, flags):
+    """Number of thresholded 3x3x3 maxima per grid row (summed over the middle layers).
+
+    ``flags`` (uint8, det's shape) is set to 1 at the maxima (only rows with maxima are
+    written, so it must start zeroed).
+    """
     n_layers, n_rows, n_cols = det.shape
     counts = np.zeros(n_rows, np.int64)
     for r in prange(n_rows):
@@ -141,6 +195,7 @@ def count_maxima(det, sizes, step, threshold, h_img, w_img):
             for c in range(lo_c, hi_c + 1):
                 v = det[k, r, c]
                 if v > threshold and _is_local_max(det, k, r, c, v):
+                    flags[k, r, c] = 1
                     n += 1
         counts[r] = n
     return counts
@@ -198,7 +253,7 @@ def _fit(det, k, r, c):
 
 
 @njit(cache=True, parallel=True)
-def refine_maxima(ii, det, sizes, step, threshold, counts, max_iter):
+def refine_maxima(ii, det, sizes, step, threshold, counts, flags, max_iter):
     """Detect, interpolate and describe-prepare the maxima counted by ``count_maxima``.
 
     Returns arrays of length sum(counts): x, y (px), size (interpolated filter size L),
@@ -229,9 +284,9 @@ def refine_maxima(ii, det, sizes, step, threshold, counts, max_iter):
             if r < lo_r or r > hi_r:
                 continue
             for c in range(lo_c, hi_c + 1):
-                v = det[k, r, c]
-                if not (v > threshold and _is_local_max(det, k, r, c, v)):
+                if flags[k, r, c] == 0:
                     continue
+                v = det[k, r, c]
                 kk = np.int64(k)
                 rr = np.int64(r)
                 cc = np.int64(c)

@@ -134,9 +134,12 @@ def integral_image(img) -> np.ndarray:
     sum stays below 2**53 (any 8-bit image up to ~3.5e13 pixels).
     """
     a = as_gray_image(img, "img")
-    ii = np.zeros((a.shape[0] + 1, a.shape[1] + 1), np.float64)
-    np.cumsum(a, axis=0, dtype=np.float64, out=ii[1:, 1:])
-    np.cumsum(ii[1:, 1:], axis=1, out=ii[1:, 1:])
+    if a.dtype == np.bool_:
+        a = a.view(np.uint8)
+    elif not (a.dtype == np.uint8 or a.dtype == np.uint16 or a.dtype == np.float64):
+        a = a.astype(np.float64)
+    ii = np.empty((a.shape[0] + 1, a.shape[1] + 1), np.float64)
+    _k.integral(np.ascontiguousarray(a), ii)
     return ii
 
 
@@ -181,11 +184,12 @@ def _detect(ii, shape, options: SurfOptions, mask) -> Keypoints:
         n_cols = (w - 1) // step + 1
         det = np.empty((len(sizes), n_rows, n_cols), np.float32)
         _k.hessian_octave(ii, sizes, step, det)
-        counts = _k.count_maxima(det, sizes, step, thr, h, w)
+        flags = np.zeros(det.shape, np.uint8)
+        counts = _k.count_maxima(det, sizes, step, thr, h, w, flags)
         if counts.sum() == 0:
             continue
         xs, ys, ls, resp, sign, keep = _k.refine_maxima(ii, det, sizes, step, thr, counts,
-                                                       _MAX_FIT_ITER)
+                                                       flags, _MAX_FIT_ITER)
         parts.append((xs[keep], ys[keep], ls[keep], resp[keep], sign[keep]))
     if not parts:
         return Keypoints.empty()

@@ -6,10 +6,11 @@
 rigid body's name), 4x4 matrices in mm, and optionally ``POINT`` (fiducials,
 features) and ``IMAGE`` (camera frames) messages.
 
-Poses are ``world_from_marker`` in opticnav's world (the rig's frame, OpenCV
-camera axes). The axis change to Slicer's convention is not done here: it is
-``opticnav.conventions.slicer_matrix`` (one place for the convention). Pass
-``to_slicer=False`` to send the raw world-frame matrices.
+Poses are ``world_from_marker`` in opticnav's world (the rig's frame). Every axis
+change goes through ``opticnav.conventions.igtl_matrix`` (the one home of the
+convention): OpenIGTLink carries LPS and Slicer's OpenIGTLinkIF converts it to
+its RAS scene, and opticnav's world frame is taken as LPS by default
+(``frames_space="LPS"``: sent unchanged); ``frames_space="RAS"`` flips x and y.
 
 Notes on pyigtl 0.3.4 (read from its source) that shape this module:
 
@@ -38,7 +39,9 @@ import cv2
 import numpy as np
 import pyigtl
 
+from opticnav import conventions
 from opticnav._checks import as_array, as_points
+from opticnav.conventions import Space
 from opticnav.geometry.rigid import Rigid3
 
 DEFAULT_PORT = 18944
@@ -72,38 +75,23 @@ def _as_rigid(pose) -> Rigid3:
     return pose if isinstance(pose, Rigid3) else Rigid3.from_matrix(pose)
 
 
-def slicer_matrix(world_from_marker: Rigid3 | np.ndarray) -> np.ndarray:
-    """The 4x4 matrix (mm) that Slicer should receive for a world-frame pose.
-
-    Delegates to ``opticnav.conventions.slicer_matrix`` (the one home of the axis
-    convention).
-    """
-    try:
-        from opticnav import conventions
-        convert = conventions.slicer_matrix
-    except (ImportError, AttributeError) as e:  # pragma: no cover - depends on the tree
-        raise RuntimeError("opticnav.conventions.slicer_matrix is not available; pass "
-                           "to_slicer=False to send raw world-frame matrices") from e
-    T = np.asarray(convert(_as_rigid(world_from_marker)), dtype=np.float64)
-    return as_array(T, (4, 4), "conventions.slicer_matrix result")
-
-
-def pose_matrix(world_from_marker: Rigid3 | np.ndarray, *, to_slicer: bool = True) -> np.ndarray:
-    """4x4 float64 matrix to send for a pose (converted to Slicer's convention or raw)."""
-    pose = _as_rigid(world_from_marker)
-    return slicer_matrix(pose) if to_slicer else pose.as_matrix()
+def pose_matrix(world_from_marker: Rigid3 | np.ndarray, *,
+                frames_space: Space = "LPS") -> np.ndarray:
+    """4x4 float64 matrix (mm) to send for a pose: ``conventions.igtl_matrix``."""
+    T = conventions.igtl_matrix(_as_rigid(world_from_marker), frames_space=frames_space)
+    return as_array(T, (4, 4), "igtl_matrix")
 
 
 def transform_message(name: str, world_from_marker: Rigid3 | np.ndarray, *,
-                      to_slicer: bool = True,
+                      frames_space: Space = "LPS",
                       timestamp: float | None = None) -> pyigtl.TransformMessage:
     """A ``TRANSFORM`` message for one pose."""
-    return pyigtl.TransformMessage(pose_matrix(world_from_marker, to_slicer=to_slicer),
+    return pyigtl.TransformMessage(pose_matrix(world_from_marker, frames_space=frames_space),
                                    timestamp=timestamp, device_name=check_device_name(name))
 
 
 def point_message(name: str, points_mm, *, labels: Sequence[str] | None = None,
-                  to_slicer: bool = True, timestamp: float | None = None,
+                  frames_space: Space = "LPS", timestamp: float | None = None,
                   diameter_mm: float = 2.0) -> pyigtl.PointMessage:
     """A ``POINT`` message for (N, 3) world points (mm); NaN rows are skipped."""
     p = as_points(points_mm, 3, "points_mm")
@@ -112,8 +100,9 @@ def point_message(name: str, points_mm, *, labels: Sequence[str] | None = None,
         raise ValueError(f"labels: expected {len(p)} labels, got {len(labels)}")
     idx = np.flatnonzero(keep)
     p = p[idx]
-    if to_slicer:
-        p = np.array([slicer_matrix(Rigid3(np.eye(3), x))[:3, 3] for x in p]).reshape(-1, 3)
+    # A point is the origin of a translated frame: convert it as that frame's pose.
+    p = np.array([pose_matrix(Rigid3(np.eye(3), x), frames_space=frames_space)[:3, 3]
+                  for x in p]).reshape(-1, 3)
     names = [labels[i] if labels is not None else str(i) for i in idx]
     return pyigtl.PointMessage(positions=p, names=names, diameters=[diameter_mm] * len(p),
                                timestamp=timestamp, device_name=check_device_name(name))
@@ -144,13 +133,13 @@ class IgtlSender:
     """
 
     def __init__(self, port: int = DEFAULT_PORT, *, host: str = "127.0.0.1",
-                 to_slicer: bool = True, device_prefix: str = "Marker",
+                 frames_space: Space = "LPS", device_prefix: str = "Marker",
                  drop_without_client: bool = True):
         if not (0 <= int(port) <= 65535):
             raise ValueError(f"port: expected 0..65535, got {port}")
         self.requested_port = int(port)
         self.host = host
-        self.to_slicer = to_slicer
+        self.frames_space = frames_space
         self.device_prefix = device_prefix
         self.drop_without_client = drop_without_client
         self._server: pyigtl.OpenIGTLinkServer | None = None
@@ -224,7 +213,7 @@ class IgtlSender:
     def send_pose(self, marker: int | str, world_from_marker: Rigid3 | np.ndarray, *,
                   timestamp: float | None = None) -> bool:
         name = device_name(marker, self.device_prefix)
-        return self.send(transform_message(name, world_from_marker, to_slicer=self.to_slicer,
+        return self.send(transform_message(name, world_from_marker, frames_space=self.frames_space,
                                            timestamp=timestamp))
 
     def send_poses(self, poses: Mapping[int | str, Rigid3 | np.ndarray], *,
@@ -235,8 +224,8 @@ class IgtlSender:
 
     def send_points(self, name: str, points_mm, *, labels: Sequence[str] | None = None,
                     timestamp: float | None = None) -> bool:
-        return self.send(point_message(name, points_mm, labels=labels, to_slicer=self.to_slicer,
-                                       timestamp=timestamp))
+        return self.send(point_message(name, points_mm, labels=labels,
+                                       frames_space=self.frames_space, timestamp=timestamp))
 
     def send_image(self, name: str, image, *, timestamp: float | None = None) -> bool:
         return self.send(image_message(name, image, timestamp=timestamp))

@@ -203,15 +203,21 @@ def detect_mser(image, *, options: MserOptions = MserOptions(), mask=None) -> Ke
                              f"got {mask.shape}")
         if not np.any(mask):
             return Keypoints.empty()
+    # run MSER on the mask's bounding box only (speed), then shift back
+    x0 = y0 = 0
+    if mask is not None:
+        rows = np.flatnonzero(np.any(mask, axis=1))
+        cols = np.flatnonzero(np.any(mask, axis=0))
+        y0, y1, x0, x1 = rows[0], rows[-1] + 1, cols[0], cols[-1] + 1
+        img, mask = img[y0:y1, x0:x1], mask[y0:y1, x0:x1]
     img = np.ascontiguousarray(img)
     parts = []
     if options.dark:
         parts.append(_detect_one(img, options, +1, mask))
     if options.bright:
         parts.append(_detect_one(img, options, -1, mask))
-    if len(parts) == 1:
-        return parts[0]
-    return Keypoints(np.concatenate([p.xy for p in parts]),
+    off = np.array([x0, y0], np.float64)
+    return Keypoints(np.concatenate([p.xy for p in parts]) + off,
                      np.concatenate([p.scale for p in parts]),
                      np.concatenate([p.angle for p in parts]),
                      np.concatenate([p.response for p in parts]),

@@ -1,0 +1,89 @@
+"""Benchmark: opticnav SURF detect+describe vs OpenCV SIFT detectAndCompute on 5 MP skin.
+
+Run from the repository root: ``python -m benchmarks.bench_surf``. Times exclude numba
+compilation (a warm-up call on a small image runs first; with a warm on-disk cache that only
+loads the kernels).
+"""
+
+from __future__ import annotations
+
+import time
+
+import cv2
+import numpy as np
+
+from opticnav.features.surf import SurfOptions, detect_and_describe_surf
+
+
+def skin_like(rng: np.random.Generator, h: int, w: int, *, spots_per_px: float = 1 / 150,
+              sigma_range=(1.0, 8.0), max_aspect: float = 2.5, noise: float = 2.0) -> np.ndarray:
+    """Skin-like 8-bit texture: light background, dark elliptical spots (sigma 1-8 px),
+    low-frequency shading and mild noise."""
+    img = np.full((h, w), 200.0)
+    low = rng.standard_normal((max(2, h // 64), max(2, w // 64)))
+    img += 15.0 * cv2.resize(low, (w, h), interpolation=cv2.INTER_CUBIC)
+    n = int(h * w * spots_per_px)
+    xs = rng.uniform(0, w, n)
+    ys = rng.uniform(0, h, n)
+    sig = np.exp(rng.uniform(np.log(sigma_range[0]), np.log(sigma_range[1]), n))
+    ar = np.exp(rng.uniform(0.0, np.log(max_aspect), n))
+    th = rng.uniform(0.0, np.pi, n)
+    amp = rng.uniform(20.0, 80.0, n)
+    spots = np.zeros((h, w))
+    for x, y, s, a, q, t in zip(xs, ys, sig, amp, ar, th):
+        r = int(np.ceil(3.0 * s * np.sqrt(q)))
+        x0, x1 = max(0, int(x) - r), min(w, int(x) + r + 2)
+        y0, y1 = max(0, int(y) - r), min(h, int(y) + r + 2)
+        yy, xx = np.mgrid[y0:y1, x0:x1]
+        u = (xx - x) * np.cos(t) + (yy - y) * np.sin(t)
+        v = -(xx - x) * np.sin(t) + (yy - y) * np.cos(t)
+        su = s * np.sqrt(q)
+        sv = s / np.sqrt(q)
+        spots[y0:y1, x0:x1] += a * np.exp(-0.5 * ((u / su) ** 2 + (v / sv) ** 2))
+    img -= spots
+    img += rng.normal(0.0, noise, (h, w))
+    return np.clip(img, 0, 255).astype(np.uint8)
+
+
+def _best_of(fn, repeat: int) -> tuple[float, object]:
+    best = np.inf
+    out = None
+    for _ in range(repeat):
+        t0 = time.perf_counter()
+        out = fn()
+        best = min(best, time.perf_counter() - t0)
+    return best, out
+
+
+def main(*, h: int = 1920, w: int = 2592, n_images: int = 4, repeat: int = 3) -> None:
+    rng = np.random.default_rng(0)
+    print(f"generating {n_images} skin-like images {w}x{h} ...", flush=True)
+    imgs = [skin_like(rng, h, w) for _ in range(n_images)]
+    opts = SurfOptions()
+    t0 = time.perf_counter()
+    detect_and_describe_surf(imgs[0][:256, :256], options=opts)  # numba compile / cache load
+    warm = time.perf_counter() - t0
+    sift = cv2.SIFT_create()
+    print(f"numba warm-up (compile or cache load, excluded): {warm:.2f} s; "
+          f"cv2 threads: {cv2.getNumThreads()}")
+    print(f"SurfOptions: {opts}")
+    print(f"{'image':>5} {'SURF s':>8} {'SIFT s':>8} {'ratio':>6} {'SURF kp':>8} {'SIFT kp':>8}")
+    tot_surf = tot_sift = 0.0
+    for i, img in enumerate(imgs):
+        ts, (kp, _d) = _best_of(lambda img=img: detect_and_describe_surf(img, options=opts),
+                                repeat)
+        tf, (kps, _ds) = _best_of(lambda img=img: sift.detectAndCompute(img, None), repeat)
+        tot_surf += ts
+        tot_sift += tf
+        print(f"{i:>5} {ts:8.3f} {tf:8.3f} {ts / tf:6.3f} {len(kp):8d} {len(kps):8d}")
+    t_all_surf, _ = _best_of(lambda: [detect_and_describe_surf(im, options=opts) for im in imgs],
+                             1)
+    t_all_sift, _ = _best_of(lambda: [sift.detectAndCompute(im, None) for im in imgs], 1)
+    print(f"{'sum':>5} {tot_surf:8.3f} {tot_sift:8.3f} {tot_surf / tot_sift:6.3f}   "
+          f"(best of {repeat} per image)")
+    print(f"{'4 seq':>5} {t_all_surf:8.3f} {t_all_sift:8.3f} {t_all_surf / t_all_sift:6.3f}   "
+          f"({n_images} images back to back, one pass)")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,613 @@
+"""Stereo / multi-camera ArUco marker tracking: detect, match by id, 6-DoF pose.
+
+Frames: world = the rig's frame (mm); marker frame = OpenCV ArUco's (x right, y up
+on the printed face, z out of the face, origin at the centre). A pose is
+``world_from_marker`` (``x_world = R x_marker + t``; t is the marker centre).
+Pixels are raw (distorted) image pixels.
+
+Pose methods (``TrackingOptions.method``):
+
+- ``triangulate``: the 4 corners are triangulated (two cameras: ray midpoint,
+  whose gap is the triangulation error; more cameras: N-view DLT + reprojection
+  refinement), then the marker model corners TL, TR, BR, BL at
+  ``(-L/2, L/2, 0), (L/2, L/2, 0), (L/2, -L/2, 0), (-L/2, -L/2, 0)`` are fitted
+  rigidly (Kabsch) to them;
+- ``refine`` (default): the ``triangulate`` pose refined by Gauss-Newton /
+  Levenberg-Marquardt on the 6 pose parameters, minimising the reprojection error
+  of the 4 model corners in every camera that saw the marker (the
+  maximum-likelihood pose: it uses the known marker size and planarity);
+- ``pnp``: per-camera ``cv2.solvePnP(SOLVEPNP_IPPE_SQUARE)``; the pose of the
+  camera with the smallest reprojection RMS is reported;
+- ``disparity``: the thesis' formulas on the calibrated rectified pair (first two
+  cameras of the rig that saw the marker): ``z = f b / d``, ``x = x_l z / f``,
+  ``y = y_l z / f``, then Kabsch of the model as for ``triangulate``.
+
+A marker seen by a single camera gets its pose from PnP (refined in that camera)
+whatever the method; its triangulation error is NaN.
+
+The ``Tracker`` is the stateful shell (ROI prediction); ``estimate_marker_pose``
+and the helpers are pure functions.
+
+ROI prediction: for each camera and marker, the quads of the last two frames
+predict the next quad (constant velocity); the detector runs only in padded
+boxes around the predictions; when an expected marker is not found there, when
+nothing is predicted, or every ``full_frame_every`` frames, the full frame is
+searched, so no marker visible in the full frame is lost.
+
+Colour preprocessing (``ColourMask``): the BGR image is converted to the chosen
+space (``rgb``: channels R, G, B; ``hsv``/``hls``: OpenCV's, H in [0, 180)),
+``cv2.inRange(lower, upper)`` selects the coloured card; the outer contours of
+the mask are filled (so the black-and-white marker printed inside the card is
+kept), the mask is dilated by ``dilate_px``; every pixel outside it is set to
+white (255) in the grey image given to the detector, so only the card region can
+produce marker candidates.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+
+from opticnav.errors import InputError
+from opticnav.geometry.camera import Camera
+from opticnav.geometry.rig import Rig
+from opticnav.geometry.rigid import Rigid3, align
+from opticnav.geometry.triangulation import (
+    projection_jacobian,
+    triangulate_midpoint,
+    triangulate_points,
+)
+from opticnav.markers.aruco import DetectorOptions, MarkerDetection, MarkerDetector
+
+METHODS = ("triangulate", "refine", "pnp", "disparity")
+COLOUR_SPACES = ("rgb", "hsv", "hls")
+
+
+def marker_model_mm(marker_length_mm: float) -> np.ndarray:
+    """(4, 3) marker corners TL, TR, BR, BL in the marker frame (mm)."""
+    h = 0.5 * float(marker_length_mm)
+    return np.array([[-h, h, 0.0], [h, h, 0.0], [h, -h, 0.0], [-h, -h, 0.0]])
+
+
+# -- options ------------------------------------------------------------------------
+
+def _triple(v, name: str) -> tuple[int, int, int]:
+    try:
+        t = tuple(int(x) for x in v)
+    except (TypeError, ValueError):
+        raise InputError(f"expected three integers a,b,c, got {v!r}", field=name) from None
+    if len(t) != 3 or not all(0 <= x <= 255 for x in t):
+        raise InputError(f"expected three integers in [0, 255], got {v!r}", field=name)
+    return t  # type: ignore[return-value]
+
+
+@dataclass(frozen=True)
+class ColourMask:
+    """inRange colour mask applied before detection (see the module docstring)."""
+
+    space: str
+    lower: tuple[int, int, int]
+    upper: tuple[int, int, int]
+    dilate_px: int = 5
+
+    def __post_init__(self):
+        if self.space not in COLOUR_SPACES:
+            raise InputError(f"unknown colour space {self.space!r}; valid: "
+                             f"{', '.join(COLOUR_SPACES)}", field="colour-space")
+        lo = _triple(self.lower, "lower")
+        hi = _triple(self.upper, "upper")
+        if any(a > b for a, b in zip(lo, hi)):
+            raise InputError(f"lower {lo} exceeds upper {hi}", field="lower")
+        object.__setattr__(self, "lower", lo)
+        object.__setattr__(self, "upper", hi)
+        if int(self.dilate_px) != self.dilate_px or self.dilate_px < 0:
+            raise ValueError("ColourMask.dilate_px: integer >= 0")
+
+    def mask(self, bgr: np.ndarray) -> np.ndarray:
+        """uint8 mask (H, W), 255 = searched region (filled, dilated card)."""
+        img = np.asarray(bgr)
+        if img.ndim != 3 or img.shape[2] != 3:
+            raise ValueError(f"bgr: expected (H, W, 3), got {img.shape}")
+        code = {"rgb": cv2.COLOR_BGR2RGB, "hsv": cv2.COLOR_BGR2HSV, "hls": cv2.COLOR_BGR2HLS}
+        conv = cv2.cvtColor(img, code[self.space])
+        m = cv2.inRange(conv, np.array(self.lower, np.uint8), np.array(self.upper, np.uint8))
+        contours, _ = cv2.findContours(m, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
+        filled = np.zeros_like(m)
+        cv2.drawContours(filled, contours, -1, 255, thickness=cv2.FILLED)
+        if self.dilate_px:
+            k = cv2.getStructuringElement(cv2.MORPH_ELLIPSE,
+                                          (2 * self.dilate_px + 1, 2 * self.dilate_px + 1))
+            filled = cv2.dilate(filled, k)
+        return filled
+
+    def apply(self, bgr: np.ndarray) -> np.ndarray:
+        """Grey image with everything outside the mask set to white."""
+        grey = cv2.cvtColor(np.asarray(bgr), cv2.COLOR_BGR2GRAY)
+        grey[self.mask(bgr) == 0] = 255
+        return grey
+
+
+@dataclass(frozen=True)
+class TrackingOptions:
+    """Tracking settings (validated)."""
+
+    marker_length_mm: float = 30.0
+    method: str = "refine"
+    detector: DetectorOptions = field(default_factory=DetectorOptions)
+    colour_mask: ColourMask | None = None
+    use_roi: bool = True
+    roi_pad_rel: float = 0.6  # padding of a predicted box, relative to the quad's size
+    roi_pad_px: int = 12
+    full_frame_every: int = 30  # search the full frame at least every N frames (0: never)
+    max_history_gap: int = 3  # frames after which a marker's history is forgotten
+    compare_methods: bool = False  # also compute every other method's pose
+    marker_ids: tuple[int, ...] | None = None  # track only these ids (None: all)
+
+    def __post_init__(self):
+        if not (np.isfinite(self.marker_length_mm) and self.marker_length_mm > 0):
+            raise InputError(f"must be a positive length in mm, got {self.marker_length_mm!r}",
+                             field="marker-length-mm")
+        if self.method not in METHODS:
+            raise InputError(f"unknown method {self.method!r}; valid: {', '.join(METHODS)}",
+                             field="method")
+        if not isinstance(self.detector, DetectorOptions):
+            raise ValueError("TrackingOptions.detector: expected DetectorOptions")
+        if self.colour_mask is not None and not isinstance(self.colour_mask, ColourMask):
+            raise ValueError("TrackingOptions.colour_mask: expected ColourMask or None")
+        if not self.roi_pad_rel >= 0 or int(self.roi_pad_px) != self.roi_pad_px \
+                or self.roi_pad_px < 0:
+            raise ValueError("TrackingOptions.roi_pad_rel/roi_pad_px: must be >= 0")
+        if int(self.full_frame_every) != self.full_frame_every or self.full_frame_every < 0:
+            raise ValueError("TrackingOptions.full_frame_every: integer >= 0")
+        if int(self.max_history_gap) != self.max_history_gap or self.max_history_gap < 1:
+            raise ValueError("TrackingOptions.max_history_gap: integer >= 1")
+        if self.marker_ids is not None:
+            object.__setattr__(self, "marker_ids", tuple(int(i) for i in self.marker_ids))
+
+
+# -- results (plain data) ---------------------------------------------------------------
+
+@dataclass(frozen=True, eq=False)
+class CameraPose:
+    """Single-camera PnP (IPPE_SQUARE) pose of a marker, in the world frame."""
+
+    camera: str
+    world_from_marker: Rigid3
+    reprojection_rms_px: float
+
+
+@dataclass(frozen=True, eq=False)
+class MarkerPose:
+    """One marker in one frame.
+
+    world_from_marker: the pose of ``method``; triangulation_error_mm: RMS over the
+    4 corners of the ray-midpoint gaps (mean over camera pairs; NaN for one camera);
+    cameras: the cameras that saw it (rig order); reprojection_rms_px: RMS over all
+    observing cameras and corners of the pose's reprojection error;
+    corners_world_mm (4, 3): triangulated corners (NaN for one camera);
+    corners_px: the detected corners per camera; camera_poses: per-camera PnP;
+    by_method: poses of other methods (with ``compare_methods``).
+    """
+
+    marker_id: int
+    world_from_marker: Rigid3
+    method: str
+    triangulation_error_mm: float
+    cameras: tuple[str, ...]
+    reprojection_rms_px: float
+    corners_world_mm: np.ndarray
+    corners_px: dict[str, np.ndarray]
+    camera_poses: dict[str, CameraPose]
+    by_method: dict[str, Rigid3] = field(default_factory=dict)
+
+    @property
+    def position_mm(self) -> np.ndarray:
+        return self.world_from_marker.t
+
+
+@dataclass(frozen=True, eq=False)
+class FrameResult:
+    """Tracking result of one frame.
+
+    markers: {id: MarkerPose}; detections: per camera the ids found; full_frame:
+    per camera whether the full image was searched; timing_s: seconds per stage.
+    """
+
+    frame: int
+    markers: dict[int, MarkerPose]
+    detections: dict[str, tuple[int, ...]]
+    full_frame: dict[str, bool]
+    timing_s: dict[str, float]
+
+
+# -- pose estimation (pure) ---------------------------------------------------------------
+
+def _skew_rows(v: np.ndarray) -> np.ndarray:
+    """(N, 3) -> (N, 3, 3) cross-product matrices."""
+    z = np.zeros(len(v))
+    return np.stack([np.stack([z, -v[:, 2], v[:, 1]], 1),
+                     np.stack([v[:, 2], z, -v[:, 0]], 1),
+                     np.stack([-v[:, 1], v[:, 0], z], 1)], 1)
+
+
+def _exp_so3(w: np.ndarray) -> np.ndarray:
+    R, _ = cv2.Rodrigues(np.asarray(w, dtype=np.float64).reshape(3, 1))
+    return R
+
+
+def _orthonormal(R: np.ndarray) -> np.ndarray:
+    U, _, Vt = np.linalg.svd(R)
+    D = np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt))])
+    return U @ D @ Vt
+
+
+def reprojection_residuals(cameras: Sequence[Camera], corners_px: Sequence[np.ndarray],
+                           world_from_marker: Rigid3, model_mm: np.ndarray) -> np.ndarray:
+    """(C, 4, 2) projected model corners minus observed corners (px)."""
+    X = world_from_marker.apply(model_mm)
+    return np.stack([cam.project(X) - np.asarray(px) for cam, px in zip(cameras, corners_px)])
+
+
+def _rms(r: np.ndarray) -> float:
+    return float(np.sqrt(np.mean(np.sum(np.asarray(r) ** 2, axis=-1))))
+
+
+def refine_pose(cameras: Sequence[Camera], corners_px: Sequence[np.ndarray],
+                world_from_marker: Rigid3, model_mm: np.ndarray, *, max_iterations: int = 20,
+                ) -> tuple[Rigid3, float]:
+    """Minimise the reprojection error of the model corners in all cameras (LM, 6 DoF).
+
+    Returns the refined world_from_marker and its reprojection RMS (px).
+    """
+    R, t = world_from_marker.R.copy(), world_from_marker.t.copy()
+    obs = np.concatenate([np.asarray(p, dtype=np.float64).reshape(-1, 2) for p in corners_px])
+
+    def residual_jac(R, t):
+        RM = model_mm @ R.T
+        X = RM + t
+        rs, Js = [], []
+        for cam in cameras:
+            px, J = projection_jacobian(cam, X)  # (4, 2), (4, 2, 3)
+            Jw = -np.einsum("nij,njk->nik", J, _skew_rows(RM))  # left perturbation
+            rs.append(px)
+            Js.append(np.concatenate([Jw, J], axis=2))  # (4, 2, 6)
+        r = np.concatenate(rs) - obs
+        return r.reshape(-1), np.concatenate(Js).reshape(-1, 6)
+
+    r, J = residual_jac(R, t)
+    cost = float(r @ r) if np.all(np.isfinite(r)) else np.inf
+    lam = 1e-4
+    for _ in range(max_iterations):
+        if not np.isfinite(cost):
+            break
+        H = J.T @ J
+        g = J.T @ r
+        try:
+            step = -np.linalg.solve(H + lam * np.diag(np.diag(H) + 1e-12), g)
+        except np.linalg.LinAlgError:
+            break
+        Rn = _orthonormal(_exp_so3(step[:3]) @ R)
+        tn = t + step[3:]
+        rn, Jn = residual_jac(Rn, tn)
+        cn = float(rn @ rn) if np.all(np.isfinite(rn)) else np.inf
+        if cn <= cost:
+            R, t, r, J = Rn, tn, rn, Jn
+            small = cost - cn <= 1e-14 * max(cost, 1e-30) or np.linalg.norm(step) < 1e-10
+            cost = cn
+            lam = max(lam / 10, 1e-12)
+            if small:
+                break
+        else:
+            lam *= 10
+            if lam > 1e8:
+                break
+    rms = float(np.sqrt(cost / max(len(obs), 1)))
+    return Rigid3(R, t), rms
+
+
+def pnp_pose(camera: Camera, corners_px: np.ndarray, model_mm: np.ndarray) -> CameraPose | None:
+    """IPPE_SQUARE PnP of one camera's corners -> world_from_marker (None on failure)."""
+    img = np.asarray(corners_px, dtype=np.float64).reshape(4, 1, 2)
+    ok, rvec, tvec = cv2.solvePnP(model_mm.reshape(4, 1, 3), img, camera.K, camera.dist,
+                                  flags=cv2.SOLVEPNP_IPPE_SQUARE)
+    if not ok:
+        return None
+    cam_from_marker = Rigid3.from_rodrigues(rvec.ravel(), tvec.ravel())
+    world_from_marker = camera.cam_from_world.inverse() @ cam_from_marker
+    res = reprojection_residuals([camera], [corners_px], world_from_marker, model_mm)
+    return CameraPose(camera.name, world_from_marker, _rms(res))
+
+
+def triangulate_corners(cameras: Sequence[Camera], corners_px: Sequence[np.ndarray],
+                        ) -> tuple[np.ndarray, float]:
+    """Corners (4, 3) world mm and triangulation error (mm, RMS of ray gaps, mean over pairs)."""
+    gaps = []
+    mids = []
+    for i in range(len(cameras)):
+        for j in range(i + 1, len(cameras)):
+            oa, da = cameras[i].rays(corners_px[i])
+            ob, db = cameras[j].rays(corners_px[j])
+            m = triangulate_midpoint(oa, da, ob, db)
+            gaps.append(float(np.sqrt(np.mean(m.error_mm**2))))
+            mids.append(m.points)
+    if len(cameras) == 2:
+        pts = mids[0]
+    else:
+        pts = triangulate_points(list(cameras), np.stack(corners_px)).points
+    return pts, float(np.mean(gaps))
+
+
+def _kabsch_pose(corners_world: np.ndarray, model_mm: np.ndarray) -> Rigid3 | None:
+    if not np.all(np.isfinite(corners_world)):
+        return None
+    a = align(model_mm, corners_world)
+    return a.dst_from_src if a.ok else None
+
+
+def rectify_pair(cam_a: Camera, cam_b: Camera):
+    """Calibrated rectification of a pair (``geometry.epipolar``); None for a vertical pair."""
+    from opticnav.geometry.epipolar import rectify_calibrated
+
+    try:
+        return rectify_calibrated(cam_a, cam_b)
+    except ValueError:
+        return None
+
+
+def disparity_corners(rect, corners_a: np.ndarray, corners_b: np.ndarray) -> np.ndarray:
+    """The thesis' disparity triangulation of (4, 2) raw corners -> (4, 3) world mm."""
+    ra = rect.to_rectified(corners_a, "a")
+    rb = rect.to_rectified(corners_b, "b")
+    return rect.triangulate_rectified(ra, rb)
+
+
+def estimate_marker_pose(marker_id: int, cameras: Sequence[Camera],
+                         corners_px: Sequence[np.ndarray], *, marker_length_mm: float,
+                         method: str = "refine", compare_methods: bool = False,
+                         rectifications: Mapping[tuple[str, str], object] | None = None,
+                         ) -> MarkerPose | None:
+    """Pose of one marker from its (4, 2) raw corners in each observing camera.
+
+    cameras and corners_px are parallel (the observing cameras, rig order).
+    rectifications: {(name_a, name_b): Rectification} for ``disparity`` (computed on
+    demand when missing). None if no pose could be computed.
+    """
+    if method not in METHODS:
+        raise ValueError(f"method: expected one of {METHODS}, got {method!r}")
+    cams = list(cameras)
+    pxs = [np.asarray(p, dtype=np.float64).reshape(4, 2) for p in corners_px]
+    model = marker_model_mm(marker_length_mm)
+    names = tuple(c.name for c in cams)
+    cam_poses = {}
+    for c, p in zip(cams, pxs):
+        cp = pnp_pose(c, p, model)
+        if cp is not None:
+            cam_poses[c.name] = cp
+    by_method: dict[str, Rigid3] = {}
+    corners_world = np.full((4, 3), np.nan)
+    tri_err = float("nan")
+    if len(cams) == 1:
+        if not cam_poses:
+            return None
+        pose, rms = refine_pose(cams, pxs, cam_poses[names[0]].world_from_marker, model)
+        return MarkerPose(int(marker_id), pose, "pnp", tri_err, names, rms, corners_world,
+                          dict(zip(names, pxs)), cam_poses, {})
+    corners_world, tri_err = triangulate_corners(cams, pxs)
+    tri_pose = _kabsch_pose(corners_world, model)
+    want = set(METHODS) if compare_methods else {method}
+    if tri_pose is not None:
+        by_method["triangulate"] = tri_pose
+    if "refine" in want:
+        start = tri_pose
+        if start is None and cam_poses:
+            start = min(cam_poses.values(), key=lambda c: c.reprojection_rms_px).world_from_marker
+        if start is not None:
+            by_method["refine"] = refine_pose(cams, pxs, start, model)[0]
+    if "pnp" in want and cam_poses:
+        by_method["pnp"] = min(cam_poses.values(),
+                               key=lambda c: c.reprojection_rms_px).world_from_marker
+    if "disparity" in want:
+        key = (names[0], names[1])
+        rect = None if rectifications is None else rectifications.get(key)
+        if rect is None:
+            rect = rectify_pair(cams[0], cams[1])
+        if rect is not None:
+            dp = _kabsch_pose(disparity_corners(rect, pxs[0], pxs[1]), model)
+            if dp is not None:
+                by_method["disparity"] = dp
+    pose = by_method.get(method)
+    if pose is None:
+        return None
+    rms = _rms(reprojection_residuals(cams, pxs, pose, model))
+    others = {k: v for k, v in by_method.items() if k != method} if compare_methods else {}
+    return MarkerPose(int(marker_id), pose, method, tri_err, names, rms, corners_world,
+                      dict(zip(names, pxs)), cam_poses, others)
+
+
+# -- ROI prediction ------------------------------------------------------------------------
+
+def predict_quad(history: Sequence[tuple[int, np.ndarray]], frame: int) -> np.ndarray:
+    """Constant-velocity prediction of a quad (4, 2) from [(frame, quad), ...] (latest last)."""
+    f2, q2 = history[-1]
+    if len(history) < 2:
+        return q2
+    f1, q1 = history[-2]
+    v = (q2 - q1) / max(f2 - f1, 1)
+    return q2 + v * (frame - f2)
+
+
+def roi_for_quad(quad: np.ndarray, size: tuple[int, int], *, pad_rel: float, pad_px: int,
+                 extra_px: float = 0.0) -> tuple[int, int, int, int]:
+    """Padded, clipped (x, y, w, h) box around a quad."""
+    lo = quad.min(axis=0)
+    hi = quad.max(axis=0)
+    pad = pad_rel * float(np.max(hi - lo)) + pad_px + extra_px
+    x0 = int(max(np.floor(lo[0] - pad), 0))
+    y0 = int(max(np.floor(lo[1] - pad), 0))
+    x1 = int(min(np.ceil(hi[0] + pad) + 1, size[0]))
+    y1 = int(min(np.ceil(hi[1] + pad) + 1, size[1]))
+    return (x0, y0, max(x1 - x0, 0), max(y1 - y0, 0))
+
+
+def merge_boxes(boxes: list[tuple[int, int, int, int]]) -> list[tuple[int, int, int, int]]:
+    """Merge overlapping (x, y, w, h) boxes into their bounding boxes until none overlap."""
+    out = [list(b) for b in boxes if b[2] > 0 and b[3] > 0]
+    changed = True
+    while changed:
+        changed = False
+        for i in range(len(out)):
+            for j in range(i + 1, len(out)):
+                a, b = out[i], out[j]
+                if (a[0] < b[0] + b[2] and b[0] < a[0] + a[2] and a[1] < b[1] + b[3]
+                        and b[1] < a[1] + a[3]):
+                    x0, y0 = min(a[0], b[0]), min(a[1], b[1])
+                    x1 = max(a[0] + a[2], b[0] + b[2])
+                    y1 = max(a[1] + a[3], b[1] + b[3])
+                    out[i] = [x0, y0, x1 - x0, y1 - y0]
+                    del out[j]
+                    changed = True
+                    break
+            if changed:
+                break
+    return [tuple(b) for b in out]
+
+
+# -- the tracker ---------------------------------------------------------------------------
+
+class Tracker:
+    """Track markers through frames of a rig (stateful: ROI prediction history)."""
+
+    def __init__(self, rig: Rig, options: TrackingOptions = TrackingOptions()):
+        if not isinstance(rig, Rig):
+            raise ValueError("rig: expected a Rig")
+        if not isinstance(options, TrackingOptions):
+            raise ValueError("options: expected TrackingOptions")
+        self.rig = rig
+        self.options = options
+        self.detectors = {c.name: MarkerDetector(options.detector, camera=c)
+                          for c in rig.cameras}
+        self._history: dict[str, dict[int, list[tuple[int, np.ndarray]]]] = {
+            c: {} for c in rig.names}
+        self._rect: dict[tuple[str, str], object] = {}
+        self._count = 0
+
+    def reset(self) -> None:
+        for h in self._history.values():
+            h.clear()
+        self._count = 0
+
+    # detection with ROI prediction
+    def _detect_camera(self, name: str, gray: np.ndarray, frame: int,
+                       ) -> tuple[list[MarkerDetection], bool]:
+        opt = self.options
+        det = self.detectors[name]
+        hist = self._history[name]
+        for mid in [m for m, h in hist.items() if frame - h[-1][0] > opt.max_history_gap]:
+            del hist[mid]
+        periodic = opt.full_frame_every > 0 and self._count % opt.full_frame_every == 0
+        if opt.use_roi and hist and not periodic:
+            size = (gray.shape[1], gray.shape[0])
+            boxes = []
+            for h in hist.values():
+                q = predict_quad(h, frame)
+                motion = float(np.max(np.abs(q - h[-1][1]))) if len(h) else 0.0
+                boxes.append(roi_for_quad(q, size, pad_rel=opt.roi_pad_rel,
+                                          pad_px=opt.roi_pad_px, extra_px=0.5 * motion))
+            ids_all, corners_all = [], []
+            for box in merge_boxes(boxes):
+                ids, corners = det.detect_raw(gray, roi=box)
+                ids_all.append(ids)
+                corners_all.append(corners)
+            ids = np.concatenate(ids_all)
+            corners = np.concatenate(corners_all)
+            uniq, first = np.unique(ids, return_index=True)
+            if set(hist) <= set(uniq.tolist()):
+                return det.refine(gray, ids[first], corners[first]), False
+        ids, corners = det.detect_raw(gray)
+        return det.refine(gray, ids, corners), True
+
+    def _rectification(self, a: str, b: str):
+        key = (a, b)
+        if key not in self._rect:
+            self._rect[key] = rectify_pair(self.rig[a], self.rig[b])
+        return self._rect[key]
+
+    def track(self, frame: int, images: Mapping[str, np.ndarray]) -> FrameResult:
+        """Track one frame. images: {camera: grey (H, W) or BGR (H, W, 3) uint8}."""
+        opt = self.options
+        timing = {"preprocess": 0.0, "detect": 0.0, "pose": 0.0}
+        dets: dict[str, dict[int, MarkerDetection]] = {}
+        full: dict[str, bool] = {}
+        for name in self.rig.names:
+            if name not in images or images[name] is None:
+                continue
+            t0 = time.perf_counter()
+            gray = self._to_gray(name, images[name])
+            t1 = time.perf_counter()
+            found, was_full = self._detect_camera(name, gray, frame)
+            t2 = time.perf_counter()
+            timing["preprocess"] += t1 - t0
+            timing["detect"] += t2 - t1
+            by_id: dict[int, MarkerDetection] = {}
+            dup = set()
+            for d in found:
+                if opt.marker_ids is not None and d.marker_id not in opt.marker_ids:
+                    continue
+                if d.marker_id in by_id:
+                    dup.add(d.marker_id)
+                by_id[d.marker_id] = d
+            for i in dup:  # the same id twice in one image: ambiguous, dropped
+                del by_id[i]
+            dets[name] = by_id
+            full[name] = was_full
+            hist = self._history[name]
+            for mid, d in by_id.items():
+                hist.setdefault(mid, []).append((frame, d.corners_px))
+                del hist[mid][:-2]
+        t0 = time.perf_counter()
+        markers: dict[int, MarkerPose] = {}
+        ids = sorted({i for d in dets.values() for i in d})
+        for mid in ids:
+            names = [n for n in self.rig.names if n in dets and mid in dets[n]]
+            cams = [self.rig[n] for n in names]
+            pxs = [dets[n][mid].corners_px for n in names]
+            rects = None
+            if len(names) >= 2 and (opt.method == "disparity" or opt.compare_methods):
+                rects = {(names[0], names[1]): self._rectification(names[0], names[1])}
+            mp = estimate_marker_pose(mid, cams, pxs, marker_length_mm=opt.marker_length_mm,
+                                      method=opt.method, compare_methods=opt.compare_methods,
+                                      rectifications=rects)
+            if mp is not None:
+                markers[mid] = mp
+        timing["pose"] = time.perf_counter() - t0
+        self._count += 1
+        return FrameResult(int(frame), markers,
+                           {n: tuple(sorted(d)) for n, d in dets.items()}, full, timing)
+
+    def _to_gray(self, name: str, image: np.ndarray) -> np.ndarray:
+        img = np.asarray(image)
+        if img.dtype != np.uint8:
+            raise InputError(f"camera {name!r}: expected an 8-bit image, got {img.dtype}")
+        cam = self.rig[name]
+        if img.shape[:2] != (cam.height, cam.width):
+            raise InputError(f"camera {name!r}: image is {img.shape[1]}x{img.shape[0]} but the "
+                             f"rig says {cam.width}x{cam.height}")
+        mask = self.options.colour_mask
+        if img.ndim == 3:
+            if mask is not None:
+                return mask.apply(img)
+            return cv2.cvtColor(img, cv2.COLOR_BGR2GRAY)
+        if mask is not None:
+            raise InputError(f"camera {name!r}: a colour mask needs colour images, got grey")
+        return img
+
+
+def track_frames(rig: Rig, frames, options: TrackingOptions = TrackingOptions()):
+    """Generator: ``FrameResult`` for each ``(frame_index, images)`` of ``frames``."""
+    tracker = Tracker(rig, options)
+    for index, images in frames:
+        yield tracker.track(index, images)

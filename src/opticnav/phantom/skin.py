@@ -1,0 +1,409 @@
+"""Skin phantom: a C-arm's four detector cameras looking at a textured back, with exact GT.
+
+World frame (mm), documented here and used by every file the phantom writes:
+
+* origin at the centre of the flat detector (the centre of the camera rectangle),
+* z normal to the detector, pointing towards the patient (the cameras look along +z),
+* x along the spine (head-feet), y lateral; right-handed.
+
+The patient lies prone, the back ~``distance_mm`` (650 mm) from the detector. The
+skin is a tilted ``plane`` or a back-like ``cylinder`` (axis along the spine, x);
+its surface coordinates are (u lateral, v along the spine), isometric, in mm. The
+exposed skin patch (``patch_width_mm`` x ``patch_length_mm``, centred at u = v = 0)
+is framed by a dark surgical drape.
+
+Four cameras (``cam1``..``cam4``, 2592 x 1920, 2.2 um pixels, f ~ 3450 px, i.e. a
+7.6 mm lens) sit at the corners of a ``baseline_x_mm`` x ``baseline_y_mm`` rectangle in
+the detector plane and converge on the patch centre, each with its own K, slight
+distortion and small mounting errors. A diffuse light at the detector centre
+illuminates the skin (Lambert, inverse square). Markers are flat white stickers.
+
+Breathing (optional): the surface moves along its normal, ``d(k) = A (1 - cos(2 pi k
+dt / T)) / 2`` (frame 0 at rest, towards the cameras). For the plane the texture moves
+rigidly; for the cylinder the radius grows by d(k) about a fixed axis and the skin
+stretches around it (material points keep their angle), while the rigid markers keep
+their size. The ground truth is written per frame.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from opticnav.errors import InputError
+from opticnav.geometry.camera import Camera
+from opticnav.geometry.rig import Rig, save_rig
+from opticnav.geometry.rigid import Rigid3
+from opticnav.io.atomic import write_csv, write_image, write_json
+from opticnav.phantom.render import SensorOptions, render
+from opticnav.phantom.skin_texture import SkinTexture
+from opticnav.phantom.surfaces import Cylinder, Plane
+
+FULL_WIDTH_PX = 2592
+FULL_HEIGHT_PX = 1920
+PIXEL_PITCH_MM = 0.0022
+BACKGROUND_RADIANCE = 0.02  # rays that miss the surface (dark room)
+
+FEATURE_HEADER = ("frame", "id", "x_mm", "y_mm", "z_mm", "diameter_mm", "kind", "visible",
+                  "semi_major_mm", "semi_minor_mm", "angle_rad", "contrast", "u_mm", "v_mm")
+FIDUCIAL_HEADER = ("frame", "marker", "x_mm", "y_mm", "z_mm", "diameter_mm", "visible",
+                   "u_mm", "v_mm")
+
+
+def _default_sensor() -> SensorOptions:
+    return SensorOptions(supersample=2, blur_sigma_px=0.6, vignetting=0.2)
+
+
+@dataclass(frozen=True)
+class SkinPhantomOptions:
+    """Options of the skin phantom (validated). ``supersample`` overrides ``sensor``'s."""
+
+    surface: str = "plane"  # 'plane' or 'cylinder'
+    plane_tilt_deg: float = 12.0
+    plane_tilt_azimuth_deg: float = 30.0  # direction of the tilt axis in the x-y plane
+    cylinder_radius_mm: float = 320.0
+    patch_width_mm: float = 180.0  # lateral (u)
+    patch_length_mm: float = 250.0  # along the spine (v)
+    distance_mm: float = 650.0  # detector to the skin at the patch centre
+    n_moles: int = 275
+    n_markers: int = 8
+    marker_diameter_mm: tuple[float, float] = (8.0, 12.0)
+    n_frames: int = 1
+    breathing_amplitude_mm: float = 0.0
+    breathing_period_s: float = 4.0
+    frame_interval_s: float = 0.5
+    focal_px: float = 3450.0  # nominal, full resolution
+    baseline_x_mm: float = 300.0
+    baseline_y_mm: float = 230.0
+    supersample: int = 2
+    sensor: SensorOptions = field(default_factory=_default_sensor)
+    image_scale: float = 1.0  # < 1 for tests: image size and K scaled
+    visible_margin_px: float = 3.0  # beyond the feature's own radius
+    workers: int = 1  # processes rendering the cameras of a frame in parallel
+
+    def __post_init__(self):
+        def bad(name, why):
+            raise ValueError(f"SkinPhantomOptions.{name}: {why}")
+
+        if self.surface not in ("plane", "cylinder"):
+            bad("surface", f"'plane' or 'cylinder', got {self.surface!r}")
+        if not 0 <= self.plane_tilt_deg <= 30:
+            bad("plane_tilt_deg", "in [0, 30]")
+        if not 250 <= self.cylinder_radius_mm <= 400:
+            bad("cylinder_radius_mm", "in [250, 400]")
+        for f in ("patch_width_mm", "patch_length_mm"):
+            if not 60 <= getattr(self, f) <= 400:
+                bad(f, "in [60, 400]")
+        if not 300 <= self.distance_mm <= 1500:
+            bad("distance_mm", "in [300, 1500]")
+        if int(self.n_moles) != self.n_moles or not 150 <= self.n_moles <= 400:
+            bad("n_moles", "integer in [150, 400]")
+        if int(self.n_markers) != self.n_markers or not 6 <= self.n_markers <= 10:
+            bad("n_markers", "integer in [6, 10]")
+        lo, hi = self.marker_diameter_mm
+        if not 4 <= lo <= hi <= 20:
+            bad("marker_diameter_mm", "(min, max) with 4 <= min <= max <= 20")
+        if int(self.n_frames) != self.n_frames or self.n_frames < 1:
+            bad("n_frames", "integer >= 1")
+        if not 0 <= self.breathing_amplitude_mm <= 30:
+            bad("breathing_amplitude_mm", "in [0, 30]")
+        if not self.breathing_period_s > 0 or not self.frame_interval_s > 0:
+            bad("breathing_period_s/frame_interval_s", "must be > 0")
+        if not 1500 <= self.focal_px <= 6000:
+            bad("focal_px", "in [1500, 6000]")
+        if not (50 <= self.baseline_x_mm <= 600 and 50 <= self.baseline_y_mm <= 600):
+            bad("baseline_x_mm/baseline_y_mm", "in [50, 600]")
+        if int(self.supersample) != self.supersample or not 1 <= self.supersample <= 8:
+            bad("supersample", "integer in [1, 8]")
+        if not isinstance(self.sensor, SensorOptions):
+            bad("sensor", "a SensorOptions")
+        if not 0.05 <= self.image_scale <= 1.0:
+            bad("image_scale", "in [0.05, 1]")
+        if not self.visible_margin_px >= 0:
+            bad("visible_margin_px", "must be >= 0")
+        if int(self.workers) != self.workers or not 1 <= self.workers <= 8:
+            bad("workers", "integer in [1, 8]")
+        object.__setattr__(self, "marker_diameter_mm", (float(lo), float(hi)))
+
+    @property
+    def sensor_options(self) -> SensorOptions:
+        return dataclasses.replace(self.sensor, supersample=int(self.supersample))
+
+    @property
+    def patch_mm(self) -> tuple[float, float, float, float]:
+        return (-self.patch_width_mm / 2, self.patch_width_mm / 2,
+                -self.patch_length_mm / 2, self.patch_length_mm / 2)
+
+    def to_json(self) -> dict:
+        d = dataclasses.asdict(self)
+        d["marker_diameter_mm"] = list(self.marker_diameter_mm)
+        return d
+
+
+# -- rig ------------------------------------------------------------------------------
+
+def _look_at(center, target, roll_rad: float) -> Rigid3:
+    """cam_from_world of a camera at ``center`` looking at ``target``, image x ~ world x."""
+    z = target - center
+    z = z / np.linalg.norm(z)
+    x = np.array([1.0, 0.0, 0.0]) - z[0] * z
+    x /= np.linalg.norm(x)
+    y = np.cross(z, x)
+    c, s = np.cos(roll_rad), np.sin(roll_rad)
+    x, y = c * x + s * y, -s * x + c * y
+    R = np.stack([x, y, z])  # rows: camera axes in world coordinates
+    return Rigid3(R, -R @ center)
+
+
+def make_rig(options: SkinPhantomOptions, rng: np.random.Generator) -> Rig:
+    """The four detector cameras, with per-camera K, distortion and mounting errors."""
+    s = options.image_scale
+    w = int(round(FULL_WIDTH_PX * s))
+    h = int(round(FULL_HEIGHT_PX * s))
+    target0 = np.array([0.0, 0.0, options.distance_mm])
+    bx, by = options.baseline_x_mm / 2, options.baseline_y_mm / 2
+    corners = [(-bx, -by), (bx, -by), (-bx, by), (bx, by)]
+    cams = []
+    for i, (x, y) in enumerate(corners):
+        f = options.focal_px * (1 + rng.normal(0, 0.01))
+        fx, fy = f, f * (1 + rng.normal(0, 5e-4))
+        cx = (FULL_WIDTH_PX - 1) / 2 + rng.normal(0, 8.0)
+        cy = (FULL_HEIGHT_PX - 1) / 2 + rng.normal(0, 8.0)
+        # scale the full-resolution K (pixel centres: x_s + 0.5 = (x + 0.5) s)
+        K = np.array([[fx * s, 0.0, (cx + 0.5) * s - 0.5],
+                      [0.0, fy * s, (cy + 0.5) * s - 0.5],
+                      [0.0, 0.0, 1.0]])
+        dist = np.array([-0.07 + rng.normal(0, 0.01), 0.04 + rng.normal(0, 0.01),
+                         rng.normal(0, 2e-4), rng.normal(0, 2e-4), 0.0])
+        center = np.array([x, y, 0.0]) + rng.normal(0, 1.0, 3)
+        target = target0 + rng.normal(0, 5.0, 3)
+        pose = _look_at(center, target, rng.normal(0, np.radians(0.5)))
+        cams.append(Camera(f"cam{i + 1}", w, h, K, dist, pose))
+    return Rig(tuple(cams))
+
+
+# -- surface and scene ------------------------------------------------------------------
+
+def breathing_offset_mm(options: SkinPhantomOptions, frame: int) -> float:
+    """Displacement of the surface along its normal (towards the cameras) at ``frame``."""
+    ph = 2 * np.pi * frame * options.frame_interval_s / options.breathing_period_s
+    return float(options.breathing_amplitude_mm * 0.5 * (1 - np.cos(ph)))
+
+
+def _plane_normal(options: SkinPhantomOptions) -> np.ndarray:
+    """Unit normal of the tilted plane, pointing towards the cameras (-z tilted)."""
+    az = np.radians(options.plane_tilt_azimuth_deg)
+    axis = np.array([np.cos(az), np.sin(az), 0.0])
+    th = np.radians(options.plane_tilt_deg)
+    n0 = np.array([0.0, 0.0, -1.0])
+    # Rodrigues rotation of n0 about axis by th
+    return (n0 * np.cos(th) + np.cross(axis, n0) * np.sin(th)
+            + axis * (axis @ n0) * (1 - np.cos(th)))
+
+
+def surface_at(options: SkinPhantomOptions, frame: int) -> Plane | Cylinder:
+    """The true skin surface of ``frame`` (u lateral, v along the spine)."""
+    d = breathing_offset_mm(options, frame)
+    D = options.distance_mm
+    if options.surface == "plane":
+        n = _plane_normal(options)
+        return Plane(np.array([0.0, 0.0, D]) + d * n, n, u_axis=np.array([0.0, 1.0, 0.0]))
+    R0 = options.cylinder_radius_mm
+    return Cylinder(np.array([0.0, 0.0, D + R0]), np.array([1.0, 0.0, 0.0]), R0 + d,
+                    np.array([0.0, 0.0, -1.0]))
+
+
+def _stretch(options: SkinPhantomOptions, surf) -> float:
+    """Frame u / material u (the cylinder's skin stretches with the radius)."""
+    if isinstance(surf, Cylinder):
+        return surf.radius_mm / options.cylinder_radius_mm
+    return 1.0
+
+
+@dataclass(frozen=True)
+class SkinScene:
+    """Everything needed to shade one frame (picklable for a process pool)."""
+
+    options: SkinPhantomOptions
+    texture: SkinTexture
+    frame: int
+
+    @property
+    def surface(self):
+        return surface_at(self.options, self.frame)
+
+    def marker_uv_frame(self) -> np.ndarray:
+        """Marker centres in the frame's surface coordinates (rigid stickers)."""
+        k = _stretch(self.options, self.surface)
+        return self.texture.markers.uv_mm * np.array([k, 1.0])
+
+    def feature_uv_frame(self) -> np.ndarray:
+        k = _stretch(self.options, self.surface)
+        return self.texture.features.uv_mm * np.array([k, 1.0])
+
+    def shader(self, camera: Camera):
+        """``shade(origin, dirs, rows)`` for ``camera`` (render.Shade)."""
+        surf = self.surface
+        k = _stretch(self.options, surf)
+        tex = self.texture
+        marker_uv = self.marker_uv_frame()
+        s = self.options.supersample
+        alpha = 1.0 / (camera.focal_px * s)  # angular size of a sub-pixel ray (rad)
+        light = np.zeros(3)  # diffuse light at the detector centre
+        d_ref = self.options.distance_mm
+
+        def shade(origin, dirs, rows):
+            t = surf.intersect(origin, dirs)
+            hit = np.isfinite(t)
+            out = np.full(len(dirs), BACKGROUND_RADIANCE, np.float32)
+            if not hit.any():
+                return out
+            d = dirs[hit]
+            th = t[hit]
+            p = origin + th[:, None] * d
+            uv = surf.uv(p)
+            n = surf.normal_at(p)
+            cos_view = np.abs(np.einsum("ij,ij->i", d, n))
+            foot = th * alpha / np.sqrt(np.maximum(cos_view, 0.05))
+            lv = light - p
+            dist = np.sqrt(np.einsum("ij,ij->i", lv, lv))
+            irr = np.maximum(np.einsum("ij,ij->i", lv, n) / dist, 0.0) * (d_ref / dist) ** 2
+            alb = tex.albedo_split(uv[:, 0] / k, uv[:, 1], uv[:, 0], uv[:, 1], foot,
+                                   marker_uv_mm=marker_uv)
+            out[hit] = alb * irr
+            return out
+
+        return shade
+
+
+def _render_one(args):
+    scene, camera, rng = args
+    return render(camera, scene.shader(camera), options=scene.options.sensor_options, rng=rng)
+
+
+# -- ground truth -------------------------------------------------------------------------
+
+def _visible(rig: Rig, points, normals, radius_mm, margin_px) -> list[str]:
+    """Per point: the cameras that see it ('|'-joined): facing, inside with a margin."""
+    names = [[] for _ in range(len(points))]
+    for cam in rig.cameras:
+        c = cam.center_world
+        to_cam = c - points
+        dist = np.linalg.norm(to_cam, axis=1)
+        facing = np.einsum("ij,ij->i", to_cam, normals) / dist > np.cos(np.radians(80))
+        px = cam.project(points)
+        depth = cam.world_to_cam(points)[:, 2]
+        r_px = radius_mm * cam.focal_px / np.maximum(depth, 1e-9)
+        ok = facing & np.isfinite(px).all(axis=1)
+        inside = np.zeros(len(points), bool)
+        for i in np.flatnonzero(ok):
+            inside[i] = cam.in_image(px[i:i + 1], margin_px=r_px[i] + margin_px)[0]
+        for i in np.flatnonzero(ok & inside):
+            names[i].append(cam.name)
+    return ["|".join(x) for x in names]
+
+
+def ground_truth(options: SkinPhantomOptions, texture: SkinTexture, rig: Rig, frame: int):
+    """(feature rows, fiducial rows, surface json) of ``frame``."""
+    scene = SkinScene(options, texture, frame)
+    surf = scene.surface
+    k = _stretch(options, surf)
+    f = texture.features
+    fuv = scene.feature_uv_frame()
+    fp = surf.point_at(fuv)
+    diam = f.diameter_mm * np.sqrt(k)  # stretched around the cylinder
+    vis = _visible(rig, fp, surf.normal_at(fp), 0.5 * diam, options.visible_margin_px)
+    kinds = f.kind_names
+    frows = []
+    for i in range(len(f)):
+        frows.append((frame, i, float(fp[i, 0]), float(fp[i, 1]), float(fp[i, 2]),
+                      float(diam[i]), kinds[i], vis[i], float(f.semi_major_mm[i]),
+                      float(f.semi_minor_mm[i]), float(f.angle_rad[i]), float(f.contrast[i]),
+                      float(fuv[i, 0]), float(fuv[i, 1])))
+    m = texture.markers
+    muv = scene.marker_uv_frame()
+    mp = surf.point_at(muv)
+    mvis = _visible(rig, mp, surf.normal_at(mp), 0.5 * m.diameter_mm, options.visible_margin_px)
+    mrows = [(frame, j, float(mp[j, 0]), float(mp[j, 1]), float(mp[j, 2]),
+              float(m.diameter_mm[j]), mvis[j], float(muv[j, 0]), float(muv[j, 1]))
+             for j in range(len(m))]
+    return frows, mrows, {"frame": frame, **surf.to_json()}
+
+
+# -- the phantom ----------------------------------------------------------------------------
+
+def make_skin_phantom(out_dir: str | Path, *, seed: int,
+                      options: SkinPhantomOptions | None = None) -> dict:
+    """Render the skin phantom into ``out_dir`` (must be empty or absent); return a summary.
+
+    Writes ``capture/rig.yaml``, ``capture/frames/NNNNNN/camK.png``, ``gt/skin_features.csv``,
+    ``gt/fiducials.csv``, ``gt/surface.json``, ``gt/rig_true.yaml`` and ``gt/phantom.json``
+    (options, seed, summary). Every file is written atomically.
+    """
+    options = SkinPhantomOptions() if options is None else options
+    if not isinstance(options, SkinPhantomOptions):
+        raise ValueError("options: expected SkinPhantomOptions")
+    out = Path(out_dir)
+    if out.exists() and (not out.is_dir() or any(out.iterdir())):
+        raise InputError("output directory exists and is not empty", path=out)
+    rng = np.random.default_rng(seed)
+    rig = make_rig(options, rng)
+    texture = SkinTexture.generate(options.patch_mm, n_features=options.n_moles,
+                                   n_markers=options.n_markers, rng=rng,
+                                   marker_diameter_mm=options.marker_diameter_mm)
+    noise_rngs = rng.spawn(options.n_frames * len(rig))
+
+    cap = out / "capture"
+    gt = out / "gt"
+    save_rig(rig, cap / "rig.yaml")
+    save_rig(rig, gt / "rig_true.yaml")
+    feat_rows, fid_rows, surfaces = [], [], []
+    for fr in range(options.n_frames):
+        a, b, s = ground_truth(options, texture, rig, fr)
+        feat_rows += a
+        fid_rows += b
+        surfaces.append(s)
+    write_csv(gt / "skin_features.csv", FEATURE_HEADER, feat_rows)
+    write_csv(gt / "fiducials.csv", FIDUCIAL_HEADER, fid_rows)
+    write_json(gt / "surface.json", {"frames": surfaces})
+
+    t0 = time.perf_counter()
+    frame_s = []
+    pool = None
+    if options.workers > 1:
+        import multiprocessing as mp
+
+        pool = mp.get_context("fork").Pool(options.workers)
+    try:
+        for fr in range(options.n_frames):
+            t1 = time.perf_counter()
+            scene = SkinScene(options, texture, fr)
+            jobs = [(scene, cam, noise_rngs[fr * len(rig) + i])
+                    for i, cam in enumerate(rig.cameras)]
+            images = pool.map(_render_one, jobs) if pool else [_render_one(j) for j in jobs]
+            for cam, img in zip(rig.cameras, images):
+                write_image(cap / "frames" / f"{fr:06d}" / f"{cam.name}.png", img)
+            frame_s.append(time.perf_counter() - t1)
+    finally:
+        if pool is not None:
+            pool.close()
+            pool.join()
+
+    n_vis = [len(v.split("|")) if v else 0 for v in (r[7] for r in feat_rows if r[0] == 0)]
+    summary = {
+        "out_dir": str(out), "seed": int(seed), "surface": options.surface,
+        "n_frames": options.n_frames, "n_moles": len(texture.features),
+        "n_markers": len(texture.markers), "cameras": rig.names,
+        "image_size": [rig.cameras[0].width, rig.cameras[0].height],
+        "moles_visible_ge2": int(sum(n >= 2 for n in n_vis)),
+        "moles_visible_all": int(sum(n == len(rig) for n in n_vis)),
+        "render_s": time.perf_counter() - t0, "render_s_per_frame": frame_s,
+    }
+    write_text_json = {"seed": int(seed), "options": options.to_json(), "summary": summary}
+    write_json(gt / "phantom.json", json.loads(json.dumps(write_text_json, default=str)))
+    return summary
