@@ -1,0 +1,712 @@
+"""The markerless skin-feature pipeline: one frame of a multi-camera rig -> 3-D skin points.
+
+Per frame:
+
+1. **preprocess** (per camera, once): undistort to the ideal pinhole image (same K), the ROI
+   mask (rois.json boxes warped to the undistorted image) and/or ``auto_roi``, CLAHE.
+2. **detect** / **describe** (per camera and detector, once): SURF (Fast-Hessian + SURF
+   descriptor) and/or MSER (dark regions, innermost of nested; SURF descriptor at the
+   region's scale, as the study). Keypoints are ideal pixels of the undistorted image.
+3. **match** (per pair): keypoints mapped to the rectified pair by homographies (images are
+   not resampled), candidates within ``y_tolerance_px`` rows and the disparity range of the
+   working depths, SSD of descriptors, ratio test, mutual best, same Laplacian sign.
+4. **triangulate**: every match by the two-ray midpoint (rays from ideal pixels); its
+   segment length is the triangulation error (mm). Matches whose rays do not meet in
+   front of both cameras are dropped. Features matched in more than two cameras (matches
+   of all pairs chained through shared keypoints; chains holding two keypoints of one
+   camera are inconsistent and left alone) are also triangulated from all their views
+   (DLT + reprojection refinement): ``DetectorResult.tracks``.
+5. **msac**: a plane (or quadric) by MSAC over all pairs' points of the detector; inliers
+   within ``max_distance_mm``. ``surface="auto"`` rule: fit both; take the quadric when it
+   keeps at least ``auto_min_gain`` (default 5 %) more points than the plane AND at least
+   10 more, else the plane (the simpler model wins ties: on a flat back both keep the same
+   points, on a curved one the plane loses those far from its best band).
+6. **area**: the distinct features (chains) with an inlier match, at the mean of their
+   inlier points, projected onto the plane (for a quadric: the least-squares plane of the
+   inliers, its base plane); Delaunay triangles (scipy) with every 3-D edge <=
+   ``max_edge_mm`` (this is the region's boundary: over-long edges bridge gaps and are
+   dropped); ``area_cm2`` is the sum of the 3-D triangle areas (the surface area; equal to
+   the projected area on a plane), ``features_per_cm2`` the distinct inlier features per cm^2.
+
+Everything comes back as plain arrays in ``FrameResult``, with per-stage wall times (s).
+Pixels in the result are RAW (distorted) image pixels, as ``features.csv`` wants.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable, Iterable, Mapping, Sequence
+from dataclasses import dataclass, field, replace
+
+import numpy as np
+import scipy.sparse
+import scipy.sparse.csgraph
+import scipy.spatial
+
+from opticnav.errors import InputError
+from opticnav.features.keypoints import Keypoints
+from opticnav.features.surf import SurfOptions, describe_surf, detect_and_describe_surf
+from opticnav.geometry.camera import Camera
+from opticnav.geometry.rig import Rig
+from opticnav.geometry.robust import Plane, fit_plane, fit_plane_msac, fit_quadric_msac
+from opticnav.geometry.triangulation import refine_points, triangulate_dlt, triangulate_midpoint
+from opticnav.skin.matching import MatchOptions, Matches, match_rectified, pair_rectification
+from opticnav.skin.mser import MserOptions, detect_mser
+from opticnav.skin.preprocess import (
+    AutoRoiOptions,
+    PreprocessOptions,
+    auto_roi,
+    preprocess_image,
+    roi_mask_undistorted,
+)
+
+__all__ = [
+    "DETECTORS", "SURFACES", "SkinOptions", "PairResult", "DetectorResult", "FrameResult",
+    "process_frame", "process_capture", "facing_pairs", "skin_area",
+]
+
+DETECTORS = ("surf", "mser")
+SURFACES = ("plane", "quadric", "auto")
+STAGES = ("preprocess", "detect", "describe", "match", "triangulate", "msac", "area")
+
+
+def _num(v) -> bool:
+    return isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v)
+
+
+@dataclass(frozen=True)
+class SkinOptions:
+    """Options of the skin pipeline (validated; units in the names).
+
+    detectors:        any of "surf", "mser" (in that order of processing).
+    preprocess:       undistortion and CLAHE (``PreprocessOptions``).
+    auto_roi:         find the skin region automatically (``auto_roi``), ANDed with the
+                      rois.json boxes where both exist.
+    surf:             SURF detector options; ``surf_upright``: U-SURF descriptors (the
+                      cameras of a C-arm detector share their orientation, so rotation
+                      invariance only costs distinctiveness and time).
+    mser:             MSER options; None = derived from the mole diameters
+                      (``mole_diameter_mm``) over the working depths (``MserOptions.for_moles``).
+    match:            matching tolerances (``MatchOptions``).
+    min_depth_mm, max_depth_mm: the working-depth range (camera to skin along the
+                      rectified axis), sets the disparity range.
+    max_distance_mm:  MSAC inlier threshold (distance to the plane / quadric).
+    surface:          "plane", "quadric" or "auto" (rule in the module docstring).
+    auto_min_gain:    the quadric's relative inlier gain that "auto" requires.
+    max_triangulation_error_mm: matches with a larger triangulation error are outliers
+                      before MSAC (None = no such filter).
+    pairs:            camera pairs to use (``(a, b)`` in rig order); None = all of them.
+    multiview:        refine features seen by > 2 cameras from all their views.
+    max_edge_mm:      Delaunay edges longer than this bound the skin region (area).
+    msac_max_iterations: cap on MSAC samples.
+    min_points:       fewest triangulated points for the outlier removal (else all are
+                      outliers: there is no surface to speak of).
+    """
+
+    detectors: tuple[str, ...] = DETECTORS
+    preprocess: PreprocessOptions = field(default_factory=PreprocessOptions)
+    auto_roi: bool = False
+    auto_roi_options: AutoRoiOptions = field(default_factory=AutoRoiOptions)
+    surf: SurfOptions = field(default_factory=lambda: SurfOptions(hessian_threshold=4.0))
+    surf_upright: bool = True
+    mser: MserOptions | None = None
+    mole_diameter_mm: tuple[float, float] = (0.8, 4.0)
+    match: MatchOptions = field(default_factory=MatchOptions)
+    min_depth_mm: float = 300.0
+    max_depth_mm: float = 1200.0
+    max_distance_mm: float = 1.0
+    surface: str = "auto"
+    auto_min_gain: float = 0.05
+    max_triangulation_error_mm: float | None = None
+    pairs: tuple[tuple[str, str], ...] | None = None
+    multiview: bool = True
+    max_edge_mm: float = 30.0
+    msac_max_iterations: int = 1000
+    min_points: int = 10
+
+    def __post_init__(self):
+        dets = tuple(self.detectors) if not isinstance(self.detectors, str) else (
+            self.detectors,)
+        if not dets or any(d not in DETECTORS for d in dets) or len(set(dets)) != len(dets):
+            raise ValueError(f"SkinOptions.detectors: expected distinct names from "
+                             f"{DETECTORS}, got {self.detectors!r}")
+        object.__setattr__(self, "detectors", dets)
+        for f, t in (("preprocess", PreprocessOptions), ("auto_roi_options", AutoRoiOptions),
+                     ("surf", SurfOptions), ("match", MatchOptions)):
+            if not isinstance(getattr(self, f), t):
+                raise ValueError(f"SkinOptions.{f}: expected {t.__name__}")
+        if self.mser is not None and not isinstance(self.mser, MserOptions):
+            raise ValueError("SkinOptions.mser: expected MserOptions or None")
+        for f in ("auto_roi", "surf_upright", "multiview"):
+            if not isinstance(getattr(self, f), bool):
+                raise ValueError(f"SkinOptions.{f}: expected a bool")
+        dm = tuple(self.mole_diameter_mm)
+        if len(dm) != 2 or not all(_num(v) and v > 0 for v in dm) or dm[0] > dm[1]:
+            raise ValueError(f"SkinOptions.mole_diameter_mm: expected (min, max) > 0, "
+                             f"got {self.mole_diameter_mm!r}")
+        object.__setattr__(self, "mole_diameter_mm", dm)
+        if not (_num(self.min_depth_mm) and _num(self.max_depth_mm)
+                and 0 < self.min_depth_mm < self.max_depth_mm):
+            raise ValueError(f"SkinOptions.min_depth_mm, max_depth_mm: need 0 < min < max, "
+                             f"got {self.min_depth_mm!r}, {self.max_depth_mm!r}")
+        for f in ("max_distance_mm", "max_edge_mm"):
+            if not (_num(getattr(self, f)) and getattr(self, f) > 0):
+                raise ValueError(f"SkinOptions.{f}: expected a number > 0, "
+                                 f"got {getattr(self, f)!r}")
+        if self.surface not in SURFACES:
+            raise ValueError(f"SkinOptions.surface: expected one of {SURFACES}, "
+                             f"got {self.surface!r}")
+        if not (_num(self.auto_min_gain) and self.auto_min_gain >= 0):
+            raise ValueError(f"SkinOptions.auto_min_gain: expected >= 0, "
+                             f"got {self.auto_min_gain!r}")
+        e = self.max_triangulation_error_mm
+        if e is not None and not (_num(e) and e > 0):
+            raise ValueError(f"SkinOptions.max_triangulation_error_mm: expected None or > 0, "
+                             f"got {e!r}")
+        if self.pairs is not None:
+            pairs = tuple(tuple(p) for p in self.pairs)
+            if not pairs or any(len(p) != 2 or p[0] == p[1] or not all(isinstance(c, str)
+                                                                       for c in p)
+                                for p in pairs):
+                raise ValueError(f"SkinOptions.pairs: expected (camA, camB) name pairs, "
+                                 f"got {self.pairs!r}")
+            object.__setattr__(self, "pairs", pairs)
+        for f, lo in (("msac_max_iterations", 1), ("min_points", 3)):
+            v = getattr(self, f)
+            if isinstance(v, bool) or not isinstance(v, int) or v < lo:
+                raise ValueError(f"SkinOptions.{f}: expected an integer >= {lo}, got {v!r}")
+
+    def mser_options(self, camera: Camera) -> MserOptions:
+        if self.mser is not None:
+            return self.mser
+        return MserOptions.for_moles(focal_px=camera.focal_px, min_depth_mm=self.min_depth_mm,
+                                     max_depth_mm=self.max_depth_mm,
+                                     min_diameter_mm=self.mole_diameter_mm[0],
+                                     max_diameter_mm=self.mole_diameter_mm[1])
+
+    def with_(self, **changes) -> SkinOptions:
+        return replace(self, **changes)
+
+
+# -- results ------------------------------------------------------------------------
+
+@dataclass(frozen=True, eq=False)
+class PairResult:
+    """Matches of one camera pair (M rows, all with a valid triangulation).
+
+    indices (M, 2) keypoint indices in cam_a / cam_b; ssd (M,); px_a, px_b (M, 2) RAW pixels;
+    points (M, 3) midpoints (mm, world); error_mm (M,) triangulation error; inlier (M,) bool;
+    track (M,) index into ``DetectorResult.tracks`` (-1: none).
+    """
+
+    cam_a: str
+    cam_b: str
+    indices: np.ndarray
+    ssd: np.ndarray
+    px_a: np.ndarray
+    px_b: np.ndarray
+    points: np.ndarray
+    error_mm: np.ndarray
+    inlier: np.ndarray
+    track: np.ndarray
+
+    def __len__(self) -> int:
+        return len(self.indices)
+
+    @property
+    def name(self) -> str:
+        return f"{self.cam_a}|{self.cam_b}"
+
+
+@dataclass(frozen=True, eq=False)
+class Tracks:
+    """Distinct features: chains of matches through shared keypoints (T chains, C cameras).
+
+    keypoint (T, C) index per camera (-1 = not in that camera); n_views (T,);
+    consistent (T,) at most one keypoint per camera; points (T, 3) multi-view refined point
+    where n_views >= 3 and consistent (else the mean of the chain's midpoints);
+    rms_px (T,) reprojection RMS of the refinement (NaN where not refined);
+    inlier (T,) some match of the chain is an MSAC inlier.
+    """
+
+    cameras: tuple[str, ...]
+    keypoint: np.ndarray
+    n_views: np.ndarray
+    consistent: np.ndarray
+    points: np.ndarray
+    rms_px: np.ndarray
+    inlier: np.ndarray
+
+    def __len__(self) -> int:
+        return len(self.keypoint)
+
+
+@dataclass(frozen=True, eq=False)
+class DetectorResult:
+    """One detector's results in one frame."""
+
+    detector: str
+    n_keypoints: dict[str, int]
+    pairs: tuple[PairResult, ...]
+    tracks: Tracks
+    surface: str | None  # "plane" / "quadric" fitted, None if too few points
+    surface_params: object | None  # geometry.robust Plane or Quadric
+    n_matches: int
+    n_inliers: int
+    discarded_ratio: float  # 1 - inliers / matches (NaN without matches)
+    area_cm2: float
+    n_area_features: int
+    features_per_cm2: float
+    timings_s: dict[str, float]
+    messages: tuple[str, ...] = ()
+
+
+@dataclass(frozen=True, eq=False)
+class FrameResult:
+    """One frame: per detector results; ``timings_s`` per stage summed over detectors
+    (``preprocess`` is shared), ``messages`` what was skipped and why."""
+
+    frame: int
+    detectors: dict[str, DetectorResult]
+    timings_s: dict[str, float]
+    messages: tuple[str, ...] = ()
+
+
+# -- helpers ----------------------------------------------------------------------
+
+def facing_pairs(rig: Rig, surface_normal, *, max_angle_deg: float = 60.0
+                 ) -> list[tuple[str, str]]:
+    """Pairs whose both cameras face a surface of normal ``surface_normal`` (line of sight).
+
+    A camera faces the surface when the angle between its optical axis and the
+    direction towards the surface (``-normal``, or ``+normal``: the sign is free) is at
+    most ``max_angle_deg``.
+    """
+    n = np.asarray(surface_normal, np.float64).reshape(3)
+    if not np.all(np.isfinite(n)) or np.linalg.norm(n) == 0:
+        raise ValueError("surface_normal: expected a finite non-zero 3-vector")
+    n = n / np.linalg.norm(n)
+    ok = {}
+    for c in rig.cameras:
+        z = c.cam_from_world.R[2]  # optical axis in world coordinates
+        ok[c.name] = abs(float(z @ n)) >= math.cos(math.radians(max_angle_deg))
+    return [(a, b) for a, b in rig.pairs() if ok[a] and ok[b]]
+
+
+def _rays_ideal(cam: Camera, xy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    d = np.column_stack([xy, np.ones(len(xy))]) @ cam.K_inv.T
+    d = d @ cam.cam_from_world.R  # R^T d, row-wise
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    return np.broadcast_to(cam.center_world, d.shape).copy(), d
+
+
+def skin_area(points, plane: Plane, *, max_edge_mm: float) -> float:
+    """Area (cm^2) of the Delaunay triangulation of points projected on ``plane``.
+
+    Triangles with any 3-D edge longer than ``max_edge_mm`` are dropped; the kept
+    triangles' 3-D areas are summed. Fewer than 3 points or collinear ones: 0.
+    """
+    p = np.asarray(points, np.float64).reshape(-1, 3)
+    p = p[np.all(np.isfinite(p), axis=1)]
+    if len(p) < 3:
+        return 0.0
+    uv = plane.to_2d(p)
+    try:
+        tri = scipy.spatial.Delaunay(uv)
+    except scipy.spatial.QhullError:
+        return 0.0
+    s = tri.simplices
+    a, b, c = p[s[:, 0]], p[s[:, 1]], p[s[:, 2]]
+    e = np.stack([np.linalg.norm(b - a, axis=1), np.linalg.norm(c - b, axis=1),
+                  np.linalg.norm(a - c, axis=1)], axis=1)
+    keep = np.all(e <= max_edge_mm, axis=1)
+    area_mm2 = 0.5 * np.linalg.norm(np.cross(b - a, c - a), axis=1)
+    return float(area_mm2[keep].sum() / 100.0)
+
+
+def _fit_surface(points: np.ndarray, options: SkinOptions, rng: np.random.Generator):
+    """(kind, params, inlier mask) of the outlier removal, or (None, None, all False)."""
+    n = len(points)
+    none = (None, None, np.zeros(n, bool))
+    if n < options.min_points:
+        return none
+    kw = dict(max_distance_mm=options.max_distance_mm, rng=rng,
+              max_iterations=options.msac_max_iterations)
+    plane = quad = None
+    if options.surface in ("plane", "auto"):
+        plane = fit_plane_msac(points, **kw)
+    if options.surface in ("quadric", "auto") and n >= max(options.min_points, 12):
+        quad = fit_quadric_msac(points, **kw)
+    if options.surface == "auto" and plane and quad:
+        gain = quad.n_inliers - plane.n_inliers
+        if gain >= 10 and gain >= options.auto_min_gain * plane.n_inliers:
+            return "quadric", quad.params, quad.inliers
+        return "plane", plane.params, plane.inliers
+    if plane:
+        return "plane", plane.params, plane.inliers
+    if quad:
+        return "quadric", quad.params, quad.inliers
+    return none
+
+
+# -- per camera ---------------------------------------------------------------------
+
+def _masks(rig: Rig, images: Mapping[str, np.ndarray], rois, options: SkinOptions,
+           undist: dict[str, np.ndarray], messages: list[str]) -> dict[str, np.ndarray | None]:
+    masks = {}
+    for name, img in undist.items():
+        cam = rig[name]
+        boxes = None if rois is None else rois.get(name)
+        m = roi_mask_undistorted(cam, boxes) if boxes else None
+        if m is not None and not np.any(m):
+            messages.append(f"{name}: its ROIs lie outside the image; no features")
+        if options.auto_roi:
+            a = auto_roi(img, options=options.auto_roi_options)
+            m = a if m is None else np.minimum(m, a)
+        masks[name] = m
+    return masks
+
+
+def _detect_describe(det: str, cam: Camera, img: np.ndarray, mask, options: SkinOptions,
+                     timings: dict[str, float]) -> tuple[Keypoints, np.ndarray]:
+    if mask is not None and not np.any(mask):
+        return Keypoints.empty(), np.zeros((0, 64), np.float32)
+    if det == "surf":
+        t0 = time.perf_counter()
+        sopt = replace(options.surf, upright=options.surf_upright)
+        kp, desc = detect_and_describe_surf(img, options=sopt, mask=mask)
+        timings["detect"] += time.perf_counter() - t0  # detection and description together
+        return kp, desc
+    t0 = time.perf_counter()
+    kp = detect_mser(img, options=options.mser_options(cam), mask=mask)
+    t1 = time.perf_counter()
+    timings["detect"] += t1 - t0
+    if len(kp) == 0:
+        return kp, np.zeros((0, 64), np.float32)
+    kp, desc, valid = describe_surf(img, kp, upright=options.surf_upright)
+    idx = np.flatnonzero(valid)
+    timings["describe"] += time.perf_counter() - t1
+    return kp.subset(idx), desc[idx]
+
+
+# -- per detector ---------------------------------------------------------------------
+
+def _empty_pair(a: str, b: str) -> PairResult:
+    z2 = np.zeros((0, 2))
+    return PairResult(a, b, np.zeros((0, 2), np.int64), np.zeros(0), z2, z2.copy(),
+                      np.zeros((0, 3)), np.zeros(0), np.zeros(0, bool), np.zeros(0, np.int64))
+
+
+def _tracks(rig: Rig, cams: list[str], kps: dict[str, Keypoints],
+            raw: dict[str, np.ndarray], pairs: list[dict], options: SkinOptions):
+    """Chain matches into distinct features; multi-view refine the consistent ones."""
+    offs, total = {}, 0
+    for c in cams:
+        offs[c] = total
+        total += len(kps[c])
+    rows, cols = [], []
+    for p in pairs:
+        rows.append(offs[p["a"]] + p["indices"][:, 0])
+        cols.append(offs[p["b"]] + p["indices"][:, 1])
+    C = len(cams)
+    empty = Tracks(tuple(cams), np.zeros((0, C), np.int64), np.zeros(0, np.int64),
+                   np.zeros(0, bool), np.zeros((0, 3)), np.zeros(0), np.zeros(0, bool))
+    if total == 0 or not rows or sum(len(r) for r in rows) == 0:
+        return empty, [np.zeros(0, np.int64) for _ in pairs]
+    r = np.concatenate(rows)
+    c = np.concatenate(cols)
+    g = scipy.sparse.coo_matrix((np.ones(len(r)), (r, c)), shape=(total, total))
+    _, lab = scipy.sparse.csgraph.connected_components(g, directed=False)
+    used = np.unique(np.concatenate([r, c]))
+    tid = np.full(total, -1, np.int64)
+    uniq, inv = np.unique(lab[used], return_inverse=True)
+    tid[used] = inv
+    T = len(uniq)
+    keypoint = np.full((T, C), -1, np.int64)
+    count = np.zeros((T, C), np.int64)
+    for ci, cam in enumerate(cams):
+        nodes = np.arange(offs[cam], offs[cam] + len(kps[cam]))
+        t = tid[nodes]
+        ok = t >= 0
+        np.add.at(count[:, ci], t[ok], 1)
+        keypoint[t[ok], ci] = nodes[ok] - offs[cam]
+    consistent = np.all(count <= 1, axis=1)
+    n_views = np.count_nonzero(count, axis=1)
+    track_of_pair = [tid[offs[p["a"]] + p["indices"][:, 0]] for p in pairs]
+    # mean of midpoints per chain (fallback position)
+    pts = np.zeros((T, 3))
+    cnt = np.zeros(T)
+    for p, t in zip(pairs, track_of_pair):
+        np.add.at(pts, t, p["points"])
+        np.add.at(cnt, t, 1)
+    pts /= np.maximum(cnt, 1)[:, None]
+    rms = np.full(T, np.nan)
+    multi = np.flatnonzero(consistent & (n_views >= 3))
+    if options.multiview and len(multi):
+        px = np.full((C, len(multi), 2), np.nan)
+        for ci, cam in enumerate(cams):
+            k = keypoint[multi, ci]
+            ok = k >= 0
+            px[ci, ok] = raw[cam][k[ok]]
+        cameras = [rig[cam] for cam in cams]
+        X0 = triangulate_dlt(cameras, px)
+        ref = refine_points(cameras, px, X0)
+        good = np.all(np.isfinite(ref.points), axis=1)
+        pts[multi[good]] = ref.points[good]
+        rms[multi[good]] = ref.rms_px[good]
+    return Tracks(tuple(cams), keypoint, n_views, consistent, pts, rms,
+                  np.zeros(T, bool)), track_of_pair
+
+
+def _run_detector(det: str, rig: Rig, undist: dict[str, np.ndarray], masks, pairs_used,
+                  options: SkinOptions, rng: np.random.Generator,
+                  messages: list[str]) -> DetectorResult:
+    tm = {s: 0.0 for s in STAGES if s != "preprocess"}
+    kps: dict[str, Keypoints] = {}
+    descs: dict[str, np.ndarray] = {}
+    for name, img in undist.items():
+        kps[name], descs[name] = _detect_describe(det, rig[name], img, masks.get(name),
+                                                  options, tm)
+    raw = {}
+    t0 = time.perf_counter()
+    for name, kp in kps.items():
+        raw[name] = rig[name].distort_points(kp.xy) if len(kp) else np.zeros((0, 2))
+    tm["triangulate"] += time.perf_counter() - t0
+    dmsg = []
+    for name, kp in kps.items():
+        if len(kp) == 0:
+            dmsg.append(f"{det}: no features found in camera {name}")
+    # match + triangulate per pair
+    pair_data = []
+    for a, b in pairs_used:
+        t0 = time.perf_counter()
+        ka, kb = kps[a], kps[b]
+        if len(ka) == 0 or len(kb) == 0:
+            m = Matches.empty()
+        else:
+            rect = pair_rectification(rig[a], rig[b])
+            drange = rect.disparity_range(options.min_depth_mm, options.max_depth_mm)
+            m = match_rectified(rect.to_rectified(ka.xy, "a"), descs[a],
+                                rect.to_rectified(kb.xy, "b"), descs[b],
+                                disparity_range_px=drange, options=options.match,
+                                sign_a=ka.sign, sign_b=kb.sign)
+        t1 = time.perf_counter()
+        tm["match"] += t1 - t0
+        ia, ib = m.indices[:, 0], m.indices[:, 1]
+        if len(m):
+            oa, da = _rays_ideal(rig[a], ka.xy[ia])
+            ob, db = _rays_ideal(rig[b], kb.xy[ib])
+            tri = triangulate_midpoint(oa, da, ob, db)
+            ok = tri.valid
+            pts, err = tri.points[ok], tri.error_mm[ok]
+            idx, ssd = m.indices[ok], m.ssd[ok]
+        else:
+            pts, err, idx, ssd = np.zeros((0, 3)), np.zeros(0), m.indices, m.ssd
+        pair_data.append(dict(a=a, b=b, indices=idx, ssd=ssd, points=pts, error=err))
+        tm["triangulate"] += time.perf_counter() - t1
+    t0 = time.perf_counter()
+    tracks, track_of_pair = _tracks(rig, list(undist), kps, raw, pair_data, options)
+    tm["triangulate"] += time.perf_counter() - t0
+    # outlier removal over all pairs
+    t0 = time.perf_counter()
+    all_pts = (np.concatenate([p["points"] for p in pair_data]) if pair_data
+               else np.zeros((0, 3)))
+    all_err = (np.concatenate([p["error"] for p in pair_data]) if pair_data else np.zeros(0))
+    pre = np.ones(len(all_pts), bool)
+    if options.max_triangulation_error_mm is not None:
+        pre = all_err <= options.max_triangulation_error_mm
+    kind, params, inl_sub = _fit_surface(all_pts[pre], options, rng)
+    inlier = np.zeros(len(all_pts), bool)
+    inlier[np.flatnonzero(pre)] = inl_sub
+    if len(all_pts) and kind is None:
+        dmsg.append(f"{det}: {len(all_pts)} matches are too few for the outlier removal "
+                    f"(needs {options.min_points}); all rejected")
+    elif len(all_pts) and not inlier.any():
+        dmsg.append(f"{det}: every match was rejected by the outlier removal")
+    tm["msac"] += time.perf_counter() - t0
+    # assemble pairs
+    results, start = [], 0
+    t_inl = np.zeros(len(tracks), bool)
+    for p, t in zip(pair_data, track_of_pair):
+        n = len(p["indices"])
+        inl = inlier[start:start + n]
+        start += n
+        ia, ib = p["indices"][:, 0], p["indices"][:, 1]
+        if len(t):
+            t_inl[t[inl]] = True
+        results.append(PairResult(p["a"], p["b"], p["indices"], p["ssd"], raw[p["a"]][ia],
+                                  raw[p["b"]][ib], p["points"], p["error"], inl, t))
+    # area over distinct inlier features (mean of their inlier points, or multi-view point)
+    t0 = time.perf_counter()
+    area = 0.0
+    n_area = int(t_inl.sum())
+    if kind is not None and n_area >= 3:
+        feat = np.zeros((len(tracks), 3))
+        cnt = np.zeros(len(tracks))
+        for pr in results:
+            if len(pr):
+                np.add.at(feat, pr.track[pr.inlier], pr.points[pr.inlier])
+                np.add.at(cnt, pr.track[pr.inlier], 1)
+        feat = feat[t_inl] / cnt[t_inl, None]
+        refined = np.isfinite(tracks.rms_px[t_inl])
+        feat[refined] = tracks.points[t_inl][refined]
+        base = params if kind == "plane" else fit_plane(feat)
+        if base is not None:
+            area = skin_area(feat, base, max_edge_mm=options.max_edge_mm)
+    tm["area"] += time.perf_counter() - t0
+    tracks = replace(tracks, inlier=t_inl)
+    n_matches = len(all_pts)
+    n_inl = int(inlier.sum())
+    messages.extend(dmsg)
+    return DetectorResult(
+        det, {k: len(v) for k, v in kps.items()}, tuple(results), tracks, kind, params,
+        n_matches, n_inl, (1.0 - n_inl / n_matches) if n_matches else float("nan"),
+        area, n_area, (n_area / area) if area > 0 else float("nan"), tm, tuple(dmsg))
+
+
+# -- public -----------------------------------------------------------------------------
+
+def _pairs_used(rig: Rig, present: Iterable[str], options: SkinOptions,
+                messages: list[str]) -> list[tuple[str, str]]:
+    present = set(present)
+    if options.pairs is None:
+        pairs = rig.pairs()
+    else:
+        order = {n: i for i, n in enumerate(rig.names)}
+        pairs = []
+        for a, b in options.pairs:
+            for c in (a, b):
+                if c not in order:
+                    raise InputError(f"pair {a}|{b}: no camera {c!r} in the rig "
+                                     f"(cameras: {', '.join(rig.names)})", field="pairs")
+            pairs.append((a, b) if order[a] < order[b] else (b, a))
+    used = [(a, b) for a, b in pairs if a in present and b in present]
+    for a, b in pairs:
+        if (a, b) not in used:
+            missing = [c for c in (a, b) if c not in present]
+            messages.append(f"pair {a}|{b} skipped: no image from {', '.join(missing)}")
+    return used
+
+
+def process_frame(rig: Rig, images: Mapping[str, np.ndarray], *,
+                  options: SkinOptions = SkinOptions(),
+                  rois: Mapping[str, Sequence] | None = None,
+                  rng: np.random.Generator, frame: int = 0) -> FrameResult:
+    """Run the pipeline on one frame: ``images`` maps camera names to raw grey uint8 images.
+
+    ``rois``: camera -> raw-image boxes (``Roi`` or ``[x, y, w, h]``); absent = whole image.
+    Cameras without an image are skipped (their pairs too) and named in ``messages``;
+    fewer than two cameras give an empty result, not an error. ``InputError`` for an
+    image of the wrong size or type or a camera not in the rig.
+    """
+    if not isinstance(rig, Rig):
+        raise ValueError(f"rig: expected a Rig, got {type(rig).__name__}")
+    if not isinstance(options, SkinOptions):
+        raise ValueError(f"options: expected SkinOptions, got {type(options).__name__}")
+    if not isinstance(rng, np.random.Generator):
+        raise ValueError("rng: expected a numpy.random.Generator")
+    messages: list[str] = []
+    for name, img in images.items():
+        if name not in rig:
+            raise InputError(f"image for camera {name!r}, which is not in the rig "
+                             f"(cameras: {', '.join(rig.names)})", field=name)
+        a = np.asarray(img)
+        cam = rig[name]
+        if a.dtype != np.uint8 or a.ndim != 2:
+            raise InputError(f"expected a grey 8-bit image, got {a.dtype} of shape {a.shape}",
+                             field=name)
+        if a.shape != (cam.height, cam.width):
+            raise InputError(f"image is {a.shape[1]}x{a.shape[0]}, the rig says "
+                             f"{cam.width}x{cam.height}", field=name)
+    present = [n for n in rig.names if n in images]
+    pairs = _pairs_used(rig, present, options, messages)
+    needed = sorted({c for p in pairs for c in p}, key=rig.names.index)
+    if len(present) < 2:
+        messages.append(f"frame {frame}: {len(present)} camera image(s); two are needed "
+                        "for triangulation")
+    t0 = time.perf_counter()
+    undist = {n: preprocess_image(rig[n], images[n],
+                                  options=replace(options.preprocess, clahe=False))
+              for n in needed}
+    masks = _masks(rig, images, rois, options, undist, messages)
+    if options.preprocess.clahe:
+        undist = {n: preprocess_image(rig[n], im, options=replace(options.preprocess,
+                                                                   undistort=False))
+                  for n, im in undist.items()}
+    timings = {s: 0.0 for s in STAGES}
+    timings["preprocess"] = time.perf_counter() - t0
+    results = {}
+    for det in options.detectors:
+        r = _run_detector(det, rig, undist, masks, pairs, options, rng, messages)
+        results[det] = r
+        for k, v in r.timings_s.items():
+            timings[k] += v
+    return FrameResult(int(frame), results, timings, tuple(messages))
+
+
+# -- captures ------------------------------------------------------------------------------
+
+_WORKER: dict = {}
+
+
+def _worker_init(root: str):
+    import numba
+
+    from opticnav.capture.reader import open_capture
+
+    numba.set_num_threads(1)
+    _WORKER["capture"] = open_capture(root)
+
+
+def _frame_task(args) -> FrameResult:
+    fid, options, rois, seed = args
+    cap = _WORKER["capture"]
+    images = {c: im for c in cap.cameras if (im := cap.read(fid, c)) is not None}
+    return process_frame(cap.rig, images, options=options, rois=rois,
+                         rng=np.random.default_rng([seed, fid]), frame=fid)
+
+
+def process_capture(capture, *, options: SkinOptions = SkinOptions(),
+                    frames: Sequence[int] | None = None, jobs: int = 1, seed: int = 0,
+                    use_rois: bool = True,
+                    progress: Callable[[int, int], None] | None = None) -> list[FrameResult]:
+    """Run ``process_frame`` on the frames of an opened capture (``capture.reader.Capture``).
+
+    ``frames``: frame indices (default all); ``jobs`` > 1 runs frames in a process pool
+    (each worker reads its own frames; numba limited to one thread per worker). Each
+    frame's MSAC uses ``default_rng([seed, frame])`` so results do not depend on ``jobs``.
+    ``progress(done, total)`` is called after each frame.
+    """
+    if capture.rig is None:
+        raise InputError("capture has no rig.yaml: the skin pipeline needs a calibrated rig",
+                         path=capture.root)
+    fids = list(capture.frame_ids) if frames is None else [int(f) for f in frames]
+    missing = [f for f in fids if f not in capture.frame_ids]
+    if missing:
+        raise InputError(f"no frame(s) {missing[:5]} in the capture (it has "
+                         f"{len(capture)} frames)", path=capture.root, field="frames")
+    if not isinstance(jobs, int) or jobs < 1:
+        raise ValueError(f"jobs: expected an integer >= 1, got {jobs!r}")
+    rois = dict(capture.rois) if use_rois else None
+    out: list[FrameResult] = []
+    if jobs == 1 or len(fids) <= 1:
+        for i, fid in enumerate(fids):
+            images = {c: im for c in capture.cameras if (im := capture.read(fid, c)) is not None}
+            out.append(process_frame(capture.rig, images, options=options, rois=rois,
+                                     rng=np.random.default_rng([seed, fid]), frame=fid))
+            if progress:
+                progress(i + 1, len(fids))
+        return out
+    import concurrent.futures as cf
+    import multiprocessing as mp
+
+    ctx = mp.get_context("spawn")
+    with cf.ProcessPoolExecutor(max_workers=jobs, mp_context=ctx, initializer=_worker_init,
+                                initargs=(str(capture.root),)) as ex:
+        tasks = [(fid, options, rois, seed) for fid in fids]
+        for i, r in enumerate(ex.map(_frame_task, tasks)):
+            out.append(r)
+            if progress:
+                progress(i + 1, len(fids))
+    return out

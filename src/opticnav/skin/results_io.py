@@ -1,0 +1,123 @@
+"""``features.csv`` (``shared/capture-format.md``): write it from pipeline results, read it back.
+
+Columns, exactly and in this order: ``frame, pair, detector, x_mm, y_mm, z_mm,
+triangulation_error_mm, inlier, u_a, v_a, u_b, v_b`` (``pair`` = ``camA|camB``; ``inlier``
+1/0; u, v in the RAW images). Written atomically; with no features the file holds the
+header only (an empty but valid table). Floats are written with repr precision, so
+reading back gives the same numbers.
+"""
+
+from __future__ import annotations
+
+import csv
+import math
+from collections.abc import Iterable
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from opticnav.errors import InputError
+from opticnav.io.atomic import write_csv
+
+__all__ = ["FEATURES_COLUMNS", "FeatureTable", "feature_rows", "write_features",
+           "read_features"]
+
+FEATURES_COLUMNS = ("frame", "pair", "detector", "x_mm", "y_mm", "z_mm",
+                    "triangulation_error_mm", "inlier", "u_a", "v_a", "u_b", "v_b")
+
+
+@dataclass(frozen=True, eq=False)
+class FeatureTable:
+    """features.csv as columns: frame (N,) int, pair (N,) str, detector (N,) str,
+    xyz_mm (N, 3), triangulation_error_mm (N,), inlier (N,) bool, px_a (N, 2), px_b (N, 2)."""
+
+    frame: np.ndarray
+    pair: np.ndarray
+    detector: np.ndarray
+    xyz_mm: np.ndarray
+    triangulation_error_mm: np.ndarray
+    inlier: np.ndarray
+    px_a: np.ndarray
+    px_b: np.ndarray
+
+    def __len__(self) -> int:
+        return len(self.frame)
+
+    def select(self, mask) -> FeatureTable:
+        m = np.asarray(mask)
+        return FeatureTable(self.frame[m], self.pair[m], self.detector[m], self.xyz_mm[m],
+                            self.triangulation_error_mm[m], self.inlier[m], self.px_a[m],
+                            self.px_b[m])
+
+
+def feature_rows(results: Iterable) -> Iterable[list]:
+    """Rows of features.csv from ``FrameResult`` objects (frame, detector, pair order)."""
+    for fr in results:
+        for det, dr in fr.detectors.items():
+            for pr in dr.pairs:
+                name = pr.name
+                for k in range(len(pr)):
+                    x, y, z = (float(v) for v in pr.points[k])
+                    yield [int(fr.frame), name, det, x, y, z, float(pr.error_mm[k]),
+                           int(bool(pr.inlier[k])), float(pr.px_a[k, 0]),
+                           float(pr.px_a[k, 1]), float(pr.px_b[k, 0]), float(pr.px_b[k, 1])]
+
+
+def write_features(path: str | Path, results: Iterable) -> int:
+    """Write features.csv atomically from ``FrameResult`` objects; returns the row count."""
+    rows = list(feature_rows(results))
+    write_csv(path, FEATURES_COLUMNS, rows)
+    return len(rows)
+
+
+def _float(s: str, path, line: int, col: str) -> float:
+    try:
+        v = float(s)
+    except ValueError:
+        raise InputError(f"line {line}: {s!r} is not a number", path=path, field=col) from None
+    if not math.isfinite(v):
+        raise InputError(f"line {line}: {s!r} is not finite", path=path, field=col)
+    return v
+
+
+def read_features(path: str | Path) -> FeatureTable:
+    """Read features.csv (extra columns after the contract's are allowed and ignored)."""
+    path = Path(path)
+    try:
+        f = open(path, newline="", encoding="utf-8")
+    except OSError as e:
+        raise InputError(f"cannot read ({e.strerror})", path=path) from None
+    with f:
+        reader = csv.reader(f)
+        header = next(reader, None)
+        if header is None or tuple(header[:len(FEATURES_COLUMNS)]) != FEATURES_COLUMNS:
+            raise InputError(f"expected the header {','.join(FEATURES_COLUMNS)}, got "
+                             f"{','.join(header or [])!r}", path=path)
+        frame, pair, det, num, inl = [], [], [], [], []
+        for line, row in enumerate(reader, start=2):
+            if not row:
+                continue
+            if len(row) < len(FEATURES_COLUMNS):
+                raise InputError(f"line {line}: expected {len(FEATURES_COLUMNS)} columns, got "
+                                 f"{len(row)}", path=path)
+            try:
+                frame.append(int(row[0]))
+            except ValueError:
+                raise InputError(f"line {line}: {row[0]!r} is not an integer", path=path,
+                                 field="frame") from None
+            if row[1].count("|") != 1:
+                raise InputError(f"line {line}: pair {row[1]!r} is not camA|camB", path=path,
+                                 field="pair")
+            pair.append(row[1])
+            det.append(row[2])
+            if row[7] not in ("0", "1"):
+                raise InputError(f"line {line}: inlier {row[7]!r} is not 0 or 1", path=path,
+                                 field="inlier")
+            inl.append(row[7] == "1")
+            num.append([_float(row[i], path, line, FEATURES_COLUMNS[i])
+                        for i in (3, 4, 5, 6, 8, 9, 10, 11)])
+    a = np.asarray(num, np.float64).reshape(-1, 8)
+    return FeatureTable(np.asarray(frame, np.int64), np.asarray(pair, dtype=str),
+                        np.asarray(det, dtype=str), a[:, 0:3], a[:, 3],
+                        np.asarray(inl, bool), a[:, 4:6], a[:, 6:8])
