@@ -15,7 +15,7 @@ import numpy as np
 from opticnav.features.surf import SurfOptions, detect_and_describe_surf
 
 
-def skin_like(rng: np.random.Generator, h: int, w: int, *, spots_per_px: float = 1 / 150,
+def skin_like(rng: np.random.Generator, h: int, w: int, *, spots_per_px: float = 1 / 2000,
               sigma_range=(1.0, 8.0), max_aspect: float = 2.5, noise: float = 2.0) -> np.ndarray:
     """Skin-like 8-bit texture: light background, dark elliptical spots (sigma 1-8 px),
     low-frequency shading and mild noise."""

@@ -24,7 +24,8 @@ def as_array(x, shape: tuple[int | None, ...], name: str, *, finite: bool = True
     a = np.asarray(x, dtype=np.float64)
     ok = a.ndim == len(shape) and all(s is None or s == d for s, d in zip(shape, a.shape))
     if not ok:
-        want = "(" + ", ".join("N" if s is None else str(s) for s in shape) + ")"
+        dims = ["N" if s is None else str(s) for s in shape]
+        want = f"({dims[0]},)" if len(dims) == 1 else "(" + ", ".join(dims) + ")"
         raise ValueError(f"{name}: expected shape {want}, got {a.shape}")
     if finite and not np.all(np.isfinite(a)):
         raise ValueError(f"{name}: contains NaN or infinite values")

@@ -69,6 +69,10 @@ class Camera:
             raise ValueError("Camera.K: focal lengths must be positive")
         if not np.allclose(K[2], [0, 0, 1]) or K[1, 0] != 0:
             raise ValueError("Camera.K: must be upper-triangular with last row [0, 0, 1]")
+        if abs(K[0, 1]) > 1e-9 * K[0, 0]:
+            # cv2.projectPoints and cv2.initUndistortRectifyMap ignore the skew, so a
+            # skewed K would make project() and undistort_image() disagree by pixels.
+            raise ValueError("Camera.K: skew K[0, 1] must be 0 (OpenCV's camera model)")
         d = as_array(np.asarray(self.dist, dtype=np.float64).reshape(-1), (5,), "Camera.dist")
         object.__setattr__(self, "K", K)
         object.__setattr__(self, "dist", d.copy())

@@ -103,8 +103,10 @@ def load_rig(path: str | Path) -> Rig:
         raise InputError("rig file not found", path=path)
     try:
         fs = cv2.FileStorage(str(path), cv2.FILE_STORAGE_READ)
-    except cv2.error as e:
-        raise InputError(f"not a readable OpenCV YAML file ({e.err})", path=path) from None
+    except (cv2.error, SystemError) as e:
+        # OpenCV 5's binding raises SystemError (caused by cv2.error) on a parse failure
+        err = getattr(e, "err", None) or getattr(e.__cause__, "err", None) or str(e)
+        raise InputError(f"not a readable OpenCV YAML file ({err})", path=path) from None
     if not fs.isOpened():
         raise InputError("not a readable OpenCV YAML file", path=path)
     try:

@@ -27,11 +27,11 @@ Corner refinement (``DetectorOptions.refine``):
 
 from __future__ import annotations
 
-import warnings
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 import cv2
+import numba
 import numpy as np
 
 from opticnav._checks import as_gray_image
@@ -215,6 +215,72 @@ class MarkerDetector:
 
 # -- edge-line refinement ---------------------------------------------------------
 
+@numba.njit(cache=True)
+def _undistort_serial(xyd: np.ndarray, dist: np.ndarray) -> np.ndarray:  # pragma: no cover
+    """Newton inverse of the distortion model per point (serial; NaN where it fails)."""
+    k1, k2, p1, p2, k3 = dist[0], dist[1], dist[2], dist[3], dist[4]
+    n = xyd.shape[0]
+    out = np.empty((n, 2))
+    for i in range(n):
+        xd = xyd[i, 0]
+        yd = xyd[i, 1]
+        x = xd
+        y = yd
+        ok = False
+        for _ in range(50):
+            r2 = x * x + y * y
+            radial = 1 + r2 * (k1 + r2 * (k2 + r2 * k3))
+            dr = 2 * k1 + r2 * (4 * k2 + 6 * k3 * r2)
+            fx = x * radial + 2 * p1 * x * y + p2 * (r2 + 2 * x * x) - xd
+            fy = y * radial + p1 * (r2 + 2 * y * y) + 2 * p2 * x * y - yd
+            a = radial + dr * x * x + 2 * p1 * y + 6 * p2 * x
+            b = dr * x * y + 2 * p1 * x + 2 * p2 * y
+            d = radial + dr * y * y + 6 * p1 * y + 2 * p2 * x
+            det = a * d - b * b
+            if det == 0.0 or not np.isfinite(det):
+                break
+            sx = (d * fx - b * fy) / det
+            sy = (a * fy - b * fx) / det
+            x -= sx
+            y -= sy
+            if abs(sx) + abs(sy) < 1e-15:
+                ok = True
+                break
+        if ok and a > 0:
+            out[i, 0] = x
+            out[i, 1] = y
+        else:
+            out[i, 0] = np.nan
+            out[i, 1] = np.nan
+    return out
+
+
+def normalize_pixels(camera: Camera, pixels) -> np.ndarray:
+    """Raw pixels (N, 2) -> ideal normalized coordinates, like ``Camera.normalize``.
+
+    Serial numba Newton: for the few points of a marker this avoids the thread
+    start-up of the parallel kernel (which is slow next to OpenCV's thread pool).
+    """
+    xy = camera.pixels_to_distorted_normalized(np.asarray(pixels, dtype=np.float64))
+    if not np.any(camera.dist):
+        return xy
+    return _undistort_serial(np.ascontiguousarray(xy), camera.dist)
+
+
+def undistort_pixels(camera: Camera, pixels) -> np.ndarray:
+    """Raw pixels (N, 2) -> ideal pinhole pixels with the same K (``Camera.undistort_points``)."""
+    return camera.normalized_to_pixels(normalize_pixels(camera, pixels))
+
+
+def _row_median(a: np.ndarray) -> np.ndarray:
+    """Median of the finite values of each row of (M, K) (NaN for a row without any)."""
+    srt = np.sort(np.where(np.isfinite(a), a, np.inf), axis=1)
+    k = np.sum(np.isfinite(a), axis=1)
+    lo = np.take_along_axis(srt, np.maximum((k - 1) // 2, 0)[:, None], axis=1)[:, 0]
+    hi = np.take_along_axis(srt, np.maximum(k // 2, 0)[:, None], axis=1)[:, 0]
+    return np.where(k > 0, 0.5 * (lo + hi), np.nan)
+
+
 def _outward_normals(q: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """For quads (N, 4, 2): side starts (N, 4, 2), side vectors (N, 4, 2), unit outward normals."""
     a = q
@@ -264,8 +330,8 @@ def _edge_points(gray_f: np.ndarray, q: np.ndarray, bits: int, options: EdgeFitO
     hi = np.empty((N, 4))
     for i in range(N):  # N is the number of markers: a handful
         pi = prof[i]
-        lo[i] = np.nanmedian(pi[:, :, in_mask[i]].reshape(4, -1), axis=1)
-        hi[i] = np.nanmedian(pi[:, :, out_mask[i]].reshape(4, -1), axis=1)
+        lo[i] = _row_median(pi[:, :, in_mask[i]].reshape(4, -1))
+        hi[i] = _row_median(pi[:, :, out_mask[i]].reshape(4, -1))
     mid = 0.5 * (lo + hi)
     contrast = hi - lo
     dv = prof - mid[:, :, None, None]  # (N, 4, S, L)
@@ -311,10 +377,7 @@ def _fit_lines(pts: np.ndarray, w: np.ndarray, outlier_sigma: float,
         nrm = vec[:, :, 0]  # smallest eigenvalue: the normal
         line = np.concatenate([nrm, -np.sum(nrm * c, axis=1, keepdims=True)], axis=1)
         dist = np.abs(np.einsum("msk,mk->ms", pts, nrm) + line[:, 2:3])
-        dd = np.where(w > 0, dist, np.nan)
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore", RuntimeWarning)  # all-NaN rows: no points
-            mad = 1.4826 * np.nanmedian(dd, axis=1)
+        mad = 1.4826 * _row_median(np.where(w > 0, dist, np.nan))
         thr = np.maximum(outlier_sigma * mad, 0.05)
         w = ((w > 0) & (dist <= thr[:, None])).astype(np.float64)
     cnt = w.sum(axis=1)
@@ -338,16 +401,26 @@ def refine_corners_edges(gray: np.ndarray, corners_px, *, bits: int = 4,
     N = len(q0)
     if N == 0:
         return q0.copy(), np.zeros(0), np.zeros(0, bool)
-    gray_f = img.astype(np.float32)
+    # sample a float crop around the markers only (not the whole image)
+    pad = 12.0 + (options.profile_half_px or 6.0)
+    lo = np.floor(np.nanmin(q0.reshape(-1, 2), axis=0) - pad).astype(int)
+    hi = np.ceil(np.nanmax(q0.reshape(-1, 2), axis=0) + pad).astype(int)
+    x0, y0 = max(lo[0], 0), max(lo[1], 0)
+    x1, y1 = min(hi[0] + 1, img.shape[1]), min(hi[1] + 1, img.shape[0])
+    if x1 - x0 < 2 or y1 - y0 < 2:
+        return q0.copy(), np.full(N, np.nan), np.zeros(N, bool)
+    gray_f = img[y0:y1, x0:x1].astype(np.float32)
+    offset = np.array([x0, y0], dtype=np.float64)
     q = q0.copy()
     S = int(options.samples_per_side)
     ok = np.ones(N, bool)
     rms = np.full(N, np.nan)
     for _ in range(int(options.passes)):
-        edge, good = _edge_points(gray_f, q, bits, options)  # (N, 4, S, 2)
+        edge, good = _edge_points(gray_f, q - offset, bits, options)  # (N, 4, S, 2)
+        edge = edge + offset
         flat = edge.reshape(-1, 2)
         if camera is not None:
-            und = camera.undistort_points(flat)
+            und = undistort_pixels(camera, flat)
             bad = ~np.all(np.isfinite(und), axis=1)
             und[bad] = 0.0
             pts = und.reshape(N, 4, S, 2)
@@ -389,3 +462,50 @@ def detections_by_id(dets: Sequence[MarkerDetection]) -> dict[int, MarkerDetecti
     for i in dup:
         del out[i]
     return out
+
+
+# -- synthetic images (tests, benchmarks) ------------------------------------------
+
+def render_marker_image(corners_px, size: tuple[int, int], *, marker_id: int = 0,
+                        dictionary: str = "DICT_4X4_50", dark: float = 30.0,
+                        bright: float = 220.0, blur_sigma_px: float = 0.7,
+                        noise_dn: float = 1.5, seed: int = 0, upsample: int = 8,
+                        pad_px: int = 40) -> np.ndarray:
+    """8-bit grey image (H, W) of a marker whose black square has the given raw corners.
+
+    A pinhole (undistorted) test image: the marker (white quiet zone of 4 modules
+    around it, white background elsewhere) is warped by the homography of its exact
+    corners (4, 2; TL, TR, BR, BL) at ``upsample`` x resolution, area-averaged
+    down, Gaussian-blurred and given Gaussian noise. Only a window around the
+    marker is rendered (fast at 1080p).
+    """
+    d = get_dictionary(dictionary)
+    bits = int(d.markerSize)
+    m = 40
+    side = (bits + 2) * m
+    pad = 4 * m
+    src = np.full((side + 2 * pad, side + 2 * pad), 255, np.uint8)
+    src[pad:pad + side, pad:pad + side] = cv2.aruco.generateImageMarker(d, int(marker_id), side)
+    s = np.array([[pad - 0.5, pad - 0.5], [pad + side - 0.5, pad - 0.5],
+                  [pad + side - 0.5, pad + side - 0.5], [pad - 0.5, pad + side - 0.5]])
+    c = np.asarray(corners_px, dtype=np.float64).reshape(4, 2)
+    W, H = int(size[0]), int(size[1])
+    x0 = max(int(np.floor(c[:, 0].min())) - pad_px, 0)
+    y0 = max(int(np.floor(c[:, 1].min())) - pad_px, 0)
+    x1 = min(int(np.ceil(c[:, 0].max())) + pad_px, W)
+    y1 = min(int(np.ceil(c[:, 1].max())) + pad_px, H)
+    up = int(upsample)
+    dst = (c - (x0, y0) + 0.5) * up - 0.5
+    Hm = cv2.getPerspectiveTransform(s.astype(np.float32), dst.astype(np.float32))
+    big = cv2.warpPerspective(src, Hm, ((x1 - x0) * up, (y1 - y0) * up), flags=cv2.INTER_LINEAR,
+                              borderMode=cv2.BORDER_CONSTANT, borderValue=255)
+    win = cv2.resize(big.astype(np.float32), (x1 - x0, y1 - y0),
+                     interpolation=cv2.INTER_AREA) / 255.0
+    img = np.ones((H, W), np.float32)
+    img[y0:y1, x0:x1] = win
+    img = dark + (bright - dark) * img
+    if blur_sigma_px > 0:
+        img = cv2.GaussianBlur(img, (0, 0), blur_sigma_px)
+    rng = np.random.default_rng(seed)
+    img = img + rng.normal(0.0, noise_dn, img.shape).astype(np.float32)
+    return np.clip(np.rint(img), 0, 255).astype(np.uint8)

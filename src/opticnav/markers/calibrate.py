@@ -62,7 +62,6 @@ from dataclasses import asdict, dataclass, field
 import cv2
 import numpy as np
 from scipy.optimize import least_squares
-from scipy.sparse import lil_matrix
 
 from opticnav.errors import InputError
 from opticnav.geometry.camera import Camera
@@ -325,23 +324,21 @@ def epipolar_errors(ca: Camera, cb: Camera, da: Sequence[Detection],
     t = T.t
     tx = np.array([[0, -t[2], t[1]], [t[2], 0, -t[0]], [-t[1], t[0], 0]])
     F = np.linalg.inv(cb.K).T @ tx @ T.R @ np.linalg.inv(ca.K)
-    out = []
+    pa, pb = [], []
     for a, b in zip(da, db):
         _, ia, ib = _common(a, b)
-        if len(ia) == 0:
-            continue
-        pa = ca.undistort_points(a.image_points[ia])
-        pb = cb.undistort_points(b.image_points[ib])
-        ha = np.concatenate([pa, np.ones((len(pa), 1))], axis=1)
-        hb = np.concatenate([pb, np.ones((len(pb), 1))], axis=1)
-        lb = ha @ F.T   # lines in b
-        la = hb @ F     # lines in a
-        db_ = np.abs(np.sum(lb * hb, axis=1)) / np.hypot(lb[:, 0], lb[:, 1])
-        da_ = np.abs(np.sum(la * ha, axis=1)) / np.hypot(la[:, 0], la[:, 1])
-        out.append(0.5 * (da_ + db_))
-    if not out:
+        pa.append(a.image_points[ia])
+        pb.append(b.image_points[ib])
+    if not pa or not sum(len(p) for p in pa):
         return np.zeros(0)
-    e = np.concatenate(out)
+    ha = np.concatenate([ca.undistort_points(np.concatenate(pa)), np.ones((sum(map(len, pa)), 1))],
+                        axis=1)
+    hb = np.concatenate([cb.undistort_points(np.concatenate(pb)), np.ones((len(ha), 1))], axis=1)
+    lb = ha @ F.T   # epipolar lines in b
+    la = hb @ F     # epipolar lines in a
+    db_ = np.abs(np.sum(lb * hb, axis=1)) / np.hypot(lb[:, 0], lb[:, 1])
+    da_ = np.abs(np.sum(la * ha, axis=1)) / np.hypot(la[:, 0], la[:, 1])
+    e = 0.5 * (da_ + db_)
     return e[np.isfinite(e)]
 
 
@@ -407,20 +404,34 @@ def _bundle_adjust(cams: list[Camera], frames: list[int], views, options: Calibr
         return np.concatenate(out)
 
     n_par = n_ext + n_pose + n_in * n
-    n_res = sum(2 * len(d) for _, _, d in obs)
-    S = lil_matrix((n_res, n_par), dtype=np.int8)
-    r0 = 0
-    for ci, fi, d in obs:
-        r1 = r0 + 2 * len(d)
-        if ci > 0:
-            S[r0:r1, 6 * (ci - 1):6 * ci] = 1
-        S[r0:r1, n_ext + 6 * fi:n_ext + 6 * fi + 6] = 1
-        if n_in:
-            S[r0:r1, n_ext + n_pose + n_in * ci:n_ext + n_pose + n_in * (ci + 1)] = 1
-        r0 = r1
-    x0 = pack()
-    sol = least_squares(residuals, x0, jac_sparsity=S.tocsr(), method="trf", x_scale="jac",
-                        max_nfev=50 * options.max_iterations, xtol=1e-12, ftol=1e-12)
+
+    def jacobian(x):
+        """Analytic: projectPoints' derivatives chained through composeRT's."""
+        ext, ps, Ks, ds = unpack(x)
+        rows = []
+        for ci, fi, d in obs:
+            c = cv2.composeRT(ps[fi][:3], ps[fi][3:], ext[ci][:3], ext[ci][3:])
+            rv, tv, dr3dr1, dr3dt1, dr3dr2, dr3dt2, dt3dr1, dt3dt1, dt3dr2, dt3dt2 = c
+            _, J = cv2.projectPoints(d.object_points.reshape(-1, 1, 3), rv, tv, Ks[ci], ds[ci])
+            Jr, Jt = J[:, 0:3], J[:, 3:6]
+            block = np.zeros((J.shape[0], n_par))
+            o = n_ext + 6 * fi
+            block[:, o:o + 3] = Jr @ dr3dr1 + Jt @ dt3dr1
+            block[:, o + 3:o + 6] = Jr @ dr3dt1 + Jt @ dt3dt1
+            if ci > 0:
+                o = 6 * (ci - 1)
+                block[:, o:o + 3] = Jr @ dr3dr2 + Jt @ dt3dr2
+                block[:, o + 3:o + 6] = Jr @ dr3dt2 + Jt @ dt3dt2
+            if n_in:
+                o = n_ext + n_pose + n_in * ci
+                block[:, o:o + 2] = J[:, 6:8]      # fx, fy
+                block[:, o + 2:o + 4] = J[:, 8:10]  # cx, cy
+                block[:, o + 4:o + n_in] = J[:, 10:10 + n_in - 4]
+            rows.append(block)
+        return np.concatenate(rows)
+
+    sol = least_squares(residuals, pack(), jac=jacobian, method="lm", x_scale="jac",
+                        max_nfev=options.max_iterations, xtol=1e-10, ftol=1e-12)
     ext, _ps, Ks, ds = unpack(sol.x)
     out = []
     for ci, c in enumerate(cams):

@@ -61,7 +61,13 @@ from opticnav.geometry.triangulation import (
     triangulate_midpoint,
     triangulate_points,
 )
-from opticnav.markers.aruco import DetectorOptions, MarkerDetection, MarkerDetector
+from opticnav.markers.aruco import (
+    DetectorOptions,
+    MarkerDetection,
+    MarkerDetector,
+    normalize_pixels,
+    undistort_pixels,
+)
 
 METHODS = ("triangulate", "refine", "pnp", "disparity")
 COLOUR_SPACES = ("rgb", "hsv", "hls")
@@ -296,7 +302,9 @@ def refine_pose(cameras: Sequence[Camera], corners_px: Sequence[np.ndarray],
         cn = float(rn @ rn) if np.all(np.isfinite(rn)) else np.inf
         if cn <= cost:
             R, t, r, J = Rn, tn, rn, Jn
-            small = cost - cn <= 1e-14 * max(cost, 1e-30) or np.linalg.norm(step) < 1e-10
+            # converged: rotation step < 1e-8 rad and translation step < 1e-6 mm
+            small = (np.linalg.norm(step[:3]) < 1e-8 and np.linalg.norm(step[3:]) < 1e-6) \
+                or cost - cn <= 1e-12 * max(cost, 1e-30)
             cost = cn
             lam = max(lam / 10, 1e-12)
             if small:
@@ -322,15 +330,23 @@ def pnp_pose(camera: Camera, corners_px: np.ndarray, model_mm: np.ndarray) -> Ca
     return CameraPose(camera.name, world_from_marker, _rms(res))
 
 
+def _rays(camera: Camera, pixels: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """World rays (origins, unit directions) through raw pixels, like ``Camera.rays``."""
+    xy = normalize_pixels(camera, pixels)
+    d = np.concatenate([xy, np.ones((len(xy), 1))], axis=1)
+    d = (d / np.linalg.norm(d, axis=1, keepdims=True)) @ camera.cam_from_world.R
+    return np.broadcast_to(camera.center_world, d.shape).copy(), d
+
+
 def triangulate_corners(cameras: Sequence[Camera], corners_px: Sequence[np.ndarray],
                         ) -> tuple[np.ndarray, float]:
     """Corners (4, 3) world mm and triangulation error (mm, RMS of ray gaps, mean over pairs)."""
     gaps = []
     mids = []
+    rays = [_rays(c, p) for c, p in zip(cameras, corners_px)]
     for i in range(len(cameras)):
         for j in range(i + 1, len(cameras)):
-            oa, da = cameras[i].rays(corners_px[i])
-            ob, db = cameras[j].rays(corners_px[j])
+            (oa, da), (ob, db) = rays[i], rays[j]
             m = triangulate_midpoint(oa, da, ob, db)
             gaps.append(float(np.sqrt(np.mean(m.error_mm**2))))
             mids.append(m.points)
@@ -358,10 +374,15 @@ def rectify_pair(cam_a: Camera, cam_b: Camera):
         return None
 
 
+def _apply_h(H: np.ndarray, p: np.ndarray) -> np.ndarray:
+    h = p @ H[:, :2].T + H[:, 2]
+    return h[:, :2] / h[:, 2:3]
+
+
 def disparity_corners(rect, corners_a: np.ndarray, corners_b: np.ndarray) -> np.ndarray:
     """The thesis' disparity triangulation of (4, 2) raw corners -> (4, 3) world mm."""
-    ra = rect.to_rectified(corners_a, "a")
-    rb = rect.to_rectified(corners_b, "b")
+    ra = _apply_h(rect.H_a, undistort_pixels(rect.cam_a, corners_a))
+    rb = _apply_h(rect.H_b, undistort_pixels(rect.cam_b, corners_b))
     return rect.triangulate_rectified(ra, rb)
 
 

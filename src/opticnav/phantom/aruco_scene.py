@@ -201,9 +201,13 @@ class Backdrop:
             shade += a * np.sin(ku * uv[:, 0] + kv * uv[:, 1] + ph)
         out = np.empty((len(uv), 3))
         out[:] = self.base_bgr
-        for c, r, col in zip(self.disc_uv_mm, self.disc_radius_mm, self.disc_bgr):
-            m = (uv[:, 0] - c[0]) ** 2 + (uv[:, 1] - c[1]) ** 2 <= r * r
-            out[m] = col
+        if len(uv):
+            lo, hi = uv.min(axis=0), uv.max(axis=0)
+            c, r = self.disc_uv_mm, self.disc_radius_mm
+            near = np.all((c + r[:, None] >= lo) & (c - r[:, None] <= hi), axis=1)
+            for k in np.flatnonzero(near):  # later discs lie on top of earlier ones
+                m = (uv[:, 0] - c[k, 0]) ** 2 + (uv[:, 1] - c[k, 1]) ** 2 <= r[k] ** 2
+                out[m] = self.disc_bgr[k]
         return out * shade[:, None]
 
 
@@ -403,9 +407,14 @@ def render_scene_radiance(camera: Camera, scene: PlanarScene, exposure: Exposure
 
 
 def render_scene(camera: Camera, scene: PlanarScene, exposure: Exposure, *,
-                 background: np.ndarray, options: SensorOptions,
-                 rng: np.random.Generator) -> np.ndarray:
-    """8-bit image (grey or BGR) of the scene through the sensor model."""
+                 background: np.ndarray, options: SensorOptions, rng: np.random.Generator,
+                 supersample: int | None = None) -> np.ndarray:
+    """8-bit image (grey or BGR) of the scene through the sensor model.
+
+    ``supersample`` (default ``options.supersample``) is the supersampling of the
+    object's window; the background was rendered with its own.
+    """
+    ss = options.supersample if supersample is None else int(supersample)
     rad = render_scene_radiance(camera, scene, exposure, background=background,
-                                supersample=options.supersample)
+                                supersample=ss)
     return sensor(rad, options=options, rng=rng)

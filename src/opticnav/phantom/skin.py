@@ -33,6 +33,7 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import numba
 import numpy as np
 
 from opticnav.errors import InputError
@@ -41,7 +42,7 @@ from opticnav.geometry.rig import Rig, save_rig
 from opticnav.geometry.rigid import Rigid3
 from opticnav.io.atomic import write_csv, write_image, write_json
 from opticnav.phantom.render import SensorOptions, render
-from opticnav.phantom.skin_texture import SkinTexture
+from opticnav.phantom.skin_texture import SkinTexture, albedo_point
 from opticnav.phantom.surfaces import Cylinder, Plane
 
 FULL_WIDTH_PX = 2592
@@ -247,38 +248,91 @@ class SkinScene:
         return self.texture.features.uv_mm * np.array([k, 1.0])
 
     def shader(self, camera: Camera):
-        """``shade(origin, dirs, rows)`` for ``camera`` (render.Shade)."""
+        """``shade(origin, dirs, rows)`` for ``camera`` (render.Shade).
+
+        One fused numba kernel per band: ray-surface intersection, surface coordinates,
+        footprint, irradiance and albedo (same formulas as ``surfaces.py``).
+        """
         surf = self.surface
         k = _stretch(self.options, surf)
-        tex = self.texture
-        marker_uv = self.marker_uv_frame()
-        s = self.options.supersample
-        alpha = 1.0 / (camera.focal_px * s)  # angular size of a sub-pixel ray (rad)
+        targs = self.texture.kernel_args(marker_uv_mm=self.marker_uv_frame())
+        alpha = 1.0 / (camera.focal_px * self.options.supersample)  # sub-pixel ray (rad)
+        if isinstance(surf, Plane):
+            stype = 0
+            geo = np.concatenate([surf.point_mm, surf.normal, surf.u_axis, surf.v_axis])
+        else:
+            stype = 1
+            b = np.cross(surf.axis_dir, surf.ref)
+            geo = np.concatenate([surf.axis_point_mm, surf.axis_dir, surf.ref, b,
+                                  [surf.radius_mm]])
         light = np.zeros(3)  # diffuse light at the detector centre
-        d_ref = self.options.distance_mm
+        d_ref = float(self.options.distance_mm)
 
         def shade(origin, dirs, rows):
-            t = surf.intersect(origin, dirs)
-            hit = np.isfinite(t)
-            out = np.full(len(dirs), BACKGROUND_RADIANCE, np.float32)
-            if not hit.any():
-                return out
-            d = dirs[hit]
-            th = t[hit]
-            p = origin + th[:, None] * d
-            uv = surf.uv(p)
-            n = surf.normal_at(p)
-            cos_view = np.abs(np.einsum("ij,ij->i", d, n))
-            foot = th * alpha / np.sqrt(np.maximum(cos_view, 0.05))
-            lv = light - p
-            dist = np.sqrt(np.einsum("ij,ij->i", lv, lv))
-            irr = np.maximum(np.einsum("ij,ij->i", lv, n) / dist, 0.0) * (d_ref / dist) ** 2
-            alb = tex.albedo_split(uv[:, 0] / k, uv[:, 1], uv[:, 0], uv[:, 1], foot,
-                                   marker_uv_mm=marker_uv)
-            out[hit] = alb * irr
-            return out
+            return _shade_kernel(np.ascontiguousarray(origin, np.float64),
+                                 np.ascontiguousarray(dirs, np.float64), stype, geo, alpha,
+                                 light, d_ref, k, BACKGROUND_RADIANCE, targs)
 
         return shade
+
+
+@numba.njit(cache=True, parallel=True, fastmath=False)
+def _shade_kernel(origin, dirs, stype, geo, alpha, light, d_ref, k_stretch, background, T):
+    n = dirs.shape[0]
+    out = np.empty(n, np.float32)
+    ox, oy, oz = origin[0], origin[1], origin[2]
+    for i in numba.prange(n):
+        dx, dy, dz = dirs[i, 0], dirs[i, 1], dirs[i, 2]
+        t = np.nan
+        u = 0.0
+        v = 0.0
+        nx = ny = nz = 0.0
+        px = py = pz = 0.0
+        if stype == 0:
+            denom = dx * geo[3] + dy * geo[4] + dz * geo[5]
+            if denom != 0.0:
+                t = ((geo[0] - ox) * geo[3] + (geo[1] - oy) * geo[4]
+                     + (geo[2] - oz) * geo[5]) / denom
+            if t > 0:
+                px, py, pz = ox + t * dx, oy + t * dy, oz + t * dz
+                qx, qy, qz = px - geo[0], py - geo[1], pz - geo[2]
+                u = qx * geo[6] + qy * geo[7] + qz * geo[8]
+                v = qx * geo[9] + qy * geo[10] + qz * geo[11]
+                nx, ny, nz = geo[3], geo[4], geo[5]
+        else:
+            ax, ay, az = geo[3], geo[4], geo[5]
+            radius = geo[12]
+            qx, qy, qz = ox - geo[0], oy - geo[1], oz - geo[2]
+            qa = qx * ax + qy * ay + qz * az
+            opx, opy, opz = qx - qa * ax, qy - qa * ay, qz - qa * az
+            da = dx * ax + dy * ay + dz * az
+            dpx, dpy, dpz = dx - da * ax, dy - da * ay, dz - da * az
+            A = dpx * dpx + dpy * dpy + dpz * dpz
+            B = 2.0 * (dpx * opx + dpy * opy + dpz * opz)
+            C = opx * opx + opy * opy + opz * opz - radius * radius
+            disc = B * B - 4.0 * A * C
+            if disc >= 0.0 and A > 0.0:
+                t = (-B - np.sqrt(disc)) / (2.0 * A)
+            if t > 0:
+                px, py, pz = ox + t * dx, oy + t * dy, oz + t * dz
+                qx, qy, qz = px - geo[0], py - geo[1], pz - geo[2]
+                v = qx * ax + qy * ay + qz * az
+                rx, ry, rz = qx - v * ax, qy - v * ay, qz - v * az
+                ang = np.arctan2(rx * geo[9] + ry * geo[10] + rz * geo[11],
+                                 rx * geo[6] + ry * geo[7] + rz * geo[8])
+                u = ang * radius
+                rn = np.sqrt(rx * rx + ry * ry + rz * rz)
+                nx, ny, nz = rx / rn, ry / rn, rz / rn
+        if not t > 0:
+            out[i] = background
+            continue
+        cos_view = abs(dx * nx + dy * ny + dz * nz)
+        foot = t * alpha / np.sqrt(max(cos_view, 0.05))
+        lx, ly, lz = light[0] - px, light[1] - py, light[2] - pz
+        dist = np.sqrt(lx * lx + ly * ly + lz * lz)
+        irr = max((lx * nx + ly * ny + lz * nz) / dist, 0.0) * (d_ref / dist) ** 2
+        out[i] = albedo_point(u / k_stretch, v, u, v, foot, T) * irr
+    return out
 
 
 def _render_one(args):
@@ -407,3 +461,71 @@ def make_skin_phantom(out_dir: str | Path, *, seed: int,
     write_text_json = {"seed": int(seed), "options": options.to_json(), "summary": summary}
     write_json(gt / "phantom.json", json.loads(json.dumps(write_text_json, default=str)))
     return summary
+
+
+# -- verification helpers (tests, benchmarks) ------------------------------------------------
+
+def marker_image_centroid_px(camera: Camera, surface, uv_mm, diameter_mm: float,
+                             n_boundary: int = 720) -> np.ndarray:
+    """Exact centroid (2,) of the image region of a uniform disc on ``surface``.
+
+    The disc (centre ``uv_mm`` in the surface's coordinates, geodesic radius
+    ``diameter_mm / 2``) is traced along its boundary, projected through ``camera``
+    (distortion included) and the area centroid of the image polygon returned. Unlike
+    the projection of the centre, this includes the perspective shift of the centroid.
+    """
+    th = np.linspace(0, 2 * np.pi, n_boundary, endpoint=False)
+    r = 0.5 * diameter_mm
+    uv = np.asarray(uv_mm, float) + r * np.stack([np.cos(th), np.sin(th)], axis=1)
+    px = camera.project(surface.point_at(uv))
+    x, y = px[:, 0], px[:, 1]
+    x1, y1 = np.roll(x, -1), np.roll(y, -1)
+    cross = x * y1 - x1 * y
+    area = 0.5 * cross.sum()
+    return np.array([((x + x1) * cross).sum(), ((y + y1) * cross).sum()]) / (6 * area)
+
+
+def measure_bright_disc_px(image: np.ndarray, guess_px, radius_px: float) -> np.ndarray | None:
+    """Intensity-weighted centroid (2,) of the bright blob nearest ``guess_px``.
+
+    Local background = a plane fitted to an annulus around the blob (skin tone and
+    shading gradients); threshold halfway to the blob's level; the connected component
+    at the guess, dilated by 3 px to take in the blurred edge, weighted by
+    (intensity - background plane). None if nothing bright is found.
+    """
+    import cv2
+
+    img = np.asarray(image, np.float64)
+    h, w = img.shape
+    half = int(np.ceil(1.6 * radius_px + 6))
+    gx, gy = int(round(guess_px[0])), int(round(guess_px[1]))
+    x0, x1 = max(0, gx - half), min(w, gx + half + 1)
+    y0, y1 = max(0, gy - half), min(h, gy + half + 1)
+    if x1 - x0 < 5 or y1 - y0 < 5:
+        return None
+    roi = img[y0:y1, x0:x1]
+    yy, xx = np.mgrid[y0:y1, x0:x1]
+    rr = np.hypot(xx - guess_px[0], yy - guess_px[1])
+    in_ring = (rr > 1.3 * radius_px + 2) & (rr < 1.6 * radius_px + 5)
+    ring = roi[in_ring]
+    core = roi[rr < 0.6 * radius_px]
+    if ring.size < 8 or core.size < 1:
+        return None
+    A = np.stack([np.ones(ring.size), xx[in_ring] - guess_px[0], yy[in_ring] - guess_px[1]], 1)
+    coef = np.linalg.lstsq(A, ring, rcond=None)[0]
+    plane = coef[0] + coef[1] * (xx - guess_px[0]) + coef[2] * (yy - guess_px[1])
+    bg = float(coef[0])
+    peak = float(np.percentile(core, 90))
+    if peak - bg < 20:
+        return None
+    mask = (roi > 0.5 * (bg + peak)).astype(np.uint8)
+    n, lab = cv2.connectedComponents(mask, connectivity=8)
+    cand = lab[rr < 0.6 * radius_px]
+    cand = cand[cand > 0]
+    if cand.size == 0:
+        return None
+    comp = (lab == np.bincount(cand).argmax()).astype(np.uint8)
+    comp = cv2.dilate(comp, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (7, 7))).astype(bool)
+    wgt = np.where(comp, roi - plane, 0.0)
+    s = wgt.sum()
+    return np.array([(wgt * xx).sum() / s, (wgt * yy).sum() / s])

@@ -2,7 +2,7 @@
 
 The albedo of the skin patch is the product of
 
-* a smooth low-frequency tone (wavelengths >= ~20 mm, a few per cent),
+* a smooth low-frequency tone (wavelengths >= ~30 mm, a few per cent),
 * a pre-rasterized fine background texture (pores, furrows: band-limited noise with
   its energy at 0.2-1.3 mm wavelengths and almost none at mole scale, 1-8 mm, so
   that the background itself makes no mole-like blobs but plenty of weak texture),
@@ -105,8 +105,8 @@ def _fine_weight(f: np.ndarray) -> np.ndarray:
 
 
 def _tone_weight(f: np.ndarray) -> np.ndarray:
-    """Low-frequency tone: wavelengths beyond ~20 mm."""
-    return np.exp(-0.5 * (f / 0.03) ** 2) * (f > 0)
+    """Low-frequency tone: wavelengths beyond ~30 mm."""
+    return np.exp(-0.5 * (f / 0.02) ** 2) * (f > 0)
 
 
 @dataclass(frozen=True)
@@ -138,7 +138,7 @@ class SkinTexture:
     @staticmethod
     def generate(patch_mm, *, n_features: int, n_markers: int, rng: np.random.Generator,
                  marker_diameter_mm=(8.0, 12.0), texel_mm: float = 0.05,
-                 fine_std: float = 0.035, tone_std: float = 0.05,
+                 fine_std: float = 0.035, tone_std: float = 0.04,
                  marker_separation_mm: float = 30.0) -> SkinTexture:
         """Random skin patch with ``n_features`` moles/spots and ``n_markers`` markers."""
         u0, u1, v0, v1 = (float(x) for x in patch_mm)
@@ -202,29 +202,38 @@ class SkinTexture:
         On a stretching surface (breathing cylinder) the skin is evaluated in material
         coordinates while the rigid stickers use the surface's current coordinates.
         """
+        return _albedo_kernel(
+            np.ascontiguousarray(u_mm, np.float64), np.ascontiguousarray(v_mm, np.float64),
+            np.ascontiguousarray(mu_mm, np.float64), np.ascontiguousarray(mv_mm, np.float64),
+            np.ascontiguousarray(footprint_mm, np.float64),
+            self.kernel_args(markers=markers, marker_uv_mm=marker_uv_mm))
+
+    def kernel_args(self, *, markers: bool = True, marker_uv_mm: np.ndarray | None = None
+                    ) -> tuple:
+        """The texture as a tuple for the numba function ``albedo_point``."""
         f = self.features
         m_uv = self.markers.uv_mm if marker_uv_mm is None else np.asarray(marker_uv_mm, float)
         m_r = 0.5 * self.markers.diameter_mm
         if not markers:
             m_uv = np.zeros((0, 2))
             m_r = np.zeros(0)
-        ca, sa = np.cos(f.angle_rad), np.sin(f.angle_rad)
-        return _albedo_kernel(
-            np.ascontiguousarray(u_mm, np.float64), np.ascontiguousarray(v_mm, np.float64),
-            np.ascontiguousarray(mu_mm, np.float64), np.ascontiguousarray(mv_mm, np.float64),
-            np.ascontiguousarray(footprint_mm, np.float64),
-            np.array(self.patch_mm, np.float64),
-            self.fine, self.fine_origin_mm[0], self.fine_origin_mm[1], self.texel_mm,
-            self.tone, self.tone_origin_mm[0], self.tone_origin_mm[1], self.tone_texel_mm,
-            self.cell_origin_mm[0], self.cell_origin_mm[1], self.cell_mm,
-            self.cell_shape[0], self.cell_shape[1], self.cell_start, self.cell_items,
-            np.ascontiguousarray(f.uv_mm, np.float64).reshape(-1, 2),
-            f.semi_major_mm.astype(np.float64), f.semi_minor_mm.astype(np.float64),
-            ca.astype(np.float64), sa.astype(np.float64), f.edge_mm.astype(np.float64),
-            f.contrast.astype(np.float64), f.core.astype(np.float64),
-            np.ascontiguousarray(m_uv, np.float64).reshape(-1, 2),
-            np.ascontiguousarray(m_r, np.float64),
-            self.skin_albedo, self.drape_albedo, self.marker_albedo)
+        f64 = np.float64
+        return (
+            np.array(self.patch_mm, f64),
+            self.fine, f64(self.fine_origin_mm[0]), f64(self.fine_origin_mm[1]),
+            f64(self.texel_mm),
+            self.tone, f64(self.tone_origin_mm[0]), f64(self.tone_origin_mm[1]),
+            f64(self.tone_texel_mm),
+            f64(self.cell_origin_mm[0]), f64(self.cell_origin_mm[1]), f64(self.cell_mm),
+            np.int64(self.cell_shape[0]), np.int64(self.cell_shape[1]),
+            self.cell_start, self.cell_items,
+            np.ascontiguousarray(f.uv_mm, f64).reshape(-1, 2),
+            np.ascontiguousarray(f.semi_major_mm, f64), np.ascontiguousarray(f.semi_minor_mm, f64),
+            np.cos(f.angle_rad).astype(f64), np.sin(f.angle_rad).astype(f64),
+            np.ascontiguousarray(f.edge_mm, f64), np.ascontiguousarray(f.contrast, f64),
+            np.ascontiguousarray(f.core, f64),
+            np.ascontiguousarray(m_uv, f64).reshape(-1, 2), np.ascontiguousarray(m_r, f64),
+            f64(self.skin_albedo), f64(self.drape_albedo), f64(self.marker_albedo))
 
     def image(self, height_px: int, width_px: int, *, mm_per_px: float,
               origin_mm: tuple[float, float] | None = None, supersample: int = 2,
@@ -393,61 +402,66 @@ def _smoothstep(x):
     return x * x * (3.0 - 2.0 * x)
 
 
+@numba.njit(cache=True, fastmath=True)
+def albedo_point(uu, vv, mu, mv, foot, T):
+    """Albedo at one surface point: skin/drape at (uu, vv), markers at (mu, mv).
+
+    ``foot`` is the ray's footprint (mm); ``T`` is ``SkinTexture.kernel_args()``.
+    """
+    (patch, fine, fu0, fv0, texel, tone, tu0, tv0, ttexel, cu0, cv0, cell, ncv, ncu,
+     cstart, citems, fuv, fa, fb, fca, fsa, fedge, fcon, fcore, muv, mr,
+     skin_albedo, drape_albedo, marker_albedo) = T
+    if not (np.isfinite(uu) and np.isfinite(vv)):
+        return 0.0
+    # skin vs drape: soft 1 mm transition at the patch border
+    dedge = min(uu - patch[0], patch[1] - uu, vv - patch[2], patch[3] - vv)
+    wskin = _smoothstep(dedge + 0.5)
+    alb = drape_albedo
+    if wskin > 0.0:
+        t = _bilinear(tone, (uu - tu0) / ttexel, (vv - tv0) / ttexel)
+        f = _bilinear(fine, (uu - fu0) / texel, (vv - fv0) / texel)
+        skin = skin_albedo * t * f
+        ic = int(np.floor((uu - cu0) / cell))
+        jc = int(np.floor((vv - cv0) / cell))
+        if 0 <= ic < ncu and 0 <= jc < ncv:
+            c = jc * ncu + ic
+            for q in range(cstart[c], cstart[c + 1]):
+                k = citems[q]
+                du = uu - fuv[k, 0]
+                dv = vv - fuv[k, 1]
+                x = du * fca[k] + dv * fsa[k]
+                y = -du * fsa[k] + dv * fca[k]
+                a = fa[k]
+                b = fb[k]
+                r = np.sqrt(x * x + y * y)
+                rho = np.sqrt((x / a) ** 2 + (y / b) ** 2)
+                # signed distance to the boundary along the radius from the centre
+                sd = r - r / rho if rho > 1e-12 else -b
+                half = 0.5 * np.sqrt(fedge[k] ** 2 + 0.25 * foot * foot) + 1e-6
+                cover = _smoothstep(0.5 - sd / (2.0 * half))
+                if cover > 0.0:
+                    rc = min(rho, 1.0)
+                    skin *= 1.0 - fcon[k] * cover * (1.0 - fcore[k] * rc * rc)
+        alb = wskin * skin + (1.0 - wskin) * drape_albedo
+    # markers: flat stickers on top, edge box-prefiltered over the footprint
+    for m in range(mr.shape[0]):
+        du = mu - muv[m, 0]
+        dv = mv - muv[m, 1]
+        rr = mr[m] + foot
+        d2 = du * du + dv * dv
+        if d2 < rr * rr:
+            cov = 0.5 - (np.sqrt(d2) - mr[m]) / max(foot, 1e-6)
+            if cov > 1.0:
+                cov = 1.0
+            if cov > 0.0:
+                alb = cov * marker_albedo + (1.0 - cov) * alb
+    return alb
+
+
 @numba.njit(cache=True, parallel=True, fastmath=True)
-def _albedo_kernel(u, v, mu, mv, fw, patch, fine, fu0, fv0, texel, tone, tu0, tv0, ttexel,
-                   cu0, cv0, cell, ncv, ncu, cstart, citems, fuv, fa, fb, fca, fsa, fedge,
-                   fcon, fcore, muv, mr, skin_albedo, drape_albedo, marker_albedo):
+def _albedo_kernel(u, v, mu, mv, fw, T):
     n = u.shape[0]
     out = np.empty(n, np.float32)
-    pu0, pu1, pv0, pv1 = patch[0], patch[1], patch[2], patch[3]
     for i in numba.prange(n):
-        uu = u[i]
-        vv = v[i]
-        if not (np.isfinite(uu) and np.isfinite(vv)):
-            out[i] = 0.0
-            continue
-        foot = fw[i]
-        # skin vs drape: soft 1 mm transition at the patch border
-        dedge = min(uu - pu0, pu1 - uu, vv - pv0, pv1 - vv)
-        wskin = _smoothstep(dedge + 0.5)
-        alb = drape_albedo
-        if wskin > 0.0:
-            t = _bilinear(tone, (uu - tu0) / ttexel, (vv - tv0) / ttexel)
-            f = _bilinear(fine, (uu - fu0) / texel, (vv - fv0) / texel)
-            skin = skin_albedo * t * f
-            ic = int(np.floor((uu - cu0) / cell))
-            jc = int(np.floor((vv - cv0) / cell))
-            if 0 <= ic < ncu and 0 <= jc < ncv:
-                c = jc * ncu + ic
-                for q in range(cstart[c], cstart[c + 1]):
-                    k = citems[q]
-                    du = uu - fuv[k, 0]
-                    dv = vv - fuv[k, 1]
-                    x = du * fca[k] + dv * fsa[k]
-                    y = -du * fsa[k] + dv * fca[k]
-                    a = fa[k]
-                    b = fb[k]
-                    r = np.sqrt(x * x + y * y)
-                    rho = np.sqrt((x / a) ** 2 + (y / b) ** 2)
-                    # signed distance to the boundary along the radius from the centre
-                    sd = r - r / rho if rho > 1e-12 else -b
-                    half = 0.5 * np.sqrt(fedge[k] ** 2 + 0.25 * foot * foot) + 1e-6
-                    cover = _smoothstep(0.5 - sd / (2.0 * half))
-                    if cover > 0.0:
-                        rc = min(rho, 1.0)
-                        skin *= 1.0 - fcon[k] * cover * (1.0 - fcore[k] * rc * rc)
-            alb = wskin * skin + (1.0 - wskin) * drape_albedo
-        # markers: flat stickers on top, analytic box-prefiltered edge
-        for m in range(mr.shape[0]):
-            du = mu[i] - muv[m, 0]
-            dv = mv[i] - muv[m, 1]
-            rr = mr[m] + foot
-            d2 = du * du + dv * dv
-            if d2 < rr * rr:
-                cov = 0.5 - (np.sqrt(d2) - mr[m]) / max(foot, 1e-6)
-                if cov > 1.0:
-                    cov = 1.0
-                if cov > 0.0:
-                    alb = cov * marker_albedo + (1.0 - cov) * alb
-        out[i] = alb
+        out[i] = albedo_point(u[i], v[i], mu[i], mv[i], fw[i], T)
     return out

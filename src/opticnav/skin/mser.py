@@ -58,6 +58,7 @@ class MserOptions:
     bright:            also detect bright-on-dark regions.
     innermost_only:    of nested regions keep only the innermost (see module docstring).
     max_eccentricity:  reject elongated regions: ratio of the ellipse axes (>= 1; None = any).
+    weighted_centre:   intensity-weighted centroid (see ``regions_to_keypoints``).
     """
 
     delta: int = 4
@@ -69,6 +70,7 @@ class MserOptions:
     bright: bool = False
     innermost_only: bool = True
     max_eccentricity: float | None = 4.0
+    weighted_centre: bool = True
 
     def __post_init__(self):
         for f, lo in (("delta", 1), ("min_area_px", 1), ("max_area_px", 2)):
@@ -85,7 +87,7 @@ class MserOptions:
         if not (_num(self.min_diversity) and 0 <= self.min_diversity < 1):
             raise ValueError(f"MserOptions.min_diversity: expected in [0, 1), "
                              f"got {self.min_diversity!r}")
-        for f in ("dark", "bright", "innermost_only"):
+        for f in ("dark", "bright", "innermost_only", "weighted_centre"):
             if not isinstance(getattr(self, f), bool):
                 raise ValueError(f"MserOptions.{f}: expected a bool")
         if not (self.dark or self.bright):
@@ -137,8 +139,16 @@ def innermost(regions, shape: tuple[int, int]) -> np.ndarray:
     return np.flatnonzero(kept == areas)
 
 
-def regions_to_keypoints(regions, sign: int) -> tuple[Keypoints, np.ndarray]:
-    """Keypoints from MSER regions (moments), and the (N,) ellipse axis ratios."""
+def regions_to_keypoints(regions, sign: int, *, weights_image=None
+                         ) -> tuple[Keypoints, np.ndarray]:
+    """Keypoints from MSER regions (moments), and the (N,) ellipse axis ratios.
+
+    ``weights_image``: the image MSER ran on (regions BRIGHT in it); if given, the centre
+    is the intensity-weighted centroid with weights ``I - min(I over the region) + 1``
+    (sub-pixel: it varies continuously with the intensities, where the binary region's
+    centroid jumps by whole pixels as the threshold admits or drops a pixel). The scale
+    and shape always come from the binary region's moments.
+    """
     n = len(regions)
     if n == 0:
         return Keypoints.empty(), np.zeros(0)
@@ -154,6 +164,14 @@ def regions_to_keypoints(regions, sign: int) -> tuple[Keypoints, np.ndarray]:
     cxx = np.bincount(seg, dx * dx, n) / cnt + 1.0 / 12
     cyy = np.bincount(seg, dy * dy, n) / cnt + 1.0 / 12
     cxy = np.bincount(seg, dx * dy, n) / cnt
+    if weights_image is not None:
+        iv = weights_image[_regions_y(pts), _regions_x(pts)].astype(np.float64)
+        lo = np.full(n, np.inf)
+        np.minimum.at(lo, seg, iv)
+        w = iv - lo[seg] + 1.0
+        sw = np.bincount(seg, w, n)
+        mx = np.bincount(seg, w * pts[:, 0], n) / sw
+        my = np.bincount(seg, w * pts[:, 1], n) / sw
     tr = cxx + cyy
     disc = np.sqrt(np.maximum(0.25 * (cxx - cyy) ** 2 + cxy * cxy, 0))
     l1 = 0.5 * tr + disc
@@ -163,6 +181,14 @@ def regions_to_keypoints(regions, sign: int) -> tuple[Keypoints, np.ndarray]:
     ratio = np.sqrt(l1 / l2)
     kp = Keypoints(np.column_stack([mx, my]), sigma, angle, cnt, np.full(n, sign, np.int8))
     return kp, ratio
+
+
+def _regions_x(pts: np.ndarray) -> np.ndarray:
+    return pts[:, 0].astype(np.intp)
+
+
+def _regions_y(pts: np.ndarray) -> np.ndarray:
+    return pts[:, 1].astype(np.intp)
 
 
 def _detect_one(img: np.ndarray, options: MserOptions, sign: int, mask) -> Keypoints:
@@ -175,7 +201,8 @@ def _detect_one(img: np.ndarray, options: MserOptions, sign: int, mask) -> Keypo
     regions = list(regions)
     if options.innermost_only:
         regions = [regions[i] for i in innermost(regions, img.shape)]
-    kp, ratio = regions_to_keypoints(regions, sign)
+    kp, ratio = regions_to_keypoints(regions, sign,
+                                     weights_image=src if options.weighted_centre else None)
     keep = np.ones(len(kp), bool)
     if options.max_eccentricity is not None:
         keep &= ratio <= options.max_eccentricity

@@ -1,0 +1,268 @@
+"""Track ArUco markers with a calibrated stereo (or N-camera) rig; writes OUT/poses.csv.
+
+  opticnav markers CAPTURE --dictionary DICT_4X4_50 --marker-length-mm 30 --out OUT
+  opticnav markers --rig rig.yaml --camera left=0 --camera right=1 --out OUT
+  opticnav markers --rig rig.yaml --camera left=left.mp4 --camera right=right.mp4 --out OUT
+
+CAPTURE is a capture folder (rig.yaml + frames/ or one video per camera). With
+--camera NAME=SOURCE (a cv2.VideoCapture index, a stream URL or a video file, one
+per rig camera) the frames come from those sources instead, through the same code
+path; the rig is --rig (or CAPTURE/rig.yaml). Live cameras run until --max-frames
+or Ctrl-C.
+
+Methods: refine (default; triangulated corners + pose refined on the reprojection
+error in all cameras), triangulate (midpoint/DLT corners + Kabsch), pnp
+(single-camera IPPE_SQUARE), disparity (the thesis' rectified z = f b / d).
+--refine edge (default) fits the marker's outer edge lines; subpix/none/contour/
+apriltag are OpenCV's corner refinements.
+
+--colour-space rgb|hsv|hls --lower a,b,c --upper a,b,c: an inRange mask of the
+coloured card; outside the (filled, dilated) mask the image is set to white, so
+only the card is searched.
+
+Writes OUT/poses.csv (frame, marker_id, x_mm, y_mm, z_mm, rx, ry, rz,
+triangulation_error_mm, cameras) and OUT/summary.json (detection rates overall,
+per marker and per camera; triangulation error statistics; timing per stage).
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from opticnav.errors import InputError
+from opticnav.geometry.rig import Rig, load_rig
+from opticnav.io.atomic import write_json
+from opticnav.markers.aruco import REFINE_METHODS, DetectorOptions, get_dictionary
+from opticnav.markers.poses_io import rows_from_results, write_poses
+from opticnav.markers.tracking import (
+    COLOUR_SPACES,
+    METHODS,
+    ColourMask,
+    FrameResult,
+    Tracker,
+    TrackingOptions,
+)
+from opticnav.stats.descriptive import describe
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("capture", nargs="?", metavar="CAPTURE",
+                        help="capture folder (rig.yaml + frames/ or <camera>.mp4)")
+    parser.add_argument("--out", required=True, metavar="DIR", help="output folder")
+    parser.add_argument("--dictionary", default="DICT_4X4_50",
+                        help="ArUco dictionary name (default DICT_4X4_50)")
+    parser.add_argument("--marker-length-mm", type=float, default=30.0,
+                        help="side of the marker's black square, mm (default 30)")
+    parser.add_argument("--refine", default="edge", choices=REFINE_METHODS,
+                        help="corner refinement (default edge)")
+    parser.add_argument("--method", default="refine", choices=METHODS,
+                        help="pose method (default refine)")
+    parser.add_argument("--colour-space", choices=COLOUR_SPACES,
+                        help="colour mask space (with --lower/--upper)")
+    parser.add_argument("--lower", help="mask lower bound a,b,c (0-255)")
+    parser.add_argument("--upper", help="mask upper bound a,b,c (0-255)")
+    parser.add_argument("--camera", action="append", default=[], metavar="NAME=SOURCE",
+                        help="live camera index, stream URL or video file of a rig camera")
+    parser.add_argument("--rig", metavar="RIG_YAML", help="rig file (default CAPTURE/rig.yaml)")
+    parser.add_argument("--max-frames", type=int, help="stop after this many frames")
+    parser.add_argument("--no-roi", action="store_true",
+                        help="search the full frame every frame (no ROI prediction)")
+    parser.add_argument("--full-frame-every", type=int, default=30,
+                        help="search the full frame at least every N frames (default 30)")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+
+def _triple(text: str | None, field: str) -> tuple[int, int, int]:
+    if text is None:
+        raise InputError("required with --colour-space", field=field)
+    parts = text.split(",")
+    try:
+        vals = tuple(int(p) for p in parts)
+    except ValueError:
+        raise InputError(f"expected three integers a,b,c, got {text!r}", field=field) from None
+    if len(vals) != 3:
+        raise InputError(f"expected three integers a,b,c, got {text!r}", field=field)
+    return vals  # type: ignore[return-value]
+
+
+def _options(args) -> TrackingOptions:
+    get_dictionary(args.dictionary)
+    mask = None
+    if args.colour_space is not None:
+        mask = ColourMask(args.colour_space, _triple(args.lower, "lower"),
+                          _triple(args.upper, "upper"))
+    elif args.lower is not None or args.upper is not None:
+        raise InputError("--lower/--upper need --colour-space", field="colour-space")
+    if args.max_frames is not None and args.max_frames <= 0:
+        raise InputError("must be positive", field="max-frames")
+    if args.full_frame_every < 0:
+        raise InputError("must be >= 0", field="full-frame-every")
+    return TrackingOptions(marker_length_mm=args.marker_length_mm, method=args.method,
+                           detector=DetectorOptions(dictionary=args.dictionary,
+                                                    refine=args.refine),
+                           colour_mask=mask, use_roi=not args.no_roi,
+                           full_frame_every=args.full_frame_every)
+
+
+def _rig(args) -> Rig:
+    if args.rig is not None:
+        return load_rig(args.rig)
+    if args.capture is None:
+        raise InputError("no rig: give --rig RIG_YAML (or a CAPTURE folder holding rig.yaml)",
+                         field="rig")
+    path = Path(args.capture) / "rig.yaml"
+    if not path.is_file():
+        raise InputError("missing rig.yaml: the capture has no rig (give --rig RIG_YAML)",
+                         path=path)
+    return load_rig(path)
+
+
+def _parse_cameras(specs: list[str], rig: Rig) -> dict[str, str]:
+    out: dict[str, str] = {}
+    for s in specs:
+        name, sep, src = s.partition("=")
+        if not sep or not name or not src:
+            raise InputError(f"expected NAME=SOURCE, got {s!r}", field="camera")
+        if name not in rig:
+            raise InputError(f"camera {name!r} is not in the rig (cameras: "
+                             f"{', '.join(rig.names)})", field="camera")
+        if name in out:
+            raise InputError(f"camera {name!r} given twice", field="camera")
+        out[name] = src
+    return out
+
+
+def _check_video_counts(sources: dict[str, str]) -> None:
+    """Video files of different frame counts are an error (live cameras are not checked)."""
+    counts = {}
+    for name, src in sources.items():
+        if src.strip().isdigit() or "://" in src:
+            continue
+        cap = cv2.VideoCapture(src)
+        try:
+            if not cap.isOpened():
+                raise InputError(f"cannot open video for camera {name!r}", path=src)
+            n = int(cap.get(cv2.CAP_PROP_FRAME_COUNT))
+            if n <= 0:
+                n = 0
+                while cap.grab():
+                    n += 1
+            counts[name] = n
+        finally:
+            cap.release()
+    if len(set(counts.values())) > 1:
+        desc = ", ".join(f"{k} has {v}" for k, v in counts.items())
+        raise InputError(f"frame count mismatch between the cameras' videos: {desc} frames",
+                         field="camera")
+
+
+def _frames(args, rig: Rig, colour: bool):
+    """(n_frames or None, iterator of (index, images))."""
+    if args.camera:
+        from opticnav.capture.reader import open_sources
+
+        specs = _parse_cameras(args.camera, rig)
+        missing = [n for n in rig.names if n not in specs]
+        if missing:
+            raise InputError(f"no --camera for rig camera(s) {', '.join(missing)}",
+                             field="camera")
+        _check_video_counts(specs)
+        sources = open_sources(specs, colour=colour, max_frames=args.max_frames, rig=rig)
+        return args.max_frames, ((sf.index, sf.images) for sf in sources)
+    if args.capture is None:
+        raise InputError("give a CAPTURE folder or --camera NAME=SOURCE for every rig camera")
+    from opticnav.capture.reader import open_capture
+
+    cap = open_capture(args.capture, rig=rig)
+    n = len(cap) if args.max_frames is None else min(len(cap), args.max_frames)
+
+    def gen():
+        for i, fr in enumerate(cap.frames(colour=colour)):
+            if i >= n:
+                return
+            yield fr.index, fr.images
+    return n, gen()
+
+
+def summarize(results: list[FrameResult], rig: Rig, options: TrackingOptions,
+              read_s: float, wall_s: float) -> dict:
+    """summary.json content from the per-frame results."""
+    n = len(results)
+    ids = sorted({i for r in results for i in r.markers})
+    per_marker = {}
+    for i in ids:
+        errs = [r.markers[i].triangulation_error_mm for r in results if i in r.markers]
+        rms = [r.markers[i].reprojection_rms_px for r in results if i in r.markers]
+        per_marker[str(i)] = {
+            "detection_rate": sum(i in r.markers for r in results) / max(n, 1),
+            "triangulation_error_mm": describe(errs),
+            "reprojection_rms_px": describe(rms),
+        }
+    per_cam = {c: sum(bool(r.detections.get(c)) for r in results) / max(n, 1)
+               for c in rig.names}
+    stages = ["preprocess", "detect", "pose"]
+    timing = {f"{s}_ms": 1000 * float(np.mean([r.timing_s[s] for r in results])) if n else
+              float("nan") for s in stages}
+    timing["read_ms"] = 1000 * read_s / max(n, 1)
+    timing["total_ms_per_frame"] = 1000 * wall_s / max(n, 1)
+    timing["full_frame_searches"] = int(sum(sum(r.full_frame.values()) for r in results))
+    return {
+        "n_frames": n,
+        "method": options.method,
+        "refine": options.detector.refine,
+        "dictionary": options.detector.dictionary,
+        "marker_length_mm": options.marker_length_mm,
+        "detection_rate": sum(bool(r.markers) for r in results) / max(n, 1),
+        "per_marker": per_marker,
+        "per_camera_detection_rate": per_cam,
+        "timing": timing,
+    }
+
+
+def run(args) -> int:
+    options = _options(args)
+    rig = _rig(args)
+    n, frames = _frames(args, rig, colour=options.colour_mask is not None)
+    tracker = Tracker(rig, options)
+    results: list[FrameResult] = []
+    read_s = 0.0
+    t_start = time.perf_counter()
+    progress = None
+    task = None
+    if not args.no_progress and (n is None or n > 20) and sys.stderr.isatty():
+        from rich.progress import Progress
+
+        progress = Progress(transient=True)
+        progress.start()
+        task = progress.add_task("tracking markers", total=n)
+    try:
+        it = iter(frames)
+        while True:
+            t0 = time.perf_counter()
+            try:
+                index, images = next(it)
+            except StopIteration:
+                break
+            read_s += time.perf_counter() - t0
+            results.append(tracker.track(index, images))
+            if progress is not None:
+                progress.advance(task)
+    except KeyboardInterrupt:
+        print("interrupted: writing the frames tracked so far", file=sys.stderr)
+    finally:
+        if progress is not None:
+            progress.stop()
+    wall = time.perf_counter() - t_start
+    out = Path(args.out)
+    write_poses(out / "poses.csv", rows_from_results(results))
+    summary = summarize(results, rig, options, read_s, wall)
+    write_json(out / "summary.json", summary)
+    print(f"{summary['n_frames']} frames, markers found in {100 * summary['detection_rate']:.1f}%"
+          f" of them; wrote {out / 'poses.csv'}")
+    return 0

@@ -1,0 +1,130 @@
+"""Localize markerless skin features (moles) in a capture: features.csv and summary.json.
+
+  opticnav skin CAPTURE --out OUT [--detector surf|mser|both] [--auto-roi] [--jobs N]
+                [--frames 0,2,5-9] [--surface plane|quadric|auto]
+
+Per frame: undistortion and CLAHE, SURF and/or MSER features described with SURF, matched
+along rectified epipolar lines of every camera pair, triangulated (midpoint; triangulation
+error in mm), outliers removed by an MSAC plane or quadric, skin area from a Delaunay
+triangulation of the inliers. Writes OUT/features.csv (the contract's columns; header only
+if nothing was found) and OUT/summary.json (per detector: statistics of the inliers'
+triangulation error, area_cm2, features_per_cm2, discarded_ratio; per-stage timings).
+Never writes into the capture. Bad input: one line naming the file, exit code 2.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+from opticnav.errors import InputError
+
+
+def _parse_frames(spec: str) -> list[int]:
+    out: list[int] = []
+    for part in spec.split(","):
+        part = part.strip()
+        if not part:
+            continue
+        try:
+            if "-" in part:
+                a, b = part.split("-", 1)
+                lo, hi = int(a), int(b)
+                if hi < lo:
+                    raise ValueError
+                out.extend(range(lo, hi + 1))
+            else:
+                out.append(int(part))
+        except ValueError:
+            raise InputError(f"--frames: {part!r} is not an index or a range a-b",
+                             field="--frames") from None
+    if not out:
+        raise InputError("--frames: no frame given", field="--frames")
+    return sorted(set(out))
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("capture", metavar="CAPTURE", help="capture folder (with rig.yaml)")
+    parser.add_argument("--out", required=True, metavar="OUT", help="output folder")
+    parser.add_argument("--detector", choices=("surf", "mser", "both"), default="both",
+                        help="feature detector(s) (default both)")
+    parser.add_argument("--auto-roi", action="store_true",
+                        help="find the skin region automatically (with rois.json: both apply)")
+    parser.add_argument("--no-rois", action="store_true", help="ignore CAPTURE/rois.json")
+    parser.add_argument("--jobs", type=int, default=1, metavar="N",
+                        help="frames processed in parallel (processes; default 1)")
+    parser.add_argument("--frames", metavar="LIST", help="frame indices, e.g. 0,2,5-9")
+    parser.add_argument("--surface", choices=("plane", "quadric", "auto"), default="auto",
+                        help="outlier-removal surface model (default auto)")
+    parser.add_argument("--max-distance-mm", type=float, default=None, metavar="D",
+                        help="MSAC inlier distance to the surface (mm)")
+    parser.add_argument("--depth-mm", type=float, nargs=2, default=None,
+                        metavar=("MIN", "MAX"), help="working-depth range (mm)")
+    parser.add_argument("--seed", type=int, default=0, help="MSAC random seed (default 0)")
+    parser.add_argument("--quiet", action="store_true", help="no progress bar")
+
+
+def _inside(out: Path, capture: Path) -> bool:
+    try:
+        out.resolve().relative_to(capture.resolve())
+        return True
+    except ValueError:
+        return False
+
+
+def run(args) -> int:
+    from opticnav.capture.reader import open_capture
+    from opticnav.io.atomic import write_json
+    from opticnav.skin.pipeline import SkinOptions, process_capture
+    from opticnav.skin.results_io import write_features
+    from opticnav.skin.summary import summarize
+
+    capture_dir = Path(args.capture)
+    out = Path(args.out)
+    if capture_dir.exists() and _inside(out, capture_dir):
+        raise InputError("--out lies inside the capture; results are never written into a "
+                         "capture", path=out, field="--out")
+    if out.exists() and not out.is_dir():
+        raise InputError("--out exists and is not a folder", path=out, field="--out")
+    if args.jobs < 1:
+        raise InputError(f"--jobs must be >= 1, got {args.jobs}", field="--jobs")
+    cap = open_capture(capture_dir)
+    frames = _parse_frames(args.frames) if args.frames else None
+    kw: dict = {"detectors": ("surf", "mser") if args.detector == "both" else (args.detector,),
+                "auto_roi": bool(args.auto_roi), "surface": args.surface}
+    if args.max_distance_mm is not None:
+        kw["max_distance_mm"] = args.max_distance_mm
+    if args.depth_mm is not None:
+        kw["min_depth_mm"], kw["max_depth_mm"] = args.depth_mm
+    try:
+        options = SkinOptions(**kw)
+    except ValueError as e:
+        raise InputError(str(e)) from None
+    n = len(cap) if frames is None else len(frames)
+
+    if args.quiet or n <= 1:
+        results = process_capture(cap, options=options, frames=frames, jobs=args.jobs,
+                                  seed=args.seed, use_rois=not args.no_rois)
+    else:
+        from rich.progress import BarColumn, MofNCompleteColumn, Progress, TimeRemainingColumn
+
+        with Progress("[progress.description]{task.description}", BarColumn(),
+                      MofNCompleteColumn(), TimeRemainingColumn(), transient=True) as prog:
+            task = prog.add_task("skin features", total=n)
+            results = process_capture(cap, options=options, frames=frames, jobs=args.jobs,
+                                      seed=args.seed, use_rois=not args.no_rois,
+                                      progress=lambda done, total: prog.update(task,
+                                                                               completed=done))
+    n_rows = write_features(out / "features.csv", results)
+    summary = summarize(results, options=options)
+    summary["capture"] = str(capture_dir)
+    write_json(out / "summary.json", summary)
+    for m in dict.fromkeys(summary["messages"]):
+        print(f"opticnav skin: {m}", file=sys.stderr)
+    parts = []
+    for det, s in summary["detectors"].items():
+        parts.append(f"{det}: {s['n_inliers']}/{s['n_matches']} inliers, triangulation error "
+                     f"rms {s['rms']:.3f} mm")
+    print(f"{n} frame(s), {n_rows} rows -> {out / 'features.csv'}; " + "; ".join(parts))
+    return 0
