@@ -73,7 +73,7 @@ def test_quaternion_order_vs_scipy():
         np.testing.assert_allclose(r.as_matrix(), T.R, atol=1e-12)
         q2 = cv.quat_wxyz_from_xyzw(r.as_quat())
         assert min(np.abs(q2 - q).max(), np.abs(q2 + q).max()) < 1e-12
-    with pytest.raises(ValueError, match=r"q_wxyz: expected shape \(4\)"):
+    with pytest.raises(ValueError, match=r"q_wxyz: expected shape \(4,\)"):
         cv.quat_xyzw_from_wxyz(np.zeros(3))
 
 

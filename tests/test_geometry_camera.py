@@ -163,7 +163,7 @@ def test_camera_validation():
     with pytest.raises(ValueError, match="skew"):
         # cv2.projectPoints / initUndistortRectifyMap ignore skew: it is rejected
         Camera("c", 640, 480, K + np.array([[0, 0.5, 0], [0, 0, 0], [0, 0, 0]]))
-    with pytest.raises(ValueError, match=r"Camera.dist: expected shape \(5\)"):
+    with pytest.raises(ValueError, match=r"Camera.dist: expected shape \(5,\)"):
         Camera("c", 640, 480, K, np.zeros(4))
     with pytest.raises(ValueError, match="NaN"):
         Camera("c", 640, 480, K * np.nan)

@@ -72,7 +72,7 @@ def test_rotation_bad_input():
         check_rotation(np.full((3, 3), np.nan))
     with pytest.raises(ValueError, match="zero quaternion"):
         matrix_from_quaternion(np.zeros(4))
-    with pytest.raises(ValueError, match=r"rvec: expected shape \(3\)"):
+    with pytest.raises(ValueError, match=r"rvec: expected shape \(3,\)"):
         matrix_from_rodrigues(np.zeros(4))
     M = np.eye(3) + 1e-3 * np.arange(9).reshape(3, 3)
     R = project_to_rotation(M)
@@ -112,7 +112,7 @@ def test_rigid_compose_inverse_apply(seed):
 def test_rigid_bad_input():
     with pytest.raises(ValueError, match="Rigid3.R"):
         Rigid3(np.ones((3, 3)), np.zeros(3))
-    with pytest.raises(ValueError, match=r"Rigid3.t: expected shape \(3\)"):
+    with pytest.raises(ValueError, match=r"Rigid3.t: expected shape \(3,\)"):
         Rigid3(np.eye(3), np.zeros(4))
     with pytest.raises(ValueError, match="last row"):
         Rigid3.from_matrix(np.ones((4, 4)))
@@ -157,5 +157,5 @@ def test_align_failures():
         align(line, line[:4])
     with pytest.raises(ValueError, match="NaN"):
         align(np.full((4, 3), np.nan), np.zeros((4, 3)))
-    with pytest.raises(ValueError, match=r"weights: expected shape \(5\)"):
+    with pytest.raises(ValueError, match=r"weights: expected shape \(5,\)"):
         align(line, line, weights=np.ones(4))

@@ -115,7 +115,7 @@ def mole_errors(out: Path, *, min_diameter_mm: float = 2.0, frame: int = 0):
 
 # -- fixtures -----------------------------------------------------------------------------
 
-PLANE_HALF = SkinPhantomOptions(surface="plane", plane_tilt_deg=15.0, image_scale=0.5)
+PLANE_HALF = SkinPhantomOptions(surface="plane", plane_tilt_deg=15.0, image_scale=0.4)
 
 
 @pytest.fixture(scope="module")
@@ -139,7 +139,7 @@ def test_marker_centroids_match_gt_plane(plane_half):
 @pytest.mark.parametrize("seed", [2, 5])
 def test_marker_centroids_cylinder_breathing(tmp_path, seed):
     opts = SkinPhantomOptions(surface="cylinder", cylinder_radius_mm=280.0 + 40 * seed % 100,
-                              image_scale=0.3, n_frames=2, breathing_amplitude_mm=8.0,
+                              image_scale=0.25, n_frames=2, breathing_amplitude_mm=8.0,
                               breathing_period_s=2.0, frame_interval_s=0.5, n_markers=6 + seed)
     out = tmp_path / "out"
     make_skin_phantom(out, seed=seed, options=opts)

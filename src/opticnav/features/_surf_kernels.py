@@ -381,60 +381,78 @@ _ORI_SECTOR_BINS = 60  # 60-degree sector
 
 
 @njit(cache=True, parallel=True)
-def orientations(ii, xy, scale, density):
+def orientations(ii, xy, scale):
     """Dominant orientation (radians, image axes: x right, y down) of each keypoint.
 
-    Haar responses of size 4s at the points of a radius-6s disc sampled with step
-    ``s / density`` (Bay: density 1), weighted by a Gaussian of sigma 2s. The responses are
-    accumulated in 1-degree bins of their angle; the 60-degree sector with the longest summed
-    response vector gives the angle (the angle of that vector).
+    Haar responses of size 4s at the points of a radius-6s disc sampled with step s
+    (i^2 + j^2 < 36: 109 points), weighted by a Gaussian of sigma 2s. The wavelets' corners
+    fall on the same step-s lattice, so the integral image is read once per lattice point.
+    The responses are accumulated in 1-degree bins of their angle; the 60-degree sector with
+    the longest summed response vector gives the angle (the angle of that vector).
     """
     n = xy.shape[0]
     out = np.zeros(n)
     nb = _ORI_BINS
     wb = _ORI_SECTOR_BINS
     bin_per_rad = nb / (2.0 * math.pi)
-    lim = 6 * density
+    wgt = np.empty((13, 13))
+    for i in range(13):
+        for j in range(13):
+            wgt[i, j] = math.exp(-((i - 6) ** 2 + (j - 6) ** 2) / 8.0)  # sigma = 2 s
     for p in prange(n):
         s = scale[p]
         x0 = xy[p, 0]
         y0 = xy[p, 1]
+        f = np.empty((17, 17))  # F at (x0 + (a-8) s, y0 + (b-8) s), f[b, a]
+        for b in range(17):
+            for a in range(17):
+                if (a - 8) ** 2 + (b - 8) ** 2 > 128:  # corners of the disc's wavelets
+                    continue
+                f[b, a] = _area(ii, x0 + (a - 8) * s, y0 + (b - 8) * s)
         hx = np.zeros(nb + wb)
         hy = np.zeros(nb + wb)
-        step = s / density
-        for i in range(-lim, lim + 1):
-            for j in range(-lim, lim + 1):
-                d2 = i * i + j * j
-                if d2 >= lim * lim:
+        for j in range(-6, 7):
+            for i in range(-6, 7):
+                if i * i + j * j >= 36:
                     continue
-                wgt = math.exp(-d2 / (8.0 * density * density))  # sigma = 2 s
-                dx, dy = _haar(ii, x0 + i * step, y0 + j * step, 2.0 * s)
-                dx *= wgt
-                dy *= wgt
+                a = i + 8
+                b = j + 8
+                # 4s x 4s wavelet centred on lattice point (a, b): corners at +-2 steps
+                f00 = f[b - 2, a - 2]
+                f01 = f[b - 2, a]
+                f02 = f[b - 2, a + 2]
+                f10 = f[b, a - 2]
+                f12 = f[b, a + 2]
+                f20 = f[b + 2, a - 2]
+                f21 = f[b + 2, a]
+                f22 = f[b + 2, a + 2]
+                w = wgt[i + 6, j + 6]
+                dx = w * (f22 - f02 - 2.0 * f21 + 2.0 * f01 + f20 - f00)
+                dy = w * (f22 - 2.0 * f12 - f20 + 2.0 * f10 + f02 - f00)
                 if dx == 0.0 and dy == 0.0:
                     continue
                 t = math.atan2(dy, dx)
                 if t < 0.0:
                     t += 2.0 * math.pi
-                b = int(t * bin_per_rad)
-                if b >= nb:
-                    b = nb - 1
-                hx[b] += dx
-                hy[b] += dy
-        for b in range(wb):
-            hx[nb + b] = hx[b]
-            hy[nb + b] = hy[b]
+                k = int(t * bin_per_rad)
+                if k >= nb:
+                    k = nb - 1
+                hx[k] += dx
+                hy[k] += dy
+        for k in range(wb):
+            hx[nb + k] = hx[k]
+            hy[nb + k] = hy[k]
         sx = 0.0
         sy = 0.0
-        for b in range(wb):
-            sx += hx[b]
-            sy += hy[b]
+        for k in range(wb):
+            sx += hx[k]
+            sy += hy[k]
         best = sx * sx + sy * sy
         bx = sx
         by = sy
-        for b in range(1, nb):
-            sx += hx[b + wb - 1] - hx[b - 1]
-            sy += hy[b + wb - 1] - hy[b - 1]
+        for k in range(1, nb):
+            sx += hx[k + wb - 1] - hx[k - 1]
+            sy += hy[k + wb - 1] - hy[k - 1]
             v = sx * sx + sy * sy
             if v > best:
                 best = v
@@ -448,10 +466,14 @@ def orientations(ii, xy, scale, density):
 def descriptors(ii, xy, scale, angle, extended):
     """SURF descriptors (64-D, or 128-D if ``extended``) and a window-inside-image flag.
 
-    20s x 20s window aligned with the angle, 4 x 4 sub-regions of 5 x 5 samples (spacing s),
-    Haar wavelets of size 2s, responses rotated into the keypoint frame and weighted by a
-    Gaussian of sigma 3.3s; per sub-region sum dx, sum dy, sum |dx|, sum |dy| (extended: sums of
-    dx, |dx| split by the sign of dy and of dy, |dy| split by the sign of dx). Unit length.
+    The 20s x 20s window aligned with the angle is resampled on a 21 x 21 lattice of step s
+    in the keypoint frame, each lattice value being the mean image over an s x s box (so the
+    resampling is anti-aliased at every scale). The Haar wavelets of size 2s are the 2 x 2
+    differences of that lattice, i.e. they are taken in the keypoint frame: 20 x 20 responses
+    (dx along the orientation, dy across it) at the sample points (k - 9.5) s, k = 0..19,
+    weighted by a Gaussian of sigma 3.3s, summed over 4 x 4 sub-regions of 5 x 5 samples:
+    sum dx, sum dy, sum |dx|, sum |dy| (extended: sums of dx, |dx| split by the sign of dy and
+    of dy, |dy| split by the sign of dx). Unit length.
     """
     n = xy.shape[0]
     dim = 128 if extended else 64
@@ -459,29 +481,40 @@ def descriptors(ii, xy, scale, angle, extended):
     valid = np.ones(n, np.bool_)
     h_img = ii.shape[0] - 1
     w_img = ii.shape[1] - 1
-    inv2sig2 = 1.0 / (2.0 * 3.3 * 3.3)
+    gw = np.empty((20, 20))
+    for iv in range(20):
+        for iu in range(20):
+            u = iu - 9.5
+            v = iv - 9.5
+            gw[iv, iu] = math.exp(-(u * u + v * v) / (2.0 * 3.3 * 3.3))
     for p in prange(n):
         s = scale[p]
         x0 = xy[p, 0]
         y0 = xy[p, 1]
         ca = math.cos(angle[p])
         sa = math.sin(angle[p])
-        acc = np.zeros(dim)
+        hs = 0.5 * s
+        inv = 1.0 / (s * s)
+        lat = np.empty((21, 21))
         ok = True
-        for iv in range(20):
-            v = iv - 9.5
-            for iu in range(20):
-                u = iu - 9.5
-                px = x0 + s * (u * ca - v * sa)
-                py = y0 + s * (u * sa + v * ca)
-                if not _inside(px, py, s, w_img, h_img):
+        for b in range(21):
+            v = (b - 10) * s
+            for a in range(21):
+                u = (a - 10) * s
+                px = x0 + u * ca - v * sa
+                py = y0 + u * sa + v * ca
+                if not _inside(px, py, hs, w_img, h_img):
                     ok = False
-                dx, dy = _haar(ii, px, py, s)
-                wgt = math.exp(-(u * u + v * v) * inv2sig2)
-                ru = wgt * (dx * ca + dy * sa)
-                rv = wgt * (-dx * sa + dy * ca)
-                base = ((iv // 5) * 4 + iu // 5) * (8 if extended else 4)
+                lat[b, a] = inv * (_area(ii, px + hs, py + hs) - _area(ii, px - hs, py + hs)
+                                   - _area(ii, px + hs, py - hs) + _area(ii, px - hs, py - hs))
+        acc = np.zeros(dim)
+        for iv in range(20):
+            for iu in range(20):
+                w = gw[iv, iu]
+                ru = w * (lat[iv, iu + 1] + lat[iv + 1, iu + 1] - lat[iv, iu] - lat[iv + 1, iu])
+                rv = w * (lat[iv + 1, iu] + lat[iv + 1, iu + 1] - lat[iv, iu] - lat[iv, iu + 1])
                 if extended:
+                    base = ((iv // 5) * 4 + iu // 5) * 8
                     if rv < 0.0:
                         acc[base] += ru
                         acc[base + 1] += abs(ru)
@@ -495,6 +528,7 @@ def descriptors(ii, xy, scale, angle, extended):
                         acc[base + 6] += rv
                         acc[base + 7] += abs(rv)
                 else:
+                    base = ((iv // 5) * 4 + iu // 5) * 4
                     acc[base] += ru
                     acc[base + 1] += rv
                     acc[base + 2] += abs(ru)
@@ -503,8 +537,8 @@ def descriptors(ii, xy, scale, angle, extended):
         for d in range(dim):
             norm += acc[d] * acc[d]
         if norm > 0.0:
-            inv = 1.0 / math.sqrt(norm)
+            scl = 1.0 / math.sqrt(norm)
             for d in range(dim):
-                out[p, d] = acc[d] * inv
+                out[p, d] = acc[d] * scl
         valid[p] = ok
     return out, valid

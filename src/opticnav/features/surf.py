@@ -56,7 +56,6 @@ __all__ = [
 ]
 
 _MAX_FIT_ITER = 5
-_ORI_DENSITY = 1
 
 #: Gaussian-equivalent sigma per box-filter size L: a Gaussian blob of sigma ``L / 5.5`` gives
 #: the strongest (interpolated) det response at filter size L (measured over sigma 2..12 px;
@@ -227,7 +226,7 @@ def _describe(ii, keypoints: Keypoints, upright, orient, extended):
     if upright:
         angle = np.zeros(len(keypoints))
     elif orient:
-        angle = _k.orientations(ii, xy, scale, _ORI_DENSITY) if len(keypoints) else np.zeros(0)
+        angle = _k.orientations(ii, xy, scale) if len(keypoints) else np.zeros(0)
     else:
         angle = np.ascontiguousarray(keypoints.angle, np.float64)
     if len(keypoints):
