@@ -45,14 +45,16 @@ def skin_like(rng: np.random.Generator, h: int, w: int, *, spots_per_px: float =
     return np.clip(img, 0, 255).astype(np.uint8)
 
 
-def _best_of(fn, repeat: int) -> tuple[float, object]:
-    best = np.inf
+def _best_of(fn, repeat: int) -> tuple[float, float, object]:
+    """Best wall time and best CPU time (all threads) over ``repeat`` calls, last result."""
+    best_wall = best_cpu = np.inf
     out = None
     for _ in range(repeat):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         out = fn()
-        best = min(best, time.perf_counter() - t0)
-    return best, out
+        best_wall = min(best_wall, time.perf_counter() - t0)
+        best_cpu = min(best_cpu, time.process_time() - c0)
+    return best_wall, best_cpu, out
 
 
 def main(*, h: int = 1920, w: int = 2592, n_images: int = 4, repeat: int = 3) -> None:
@@ -67,23 +69,24 @@ def main(*, h: int = 1920, w: int = 2592, n_images: int = 4, repeat: int = 3) ->
     print(f"numba warm-up (compile or cache load, excluded): {warm:.2f} s; "
           f"cv2 threads: {cv2.getNumThreads()}")
     print(f"SurfOptions: {opts}")
-    print(f"{'image':>5} {'SURF s':>8} {'SIFT s':>8} {'ratio':>6} {'SURF kp':>8} {'SIFT kp':>8}")
-    tot_surf = tot_sift = 0.0
+    print("wall = elapsed seconds; cpu = process CPU seconds over all threads (robust when the"
+          " machine is shared)")
+    print(f"{'image':>5} {'SURF wall':>9} {'SIFT wall':>9} {'ratio':>6} {'SURF cpu':>9} "
+          f"{'SIFT cpu':>9} {'ratio':>6} {'SURF kp':>8} {'SIFT kp':>8}")
+    tot = np.zeros(4)
     for i, img in enumerate(imgs):
-        ts, (kp, _d) = _best_of(lambda img=img: detect_and_describe_surf(img, options=opts),
-                                repeat)
-        tf, (kps, _ds) = _best_of(lambda img=img: sift.detectAndCompute(img, None), repeat)
-        tot_surf += ts
-        tot_sift += tf
-        print(f"{i:>5} {ts:8.3f} {tf:8.3f} {ts / tf:6.3f} {len(kp):8d} {len(kps):8d}")
-    t_all_surf, _ = _best_of(lambda: [detect_and_describe_surf(im, options=opts) for im in imgs],
-                             1)
-    t_all_sift, _ = _best_of(lambda: [sift.detectAndCompute(im, None) for im in imgs], 1)
-    print(f"{'sum':>5} {tot_surf:8.3f} {tot_sift:8.3f} {tot_surf / tot_sift:6.3f}   "
-          f"(best of {repeat} per image)")
-    print(f"{'4 seq':>5} {t_all_surf:8.3f} {t_all_sift:8.3f} {t_all_surf / t_all_sift:6.3f}   "
+        ws, cs, (kp, _d) = _best_of(lambda img=img: detect_and_describe_surf(img, options=opts),
+                                    repeat)
+        wf, cf, (kps, _ds) = _best_of(lambda img=img: sift.detectAndCompute(img, None), repeat)
+        tot += (ws, wf, cs, cf)
+        print(f"{i:>5} {ws:9.3f} {wf:9.3f} {ws / wf:6.3f} {cs:9.3f} {cf:9.3f} {cs / cf:6.3f} "
+              f"{len(kp):8d} {len(kps):8d}")
+    print(f"{'sum':>5} {tot[0]:9.3f} {tot[1]:9.3f} {tot[0] / tot[1]:6.3f} {tot[2]:9.3f} "
+          f"{tot[3]:9.3f} {tot[2] / tot[3]:6.3f}   (best of {repeat} per image)")
+    ws, cs, _ = _best_of(lambda: [detect_and_describe_surf(im, options=opts) for im in imgs], 1)
+    wf, cf, _ = _best_of(lambda: [sift.detectAndCompute(im, None) for im in imgs], 1)
+    print(f"{'seq':>5} {ws:9.3f} {wf:9.3f} {ws / wf:6.3f} {cs:9.3f} {cf:9.3f} {cs / cf:6.3f}   "
           f"({n_images} images back to back, one pass)")
-
 
 if __name__ == "__main__":
     main()

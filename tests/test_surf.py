@@ -90,11 +90,11 @@ def strongest(kp: Keypoints, n: int) -> Keypoints:
     return kp.subset(np.argsort(-kp.response, kind="stable")[:n])
 
 
-def match_rate(img, angle_deg):
+def match_rate(img, angle_deg, ref=None):
     """Share of keypoints detected in both images whose descriptor nearest neighbour is the
     right keypoint (within 2 px of the rotated location)."""
     rot, m = rotate(img, angle_deg)
-    kp1, d1 = detect_and_describe_surf(img)
+    kp1, d1 = detect_and_describe_surf(img) if ref is None else ref
     kp2, d2 = detect_and_describe_surf(rot)
     p = map_points(kp1.xy, m)
     dist, _ = cKDTree(kp2.xy).query(p)
@@ -297,8 +297,9 @@ def test_gaussian_blob_position_scale_sign(sigma, dark):
 
 @pytest.mark.parametrize("seed", [0, 1, 2])
 def test_rotation_matching_synthetic_skin(seed):
-    img = skin_texture(np.random.default_rng(seed), 320, 320)
-    rates = {a: match_rate(img, a) for a in range(0, 181, 30)}
+    img = skin_texture(np.random.default_rng(seed), 288, 288)
+    ref = detect_and_describe_surf(img)
+    rates = {a: match_rate(img, a, ref) for a in range(0, 181, 30)}
     for a, (rate, n_both) in rates.items():
         assert n_both > 100, (a, n_both)
         assert rate >= (0.98 if a % 90 == 0 else MIN_SYNTHETIC_MATCH), (a, rate)
@@ -306,8 +307,9 @@ def test_rotation_matching_synthetic_skin(seed):
 
 def test_rotation_matching_real_skin():
     img = isic_gray(512)
+    ref = detect_and_describe_surf(img)
     for a in range(0, 181, 30):
-        rate, n_both = match_rate(img, a)
+        rate, n_both = match_rate(img, a, ref)
         assert n_both > 100, (a, n_both)
         assert rate >= 0.90, (a, rate)
 

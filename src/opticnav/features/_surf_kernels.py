@@ -356,22 +356,6 @@ def _area(ii, x, y):
 
 
 @njit(cache=True, inline="always")
-def _haar(ii, x, y, h):
-    """Haar responses (dx, dy) of a 2h x 2h wavelet centred at (x, y): right-left, bottom-top."""
-    f00 = _area(ii, x - h, y - h)
-    f01 = _area(ii, x, y - h)
-    f02 = _area(ii, x + h, y - h)
-    f10 = _area(ii, x - h, y)
-    f12 = _area(ii, x + h, y)
-    f20 = _area(ii, x - h, y + h)
-    f21 = _area(ii, x, y + h)
-    f22 = _area(ii, x + h, y + h)
-    dx = f22 - f02 - 2.0 * f21 + 2.0 * f01 + f20 - f00
-    dy = f22 - 2.0 * f12 - f20 + 2.0 * f10 + f02 - f00
-    return dx, dy
-
-
-@njit(cache=True, inline="always")
 def _inside(x, y, h, w_img, h_img):
     return (x - h >= -0.5 and y - h >= -0.5 and x + h <= w_img - 0.5 and y + h <= h_img - 0.5)
 

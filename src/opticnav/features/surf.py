@@ -11,26 +11,32 @@ is a from-scratch implementation with numba kernels (``_surf_kernels.py``):
 * threshold, strict 3x3x3 non-maximum suppression in (x, y, scale), then quadratic
   interpolation in (x, y, scale) as Brown & Lowe (2002): fit, and while an offset exceeds
   half a sample move to the neighbouring sample and refit (at most 5 fits), else reject;
-* scale ``s = 1.2 L / 9`` for the interpolated filter size L: the Gaussian-equivalent sigma;
+* scale: Bay's filter scale is ``s = 1.2 L / 9``. ``Keypoints.scale`` is the
+  Gaussian-equivalent sigma instead, ``L / 5.5`` (= 1.364 s): a Gaussian blob of sigma S is
+  detected at ``L ~ 5.5 S`` (measured; +-7 % over S = 2..12 px), so SURF's and other
+  detectors' scales agree. The orientation and descriptor use Bay's s = 0.733 x sigma;
 * Laplacian sign ``sign(Dxx + Dyy)``: +1 for a dark blob on a bright background;
 * orientation: Haar wavelets of size 4s at the points of a radius-6s disc sampled with step s,
   Gaussian weighted (sigma 2s); the summed response vector inside a sliding 60-degree sector
-  (tried starting at every sample's angle) that is longest gives the angle;
+  (1-degree steps) that is longest gives the angle;
 * descriptor: 20s x 20s window aligned with the angle, 4 x 4 sub-regions of 5 x 5 samples,
-  Haar wavelets of size 2s, responses expressed in the keypoint frame, Gaussian weighted
-  (sigma 3.3s); sum dx, sum dy, sum |dx|, sum |dy| per sub-region -> 64-D, unit length
-  (extended: 128-D, sums of dx, |dx| split by the sign of dy and sums of dy, |dy| by the sign
-  of dx).
+  Haar wavelets of size 2s taken in the keypoint frame (the window is resampled on a step-s
+  lattice of s x s box means, as OpenCV's SURF does), Gaussian weighted (sigma 3.3s); sum dx,
+  sum dy, sum |dx|, sum |dy| per sub-region -> 64-D, unit length (extended: 128-D, sums of
+  dx, |dx| split by the sign of dy and sums of dy, |dy| by the sign of dx).
 
-The orientation and descriptor sample the Haar wavelets at continuous positions and sizes
-(bilinear interpolation of the integral image), so they do not round the sample grid to
-pixels; this keeps them accurate at small scales and under arbitrary rotations.
+Beyond Bay's layout, octave 1 gets an extra 3 x 3 filter (L = 3, ``extra_fine_layer``) below
+L = 9, so that L = 9 is an inner layer: blobs of sigma ~1.5-2.3 px are found too (Bay's
+layout starts at sigma ~2.3 px).
+
+All positions and sizes of the orientation / descriptor wavelets are continuous (bilinear
+interpolation of the integral image): nothing is rounded to whole pixels.
 
 Intensity scale: the detector works on intensities in 0..255. uint8 images are used as they
 are, uint16 images are multiplied by 255/65535, bool images map to 0/255, and float images
 are taken to be in [0, 1] and multiplied by 255. ``hessian_threshold`` applies to det(H) of
-the area-normalised box filters on that 0..255 scale (a blob of contrast C and sigma s gives
-det of roughly (0.07 C / s**2 ... ) -- see ``SurfOptions``).
+the area-normalised box filters on that 0..255 scale (OpenSURF's 0.0004 on [0, 1] images is
+26 here; a sigma-3 blob of contrast 50 grey levels gives det ~ 80).
 
 Angles are radians in image axes (x right, y down), i.e. measured clockwise on screen.
 """
@@ -70,12 +76,10 @@ BAY_S_PER_SIGMA = (1.2 / 9.0) / SIGMA_PER_FILTER_SIZE
 class SurfOptions:
     """Parameters of the SURF detector (and of ``detect_and_describe_surf``'s descriptor).
 
-    hessian_threshold:   minimum det(H) of a maximum, box filters divided by their area,
-                         intensities on the 0..255 scale (see the module docstring). The
-                         default 4.0 suits low-contrast 8-bit skin images (hundreds to a few
-                         thousand features on a 5 MP dermoscopy-like image); raise it (e.g.
-                         20-50) for high-contrast scenes. Equivalent to OpenSURF's 0.0004 x
-                         255**2 / 4 ~ 6.5 in OpenSURF's [0, 1] units x 4.
+    hessian_threshold:   minimum det(H) of a maximum (box filters divided by their area,
+                         intensities on the 0..255 scale, see the module docstring). The
+                         default 4.0 suits low-contrast 8-bit skin (dermoscopy: ~400 features
+                         on a 512 x 384 px image); raise it (e.g. 20-50) for contrasty scenes.
     n_octaves:           number of octaves (octaves whose filters do not fit are skipped).
     n_scales_per_octave: filter sizes per octave (>= 3): 9, 15, 21, 27 in octave 1, 15, 27, 39,
                          51 in octave 2, ...; maxima are searched in the inner ones.
@@ -83,6 +87,8 @@ class SurfOptions:
     upright:             U-SURF: no orientation, angle 0.
     extended:            128-D descriptors instead of 64-D.
     max_keypoints:       keep only the strongest ``max_keypoints`` (None = all).
+    extra_fine_layer:    add an L = 3 filter below L = 9 in octave 1 (module docstring);
+                         False = Bay's exact filter layout.
     """
 
     hessian_threshold: float = 4.0
@@ -241,7 +247,8 @@ def describe_surf(image, keypoints: Keypoints, *, upright: bool = False, orient:
                   extended: bool = False) -> tuple[Keypoints, np.ndarray, np.ndarray]:
     """SURF descriptors of any keypoints (SURF's, MSER's, ...), in the input order.
 
-    ``keypoints.scale`` is taken as the SURF scale s (Gaussian-equivalent sigma, px).
+    ``keypoints.scale`` is the Gaussian-equivalent sigma (px), as every opticnav detector
+    reports it; Bay's window scale s is ``BAY_S_PER_SIGMA`` (0.733) x that.
     Angle: ``upright=True`` -> 0 (U-SURF); else ``orient=True`` -> the dominant orientation is
     computed; ``orient=False`` -> ``keypoints.angle`` is used as given.
 
