@@ -6,9 +6,16 @@ import numba
 import numpy as np
 
 
-@numba.njit(cache=True, parallel=True, fastmath=False)
 def undistort_newton(xyd: np.ndarray, dist: np.ndarray, iterations: int, tol: float
                      ) -> np.ndarray:
+    """Threads only pay for large batches (a thread launch costs ~ms on a loaded machine)."""
+    if len(xyd) >= 20000:
+        return _undistort_parallel(xyd, dist, iterations, tol)
+    return _undistort_serial(xyd, dist, iterations, tol)
+
+
+def _undistort_impl(xyd: np.ndarray, dist: np.ndarray, iterations: int, tol: float
+                    ) -> np.ndarray:
     k1, k2, p1, p2, k3 = dist[0], dist[1], dist[2], dist[3], dist[4]
     n = xyd.shape[0]
     out = np.empty((n, 2))
@@ -52,3 +59,7 @@ def undistort_newton(xyd: np.ndarray, dist: np.ndarray, iterations: int, tol: fl
             out[i, 0] = np.nan
             out[i, 1] = np.nan
     return out
+
+
+_undistort_parallel = numba.njit(cache=True, parallel=True)(_undistort_impl)
+_undistort_serial = numba.njit(cache=True, parallel=False)(_undistort_impl)

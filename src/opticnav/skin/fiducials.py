@@ -906,3 +906,30 @@ def locate_capture(capture, options: FiducialOptions = FiducialOptions(), *,
         if progress is not None:
             progress(out[-1])
     return out
+
+
+# -- rows ------------------------------------------------------------------------------------
+
+#: fiducials.csv: the contract's columns, then opticnav's extra ones (at the end).
+FIDUCIAL_COLUMNS = ("frame", "pair", "marker", "x_mm", "y_mm", "z_mm", "triangulation_error_mm",
+                    "method", "corrected", "n_views", "u_a", "v_a", "u_b", "v_b")
+
+
+def primary_estimates(result: FrameFiducials, method: str = PRIMARY_METHOD, *,
+                      corrected: bool = True) -> list[FiducialEstimate]:
+    """One estimate per (pair, marker) of a frame: ``method`` (perspective-corrected if
+    asked and available, else uncorrected), pairs only (no multi-view rows)."""
+    best: dict[tuple[str, int], FiducialEstimate] = {}
+    for e in result.estimates:
+        if e.method != method or e.multiview:
+            continue
+        k = (e.pair, e.marker)
+        if k not in best or (e.corrected == corrected and best[k].corrected != corrected):
+            best[k] = e
+    return [best[k] for k in sorted(best, key=lambda k: (k[1], k[0]))]
+
+
+def estimate_rows(estimates: Iterable[FiducialEstimate]) -> list[tuple]:
+    """Rows of ``FIDUCIAL_COLUMNS``."""
+    return [(e.frame, e.pair, e.marker, *e.xyz_mm, e.triangulation_error_mm, e.method,
+             int(e.corrected), e.n_views, *e.px_a, *e.px_b) for e in estimates]

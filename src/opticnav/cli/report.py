@@ -1,0 +1,181 @@
+"""Statistics tables and a self-contained HTML report over skin-feature results.
+
+  opticnav report OUT [OUT2 ...] [--gt GT_DIR ...] [--capture CAPTURE] [--pair camA|camB]
+
+Each OUT is a results folder of ``opticnav skin`` (features.csv + summary.json); several
+give a per-capture table and a total. Printed and written to the FIRST OUT:
+
+  OUT/report.html         one self-contained page (figures embedded as PNG): tables per
+                          region, capture and detector (n, mean, std, rms, min, q1, median,
+                          q3, max of the inliers' triangulation error; area, features/cm²,
+                          discarded ratio), MSER vs SURF Welch t-test and F-test, time per
+                          stage; figures: detections and matches on the images of one pair,
+                          error histogram per detector, box plots per capture, 3-D inlier
+                          (blue) / outlier (red) cloud, time per stage
+  OUT/report_tables.json  the same tables as JSON
+
+``--gt``: a phantom's gt folder (gt/skin_features.csv), one for every OUT or one for all:
+adds the distance of the inliers to the ground truth. The capture for the image figure is
+the one recorded in summary.json (``capture``), else ``--capture``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import sys
+from pathlib import Path
+
+import numpy as np
+from rich.console import Console
+from rich.table import Table
+
+from opticnav.errors import InputError
+from opticnav.io.atomic import write_json
+from opticnav.skin.tables import (
+    STAT_KEYS,
+    TableOptions,
+    build_tables,
+    gt_distances,
+    load_results,
+    read_gt_features,
+)
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("results", nargs="+", metavar="OUT", help="results folder(s)")
+    parser.add_argument("--gt", nargs="+", metavar="GT_DIR",
+                        help="ground-truth folder(s) with skin_features.csv (one, or one per OUT)")
+    parser.add_argument("--capture", metavar="CAPTURE",
+                        help="capture of the first OUT (default: the one in its summary.json)")
+    parser.add_argument("--pair", metavar="camA|camB", help="pair to draw (default: most matches)")
+    parser.add_argument("--frame", type=int, help="frame to draw (default: the first)")
+    parser.add_argument("--max-gate-mm", type=float, default=TableOptions().max_gate_mm,
+                        help="largest distance to a ground-truth feature (default 2 mm)")
+    parser.add_argument("--quiet", action="store_true", help="do not print the tables")
+
+
+def _find_capture(folder, given: str | None) -> Path | None:
+    cands = []
+    if given:
+        p = Path(given)
+        if not p.is_dir():
+            raise InputError("capture folder not found", path=p, field="--capture")
+        return p
+    rec = folder.summary.get("capture")
+    if isinstance(rec, str) and rec:
+        cands += [Path(rec), folder.path / rec]
+    for c in cands:
+        if (c / "rig.yaml").is_file():
+            return c
+    return None
+
+
+def _images(capture: Path, folder, pair: str | None, frame: int | None):
+    from opticnav.capture.reader import open_capture
+
+    cap = open_capture(capture)
+    ft = folder.features
+    frames = [f for f in cap.frame_ids if frame is None or f == frame]
+    if frame is not None and not frames:
+        raise InputError(f"no frame {frame}", path=capture, field="--frame")
+    fr = frames[0] if frames else None
+    if fr is None:
+        return None, None, None
+    if pair is None:
+        sel = ft.frame == fr
+        names, counts = np.unique(ft.pair[sel], return_counts=True)
+        if len(names) == 0:
+            pairs = cap.rig.pairs() if cap.rig is not None else []
+            if not pairs:
+                return None, None, None
+            pair = "|".join(pairs[0])
+        else:
+            pair = str(names[int(np.argmax(counts))])
+    cams = pair.split("|")
+    if len(cams) != 2 or any(c not in cap.cameras for c in cams):
+        raise InputError(f"not a pair of the capture's cameras: {pair!r}", field="--pair")
+    imgs = {c: cap.read(fr, c) for c in cams}
+    if any(v is None for v in imgs.values()):
+        return None, None, None
+    return imgs, pair, fr
+
+
+def _fmt(v) -> str:
+    if isinstance(v, int):
+        return str(v)
+    return "nan" if not math.isfinite(v) else f"{v:.4f}"
+
+
+def _print_tables(tables: dict) -> None:
+    out = sys.stdout
+    console = Console(file=out, width=None if out.isatty() else 170, highlight=False)
+    quantities = [("triangulation_error_mm", "triangulation error of the inliers (mm)")]
+    if tables["has_gt"]:
+        quantities.append(("distance_to_gt_mm", "distance of the inliers to the GT (mm)"))
+    for q, title in quantities:
+        t = Table(title=title)
+        for c in ("capture", "region", "detector"):
+            t.add_column(c)
+        for k in STAT_KEYS:
+            t.add_column(k, justify="right")
+        for c in ("discarded", "area cm2", "feat/cm2"):
+            t.add_column(c, justify="right")
+        rows = [*tables["rows"], *tables["totals"]]
+        for r in rows:
+            t.add_row(r["capture"], r["region"], r["detector"],
+                      *[_fmt(r[q][k]) for k in STAT_KEYS], _fmt(r["discarded_ratio"]),
+                      _fmt(r["area_cm2"]), _fmt(r["features_per_cm2"]),
+                      end_section=r is rows[-len(tables["totals"]) - 1] if tables["totals"]
+                      else False)
+        console.print(t)
+    for test in tables["tests"]:
+        if "error" in test:
+            console.print(f"{test['capture']} {test['quantity']}: {test['error']}")
+            continue
+        w, f = test["welch_t"], test["f_test"]
+        console.print(f"{test['capture']} {test['quantity']} MSER vs SURF: Welch t = "
+                      f"{w['statistic']:.3f} (p = {w['p_value']:.4g}), F = {f['statistic']:.3f} "
+                      f"(p = {f['p_value']:.4g})")
+    for tm in tables["timings"]:
+        stages = ", ".join(f"{k} {v:.3f}" for k, v in tm["stages_s"].items())
+        console.print(f"{tm['capture']}: {tm['per_frame_s']:.3f} s/frame ({stages})")
+
+
+def run(args: argparse.Namespace) -> int:
+    from opticnav.skin.report import build_report, write_report
+
+    try:
+        options = TableOptions(max_gate_mm=args.max_gate_mm)
+    except ValueError as e:
+        raise InputError(str(e).removeprefix("TableOptions."), field="--max-gate-mm") from None
+    names = [Path(p).resolve().name for p in args.results]
+    # distinct names for the tables, even for folders with the same basename
+    names = [n if names.count(n) == 1 else f"{n}#{i + 1}" for i, n in enumerate(names)]
+    folders = [load_results(p, name=n) for p, n in zip(args.results, names)]
+    gts = None
+    if args.gt:
+        if len(args.gt) not in (1, len(folders)):
+            raise InputError(f"expected 1 or {len(folders)} ground-truth folders, got "
+                             f"{len(args.gt)}", field="--gt")
+        gts = [read_gt_features(g) for g in args.gt]
+    tables = build_tables(folders, gt=gts, options=options)
+    dist = None
+    if gts is not None:
+        g = gts * len(folders) if len(gts) == 1 else gts
+        dist = [gt_distances(f.features, gg, options.max_gate_mm) for f, gg in zip(folders, g)]
+    capture = _find_capture(folders[0], args.capture)
+    imgs = pair = frame = None
+    notes = []
+    if capture is not None:
+        imgs, pair, frame = _images(capture, folders[0], args.pair, args.frame)
+        notes.append(f"Capture of {folders[0].name}: {capture}")
+    text = build_report(folders, tables, images=imgs, pair=pair, frame=frame, distances=dist,
+                        notes=notes)
+    out = folders[0].path
+    write_report(out / "report.html", text)
+    write_json(out / "report_tables.json", tables)
+    if not args.quiet:
+        _print_tables(tables)
+        print(f"wrote {out / 'report.html'}", file=sys.stderr)
+    return 0
