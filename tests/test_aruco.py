@@ -18,8 +18,9 @@ from opticnav.markers.aruco import (
 )
 
 
-def _random_quad(rng, centre, size_px):
-    a = rng.uniform(0, 2 * np.pi)
+def _random_quad(rng, centre, size_px, *, near_axis=False):
+    # near-axis-aligned edges keep one sub-pixel phase along a side: the hard case
+    a = rng.uniform(-0.03, 0.03) if near_axis else rng.uniform(0, 2 * np.pi)
     R = np.array([[np.cos(a), -np.sin(a)], [np.sin(a), np.cos(a)]])
     base = np.array([[-1.0, -1], [1, -1], [1, 1], [-1, 1]]) * size_px / 2
     return (base * (1 + rng.uniform(-0.12, 0.12, (4, 1)))) @ R.T + centre
@@ -57,7 +58,8 @@ def test_edge_fit_beats_subpix(seed):
     errs = {r: [] for r in ("subpix", "edge")}
     detectors = {r: MarkerDetector(DetectorOptions(refine=r)) for r in errs}
     for k in range(6):
-        truth = _random_quad(rng, rng.uniform(140, 180, 2), rng.uniform(45, 90))
+        truth = _random_quad(rng, rng.uniform(140, 180, 2), rng.uniform(45, 90),
+                             near_axis=k % 2 == 0)
         img = render_marker_image(truth, (320, 320), marker_id=int(rng.integers(50)),
                                   blur_sigma_px=rng.uniform(0.5, 1.0), noise_dn=2.0,
                                   seed=seed * 100 + k)
@@ -67,6 +69,7 @@ def test_edge_fit_beats_subpix(seed):
             errs[r].extend(_corner_errors(found[0], truth))
     med = {r: float(np.median(v)) for r, v in errs.items()}
     assert med["edge"] <= 0.05, med
+    assert np.percentile(errs["edge"], 90) <= 0.06, med
     assert med["edge"] < 0.5 * med["subpix"], med
 
 

@@ -78,12 +78,23 @@ def marker_errors(out: Path, options: SkinPhantomOptions):
     return np.array(e_proj), np.array(e_exact)
 
 
-def mole_errors(out: Path, *, min_diameter_mm: float = 2.0, frame: int = 0):
-    """Per visible (mole >= min_diameter_mm, camera): distance from the projected GT centre
-    to the sub-pixel minimum of the blob-smoothed image, and the blob's contrast (DN)."""
+def _ring_plane(roi, xx, yy, centre, r0, r1):
+    """Background plane fitted to the annulus r0 < r < r1 about ``centre`` (skin gradients)."""
+    dd = np.hypot(xx - centre[0], yy - centre[1])
+    ring = (dd > r0) & (dd < r1)
+    A = np.stack([np.ones(ring.sum()), xx[ring] - centre[0], yy[ring] - centre[1]], 1)
+    c = np.linalg.lstsq(A, roi[ring].astype(np.float64), rcond=None)[0]
+    return c[0] + c[1] * (xx - centre[0]) + c[2] * (yy - centre[1])
+
+
+def mole_errors(out: Path, *, min_diameter_mm: float = 2.0, frame: int = 0,
+                smooth: float = 0.5):
+    """Per visible (mole >= min_diameter_mm, camera): the distance from the projected GT
+    centre to the sub-pixel minimum of the blob-smoothed image (local background plane
+    removed, so skin-tone gradients do not shift it), and the blob's contrast (DN)."""
     rig = load_rig(out / "capture" / "rig.yaml")
     _, rows = read_csv(out / "gt" / "skin_features.csv")
-    errs, contrast = [], []
+    e_min, contrast = [], []
     for cam in rig.cameras:
         img = load_image(out, frame, cam.name).astype(np.float32)
         for r in rows:
@@ -94,23 +105,22 @@ def mole_errors(out: Path, *, min_diameter_mm: float = 2.0, frame: int = 0):
             p = np.array([[float(r["x_mm"]), float(r["y_mm"]), float(r["z_mm"])]])
             g = cam.project(p)[0]
             rad = 0.5 * float(r["diameter_mm"]) * cam.focal_px / cam.world_to_cam(p)[0, 2]
-            half = int(np.ceil(3 * rad + 6))
+            half = int(np.ceil(3 * rad + 8))
             gx, gy = int(round(g[0])), int(round(g[1]))
             roi = img[gy - half:gy + half + 1, gx - half:gx + half + 1]
-            sm = cv2.GaussianBlur(roi, (0, 0), max(0.7, 0.5 * rad))
             yy, xx = np.mgrid[gy - half:gy + half + 1, gx - half:gx + half + 1]
+            flat = roi - _ring_plane(roi, xx, yy, g, 1.5 * rad + 1, 1.5 * rad + 4)
+            sm = cv2.GaussianBlur(flat.astype(np.float32), (0, 0), max(0.7, smooth * rad))
             dd = np.hypot(xx - g[0], yy - g[1])
-            search = dd <= max(1.5, 0.5 * rad)
-            k = np.argmin(np.where(search, sm, np.inf))
+            k = np.argmin(np.where(dd <= max(1.5, 0.5 * rad), sm, np.inf))
             iy, ix = np.unravel_index(k, sm.shape)
             c = sm[iy - 1:iy + 2, ix - 1:ix + 2].astype(np.float64)
             dx = 0.5 * (c[1, 0] - c[1, 2]) / (c[1, 0] - 2 * c[1, 1] + c[1, 2])
             dy = 0.5 * (c[0, 1] - c[2, 1]) / (c[0, 1] - 2 * c[1, 1] + c[2, 1])
             m = np.array([xx[iy, ix] + np.clip(dx, -1, 1), yy[iy, ix] + np.clip(dy, -1, 1)])
-            errs.append(np.linalg.norm(m - g))
-            ring = sm[(dd > 1.6 * rad + 1) & (dd < 1.6 * rad + 4)]
-            contrast.append(float(np.median(ring) - sm[iy, ix]))
-    return np.array(errs), np.array(contrast)
+            e_min.append(np.linalg.norm(m - g))
+            contrast.append(-float(sm[iy, ix]))
+    return np.array(e_min), np.array(contrast)
 
 
 # -- fixtures -----------------------------------------------------------------------------
@@ -140,7 +150,7 @@ def test_marker_centroids_match_gt_plane(plane_half):
 def test_marker_centroids_cylinder_breathing(tmp_path, seed):
     opts = SkinPhantomOptions(surface="cylinder", cylinder_radius_mm=280.0 + 40 * seed % 100,
                               image_scale=0.25, n_frames=2, breathing_amplitude_mm=8.0,
-                              breathing_period_s=2.0, frame_interval_s=0.5, n_markers=6 + seed)
+                              breathing_period_s=2.0, frame_interval_s=1.0, n_markers=7 + seed % 4)
     out = tmp_path / "out"
     make_skin_phantom(out, seed=seed, options=opts)
     e_proj, e_exact = marker_errors(out, opts)
@@ -158,11 +168,11 @@ def test_marker_centroids_cylinder_breathing(tmp_path, seed):
 
 def test_moles_project_onto_dark_blobs(plane_half):
     out, _ = plane_half
-    errs, contrast = mole_errors(out, min_diameter_mm=2.0)
-    assert len(errs) > 40
-    assert np.median(errs) < 0.2
-    assert np.mean(errs < 0.5) > 0.95
-    assert np.all(contrast > 0)
+    e_min, contrast = mole_errors(out, min_diameter_mm=2.0)
+    assert len(e_min) > 40
+    assert np.all(contrast > 0)  # a dark blob at every projected centre
+    assert np.median(e_min) < 0.2
+    assert np.mean(e_min < 0.5) > 0.95
 
 
 def test_gt_shift_is_detected(plane_half):

@@ -10,4 +10,11 @@ Two methods, one geometry core:
 Units are millimetres and pixels; conventions are in ``docs/conventions.md``.
 """
 
+import os as _os
+
+# numba's parallel kernels run on its built-in "workqueue" threading layer: GNU OpenMP
+# (numba's default where present) does not survive fork(), which process pools use.
+# opticnav never calls numba kernels from several Python threads at once.
+_os.environ.setdefault("NUMBA_THREADING_LAYER", "workqueue")
+
 __version__ = "0.1.0"

@@ -31,7 +31,6 @@ from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 import cv2
-import numba
 import numpy as np
 
 from opticnav._checks import as_gray_image
@@ -77,7 +76,10 @@ class EdgeFitOptions:
     to [1.5, 6] px); end_margin: fraction of the side skipped at each end (at least
     the profile half length plus 1 px); passes: sample/fit passes; max_shift_px: a
     refined corner further than this from the detector's is rejected (kept as
-    detected); outlier_sigma: robust rejection threshold (MAD sigmas).
+    detected); outlier_sigma: robust rejection threshold (MAD sigmas); locator:
+    ``area`` (default: first moment of the normalised profile over +-area_half_px
+    around the mid-level crossing; invariant to the edge's sub-pixel phase) or
+    ``crossing`` (the mid-level crossing itself).
     """
 
     samples_per_side: int = 32
@@ -87,6 +89,8 @@ class EdgeFitOptions:
     passes: int = 2
     max_shift_px: float = 3.0
     outlier_sigma: float = 3.0
+    locator: str = "area"
+    area_half_px: float = 2.5
 
     def __post_init__(self):
         if int(self.samples_per_side) != self.samples_per_side or self.samples_per_side < 4:
@@ -99,6 +103,10 @@ class EdgeFitOptions:
             raise ValueError("EdgeFitOptions.end_margin: in [0, 0.45)")
         if int(self.passes) != self.passes or not 1 <= self.passes <= 5:
             raise ValueError("EdgeFitOptions.passes: integer in [1, 5]")
+        if self.locator not in ("area", "crossing"):
+            raise ValueError("EdgeFitOptions.locator: 'area' or 'crossing'")
+        if not 1.0 <= self.area_half_px <= 10:
+            raise ValueError("EdgeFitOptions.area_half_px: in [1, 10]")
         if not self.max_shift_px > 0 or not self.outlier_sigma > 0:
             raise ValueError("EdgeFitOptions.max_shift_px/outlier_sigma: must be > 0")
 
@@ -215,63 +223,6 @@ class MarkerDetector:
 
 # -- edge-line refinement ---------------------------------------------------------
 
-@numba.njit(cache=True)
-def _undistort_serial(xyd: np.ndarray, dist: np.ndarray) -> np.ndarray:  # pragma: no cover
-    """Newton inverse of the distortion model per point (serial; NaN where it fails)."""
-    k1, k2, p1, p2, k3 = dist[0], dist[1], dist[2], dist[3], dist[4]
-    n = xyd.shape[0]
-    out = np.empty((n, 2))
-    for i in range(n):
-        xd = xyd[i, 0]
-        yd = xyd[i, 1]
-        x = xd
-        y = yd
-        ok = False
-        for _ in range(50):
-            r2 = x * x + y * y
-            radial = 1 + r2 * (k1 + r2 * (k2 + r2 * k3))
-            dr = 2 * k1 + r2 * (4 * k2 + 6 * k3 * r2)
-            fx = x * radial + 2 * p1 * x * y + p2 * (r2 + 2 * x * x) - xd
-            fy = y * radial + p1 * (r2 + 2 * y * y) + 2 * p2 * x * y - yd
-            a = radial + dr * x * x + 2 * p1 * y + 6 * p2 * x
-            b = dr * x * y + 2 * p1 * x + 2 * p2 * y
-            d = radial + dr * y * y + 6 * p1 * y + 2 * p2 * x
-            det = a * d - b * b
-            if det == 0.0 or not np.isfinite(det):
-                break
-            sx = (d * fx - b * fy) / det
-            sy = (a * fy - b * fx) / det
-            x -= sx
-            y -= sy
-            if abs(sx) + abs(sy) < 1e-15:
-                ok = True
-                break
-        if ok and a > 0:
-            out[i, 0] = x
-            out[i, 1] = y
-        else:
-            out[i, 0] = np.nan
-            out[i, 1] = np.nan
-    return out
-
-
-def normalize_pixels(camera: Camera, pixels) -> np.ndarray:
-    """Raw pixels (N, 2) -> ideal normalized coordinates, like ``Camera.normalize``.
-
-    Serial numba Newton: for the few points of a marker this avoids the thread
-    start-up of the parallel kernel (which is slow next to OpenCV's thread pool).
-    """
-    xy = camera.pixels_to_distorted_normalized(np.asarray(pixels, dtype=np.float64))
-    if not np.any(camera.dist):
-        return xy
-    return _undistort_serial(np.ascontiguousarray(xy), camera.dist)
-
-
-def undistort_pixels(camera: Camera, pixels) -> np.ndarray:
-    """Raw pixels (N, 2) -> ideal pinhole pixels with the same K (``Camera.undistort_points``)."""
-    return camera.normalized_to_pixels(normalize_pixels(camera, pixels))
-
-
 def _row_median(a: np.ndarray) -> np.ndarray:
     """Median of the finite values of each row of (M, K) (NaN for a row without any)."""
     srt = np.sort(np.where(np.isfinite(a), a, np.inf), axis=1)
@@ -355,6 +306,26 @@ def _edge_points(gray_f: np.ndarray, q: np.ndarray, bits: int, options: EdgeFitO
     n_cross = np.sum(flips, axis=3)
     good = (found & inside & (n_cross == 1) & (contrast[..., None] > 8.0)
             & np.isfinite(s))
+    if options.locator == "area":
+        # Area (first-moment) locator, phase-invariant: over a window [a, b] holding the
+        # whole transition, the edge is at b - integral of the normalised profile.
+        # (The mid-level crossing of interpolated samples has a bias that depends on
+        # the edge's sub-pixel phase, up to ~0.1 px for a sharp edge.)
+        qn = (prof - lo[:, :, None, None]) / np.where(contrast > 0, contrast, np.nan)[
+            :, :, None, None]
+        cum = np.concatenate([np.zeros(qn.shape[:3] + (1,)), np.cumsum(
+            0.5 * (qn[..., 1:] + qn[..., :-1]) * options.step_px, axis=3)], axis=3)
+        w = np.minimum(options.area_half_px, half - 0.5)[:, None, None]  # (N, 1, 1)
+        s_safe = np.where(good, s, 0.0)
+        j0 = np.clip(np.rint((s_safe - w + P * options.step_px) / options.step_px), 0, L - 1)
+        j1 = np.clip(np.rint((s_safe + w + P * options.step_px) / options.step_px), 0, L - 1)
+        j0 = j0.astype(int)
+        j1 = j1.astype(int)
+        area = (np.take_along_axis(cum, j1[..., None], axis=3)
+                - np.take_along_axis(cum, j0[..., None], axis=3))[..., 0]
+        s_area = offs_unit[j1] - area
+        good = good & (j1 - j0 >= 4) & np.isfinite(s_area) & (np.abs(s_area - s) < 1.0)
+        s = s_area
     edge = base + np.where(good, s, 0.0)[..., None] * n[:, :, None, :]
     return edge, good
 
@@ -420,7 +391,7 @@ def refine_corners_edges(gray: np.ndarray, corners_px, *, bits: int = 4,
         edge = edge + offset
         flat = edge.reshape(-1, 2)
         if camera is not None:
-            und = undistort_pixels(camera, flat)
+            und = camera.undistort_points(flat)
             bad = ~np.all(np.isfinite(und), axis=1)
             und[bad] = 0.0
             pts = und.reshape(N, 4, S, 2)

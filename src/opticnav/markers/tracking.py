@@ -65,8 +65,6 @@ from opticnav.markers.aruco import (
     DetectorOptions,
     MarkerDetection,
     MarkerDetector,
-    normalize_pixels,
-    undistort_pixels,
 )
 
 METHODS = ("triangulate", "refine", "pnp", "disparity")
@@ -332,7 +330,7 @@ def pnp_pose(camera: Camera, corners_px: np.ndarray, model_mm: np.ndarray) -> Ca
 
 def _rays(camera: Camera, pixels: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """World rays (origins, unit directions) through raw pixels, like ``Camera.rays``."""
-    xy = normalize_pixels(camera, pixels)
+    xy = camera.normalize(pixels)
     d = np.concatenate([xy, np.ones((len(xy), 1))], axis=1)
     d = (d / np.linalg.norm(d, axis=1, keepdims=True)) @ camera.cam_from_world.R
     return np.broadcast_to(camera.center_world, d.shape).copy(), d
@@ -381,8 +379,8 @@ def _apply_h(H: np.ndarray, p: np.ndarray) -> np.ndarray:
 
 def disparity_corners(rect, corners_a: np.ndarray, corners_b: np.ndarray) -> np.ndarray:
     """The thesis' disparity triangulation of (4, 2) raw corners -> (4, 3) world mm."""
-    ra = _apply_h(rect.H_a, undistort_pixels(rect.cam_a, corners_a))
-    rb = _apply_h(rect.H_b, undistort_pixels(rect.cam_b, corners_b))
+    ra = _apply_h(rect.H_a, rect.cam_a.undistort_points(corners_a))
+    rb = _apply_h(rect.H_b, rect.cam_b.undistort_points(corners_b))
     return rect.triangulate_rectified(ra, rb)
 
 

@@ -136,6 +136,14 @@ class SkinPhantomOptions:
         return dataclasses.replace(self.sensor, supersample=int(self.supersample))
 
     @property
+    def texel_mm(self) -> float:
+        """Background texel: half a sub-pixel ray's footprint at the patch, 0.02-0.4 mm
+        (0.047 mm at full size with supersample 2); finer texture than the rays resolve
+        would only alias, so scaled-down phantoms get a coarser (low-passed) texture."""
+        foot = self.distance_mm / (self.focal_px * self.image_scale * self.supersample)
+        return float(np.clip(0.5 * foot, 0.02, 0.4))
+
+    @property
     def patch_mm(self) -> tuple[float, float, float, float]:
         return (-self.patch_width_mm / 2, self.patch_width_mm / 2,
                 -self.patch_length_mm / 2, self.patch_length_mm / 2)
@@ -409,7 +417,8 @@ def make_skin_phantom(out_dir: str | Path, *, seed: int,
     rig = make_rig(options, rng)
     texture = SkinTexture.generate(options.patch_mm, n_features=options.n_moles,
                                    n_markers=options.n_markers, rng=rng,
-                                   marker_diameter_mm=options.marker_diameter_mm)
+                                   marker_diameter_mm=options.marker_diameter_mm,
+                                   texel_mm=options.texel_mm)
     noise_rngs = rng.spawn(options.n_frames * len(rig))
 
     cap = out / "capture"
@@ -488,10 +497,10 @@ def marker_image_centroid_px(camera: Camera, surface, uv_mm, diameter_mm: float,
 def measure_bright_disc_px(image: np.ndarray, guess_px, radius_px: float) -> np.ndarray | None:
     """Intensity-weighted centroid (2,) of the bright blob nearest ``guess_px``.
 
-    Local background = a plane fitted to an annulus around the blob (skin tone and
-    shading gradients); threshold halfway to the blob's level; the connected component
-    at the guess, dilated by 3 px to take in the blurred edge, weighted by
-    (intensity - background plane). None if nothing bright is found.
+    Local background = median of an annulus around the blob; threshold halfway to the
+    blob's level; the connected component at the guess, dilated by 3 px to take in the
+    blurred edge, weighted by (intensity - background - 10 % of the contrast), clipped
+    at 0. None if nothing bright is found.
     """
     import cv2
 
@@ -511,10 +520,7 @@ def measure_bright_disc_px(image: np.ndarray, guess_px, radius_px: float) -> np.
     core = roi[rr < 0.6 * radius_px]
     if ring.size < 8 or core.size < 1:
         return None
-    A = np.stack([np.ones(ring.size), xx[in_ring] - guess_px[0], yy[in_ring] - guess_px[1]], 1)
-    coef = np.linalg.lstsq(A, ring, rcond=None)[0]
-    plane = coef[0] + coef[1] * (xx - guess_px[0]) + coef[2] * (yy - guess_px[1])
-    bg = float(coef[0])
+    bg = float(np.median(ring))
     peak = float(np.percentile(core, 90))
     if peak - bg < 20:
         return None
@@ -526,6 +532,9 @@ def measure_bright_disc_px(image: np.ndarray, guess_px, radius_px: float) -> np.
         return None
     comp = (lab == np.bincount(cand).argmax()).astype(np.uint8)
     comp = cv2.dilate(comp, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (7, 7))).astype(bool)
-    wgt = np.where(comp, roi - plane, 0.0)
+    # weights above 10 % of the blob's contrast: the skin texture around it adds nothing.
+    # (No sloped background model: under an opaque sticker there is no skin gradient,
+    # and subtracting one would tilt the flat top's weights.)
+    wgt = np.where(comp, np.maximum(roi - bg - 0.1 * (peak - bg), 0.0), 0.0)
     s = wgt.sum()
     return np.array([(wgt * xx).sum() / s, (wgt * yy).sum() / s])

@@ -77,8 +77,14 @@ class SkinMarkers:
 
 # -- background rasters -----------------------------------------------------------
 
-def _band_limited_noise(shape, texel_mm, rng, weight_fn) -> np.ndarray:
-    """Gaussian noise (float32, zero mean, unit std) whose power spectrum is ``weight_fn(f)``."""
+def _band_limited_noise(shape, texel_mm, rng, weight_fn, *, absolute: bool = False
+                        ) -> np.ndarray:
+    """Gaussian noise (float32, zero mean) whose power spectrum is ``weight_fn(f)``.
+
+    Unit std, or with ``absolute``, the std that the part of the spectrum the grid can
+    hold (below its Nyquist frequency) carries out of a unit-std full spectrum: a coarse
+    grid then holds a low-passed version of the same texture, not a rescaled one.
+    """
     h, w = shape
     white = rng.standard_normal((h, w), dtype=np.float32)
     spec = scipy.fft.rfft2(white, workers=1)
@@ -88,6 +94,10 @@ def _band_limited_noise(shape, texel_mm, rng, weight_fn) -> np.ndarray:
     spec *= np.sqrt(weight_fn(f)).astype(np.float32)
     out = scipy.fft.irfft2(spec, s=(h, w), workers=1).astype(np.float32)
     out -= out.mean()
+    if absolute:
+        fr = np.linspace(0.0, 50.0, 200_001)
+        full = np.sum(weight_fn(fr) * 2 * np.pi * fr) * (fr[1] - fr[0])  # integral of W d2f
+        return out / np.float32(np.sqrt(full * texel_mm * texel_mm))
     sd = float(out.std())
     return out / sd if sd > 0 else out
 
@@ -144,8 +154,8 @@ class SkinTexture:
         u0, u1, v0, v1 = (float(x) for x in patch_mm)
         if not (u1 > u0 and v1 > v0):
             raise ValueError("patch_mm: need u_max > u_min and v_max > v_min")
-        if not 0.005 <= texel_mm <= 0.5:
-            raise ValueError("texel_mm: in [0.005, 0.5]")
+        if not 0.005 <= texel_mm <= 1.0:
+            raise ValueError("texel_mm: in [0.005, 1]")
         if n_features < 0 or n_markers < 0:
             raise ValueError("n_features, n_markers: must be >= 0")
         markers = _place_markers((u0, u1, v0, v1), n_markers, rng, marker_diameter_mm,
@@ -158,7 +168,8 @@ class SkinTexture:
         nh = int(np.ceil((v1 - v0 + 2 * pad) / texel_mm)) + 2
         if nw * nh > 120_000_000:
             raise ValueError(f"texture of {nh}x{nw} texels is too large: raise texel_mm")
-        fine = 1.0 + fine_std * _band_limited_noise((nh, nw), texel_mm, rng, _fine_weight)
+        fine = 1.0 + fine_std * _band_limited_noise((nh, nw), texel_mm, rng, _fine_weight,
+                                                     absolute=True)
         tone_texel = 1.0
         tw = int(np.ceil((u1 - u0 + 2 * pad) / tone_texel)) + 2
         th = int(np.ceil((v1 - v0 + 2 * pad) / tone_texel)) + 2
@@ -273,7 +284,7 @@ def skin_texture_image(height_px: int, width_px: int, *, mm_per_px: float,
         n_features = int(round(275 * w_mm * h_mm / (250.0 * 180.0)))
     tex = SkinTexture.generate((0.0, w_mm, 0.0, h_mm), n_features=n_features,
                                n_markers=n_markers, rng=rng,
-                               texel_mm=float(np.clip(mm_per_px / 4, 0.05, 0.5)))
+                               texel_mm=float(np.clip(mm_per_px / (2 * supersample), 0.04, 0.5)))
     img = tex.image(height_px, width_px, mm_per_px=mm_per_px, supersample=supersample)
     return np.clip(img, 0.0, 1.0)
 
@@ -318,7 +329,6 @@ def _place_features(patch, n, rng, markers: SkinMarkers) -> SkinFeatures:
     core = np.where(kind == MOLE, rng.uniform(0.0, 0.35, n), rng.uniform(0.0, 0.15, n))
     centres = np.empty((n, 2))
     reach = a + edge  # radius beyond which a feature has no effect
-    placed = np.zeros(n, bool)
     grid: dict[tuple[int, int], list[int]] = {}
     g = 6.0
     for i in range(n):
@@ -342,7 +352,6 @@ def _place_features(patch, n, rng, markers: SkinMarkers) -> SkinFeatures:
                     break
             if ok:
                 centres[i] = p
-                placed[i] = True
                 grid.setdefault((ci, cj), []).append(i)
                 break
         else:
