@@ -26,6 +26,8 @@ COMMANDS = {
     "evaluate": "evaluate",
     "experiment": "experiment",
     "stream": "stream",
+    "pivot": "pivot",
+    "overlay": "overlay",
     "demo": "demo",
 }
 
@@ -52,7 +54,7 @@ def build_parser() -> argparse.ArgumentParser:
         if mod is None:
             continue
         doc = (mod.__doc__ or name).strip()
-        p = sub.add_parser(name, help=doc.splitlines()[0], description=doc,
+        p = sub.add_parser(name, help=doc.splitlines()[0].replace("%", "%%"), description=doc,
                            formatter_class=argparse.RawDescriptionHelpFormatter)
         mod.add_arguments(p)
         p.set_defaults(_run=mod.run)

@@ -53,7 +53,7 @@ class MatchOptions:
     max_ssd:              upper bound on the SSD (unit descriptors: in [0, 4]); None = none.
     """
 
-    y_tolerance_px: float = 2.0
+    y_tolerance_px: float = 1.0
     disparity_margin_px: float = 4.0
     ratio: float | None = 0.9
     mutual: bool = True

@@ -20,7 +20,9 @@ Per frame:
    within ``max_distance_mm``. ``surface="auto"`` rule: fit both; take the quadric when it
    keeps at least ``auto_min_gain`` (default 5 %) more points than the plane AND at least
    10 more, else the plane (the simpler model wins ties: on a flat back both keep the same
-   points, on a curved one the plane loses those far from its best band).
+   points, on a curved one the plane loses those far from its best band). A quadric that
+   degenerates to a plane pair or a doubled plane (``quadric_is_degenerate``) is rejected
+   (also for ``surface="quadric"``, which then falls back to the plane).
 6. **area**: the distinct features (chains) with an inlier match, at the mean of their
    inlier points, projected onto the plane (for a quadric: the least-squares plane of the
    inliers, its base plane); Delaunay triangles (scipy) with every 3-D edge <=
@@ -51,7 +53,7 @@ from opticnav.geometry.camera import Camera
 from opticnav.geometry.rig import Rig
 from opticnav.geometry.robust import Plane, fit_plane, fit_plane_msac, fit_quadric_msac
 from opticnav.geometry.triangulation import refine_points, triangulate_dlt, triangulate_midpoint
-from opticnav.skin.matching import MatchOptions, Matches, match_rectified, pair_rectification
+from opticnav.skin.matching import Matches, MatchOptions, match_rectified, pair_rectification
 from opticnav.skin.mser import MserOptions, detect_mser
 from opticnav.skin.preprocess import (
     AutoRoiOptions,
@@ -63,7 +65,7 @@ from opticnav.skin.preprocess import (
 
 __all__ = [
     "DETECTORS", "SURFACES", "SkinOptions", "PairResult", "DetectorResult", "FrameResult",
-    "process_frame", "process_capture", "facing_pairs", "skin_area",
+    "process_frame", "process_capture", "facing_pairs", "skin_area", "quadric_is_degenerate",
 ]
 
 DETECTORS = ("surf", "mser")
@@ -108,21 +110,22 @@ class SkinOptions:
     preprocess: PreprocessOptions = field(default_factory=PreprocessOptions)
     auto_roi: bool = False
     auto_roi_options: AutoRoiOptions = field(default_factory=AutoRoiOptions)
-    surf: SurfOptions = field(default_factory=lambda: SurfOptions(hessian_threshold=4.0))
+    surf: SurfOptions = field(default_factory=lambda: SurfOptions(hessian_threshold=12.0))
     surf_upright: bool = True
+    surf_dark_only: bool = False
     mser: MserOptions | None = None
     mole_diameter_mm: tuple[float, float] = (0.8, 4.0)
     match: MatchOptions = field(default_factory=MatchOptions)
-    min_depth_mm: float = 300.0
-    max_depth_mm: float = 1200.0
-    max_distance_mm: float = 1.0
+    min_depth_mm: float = 400.0
+    max_depth_mm: float = 1000.0
+    max_distance_mm: float = 0.25
     surface: str = "auto"
     auto_min_gain: float = 0.05
     max_triangulation_error_mm: float | None = None
     pairs: tuple[tuple[str, str], ...] | None = None
     multiview: bool = True
     max_edge_mm: float = 30.0
-    msac_max_iterations: int = 1000
+    msac_max_iterations: int = 4000
     min_points: int = 10
 
     def __post_init__(self):
@@ -138,7 +141,7 @@ class SkinOptions:
                 raise ValueError(f"SkinOptions.{f}: expected {t.__name__}")
         if self.mser is not None and not isinstance(self.mser, MserOptions):
             raise ValueError("SkinOptions.mser: expected MserOptions or None")
-        for f in ("auto_roi", "surf_upright", "multiview"):
+        for f in ("auto_roi", "surf_upright", "surf_dark_only", "multiview"):
             if not isinstance(getattr(self, f), bool):
                 raise ValueError(f"SkinOptions.{f}: expected a bool")
         dm = tuple(self.mole_diameter_mm)
@@ -325,6 +328,19 @@ def skin_area(points, plane: Plane, *, max_edge_mm: float) -> float:
     return float(area_mm2[keep].sum() / 100.0)
 
 
+def quadric_is_degenerate(q, *, rel_tol: float = 0.02) -> bool:
+    """True for a quadric that is a pair of planes or a doubled plane (not a skin sheet).
+
+    Its 4x4 matrix ``[[A, b], [b^T, c]]`` then has rank <= 2 (a cylinder has rank 3, a
+    general sheet rank 4). A doubled plane is also why the check matters: its first-order
+    distance is HALF the true distance (the gradient vanishes on it), so MSAC would count
+    points up to twice the threshold as inliers and the "quadric" would win on a flat back.
+    """
+    M = np.block([[q.A, q.b[:, None]], [q.b[None, :], np.array([[q.c]])]])
+    s = np.linalg.svd(M, compute_uv=False)
+    return bool(s[2] < rel_tol * s[0])
+
+
 def _fit_surface(points: np.ndarray, options: SkinOptions, rng: np.random.Generator):
     """(kind, params, inlier mask) of the outlier removal, or (None, None, all False)."""
     n = len(points)
@@ -338,6 +354,10 @@ def _fit_surface(points: np.ndarray, options: SkinOptions, rng: np.random.Genera
         plane = fit_plane_msac(points, **kw)
     if options.surface in ("quadric", "auto") and n >= max(options.min_points, 12):
         quad = fit_quadric_msac(points, **kw)
+        if quad and quadric_is_degenerate(quad.params):
+            quad = None
+            if plane is None:  # "quadric" asked: fall back to the plane
+                plane = fit_plane_msac(points, **kw)
     if options.surface == "auto" and plane and quad:
         gain = quad.n_inliers - plane.n_inliers
         if gain >= 10 and gain >= options.auto_min_gain * plane.n_inliers:
@@ -376,6 +396,9 @@ def _detect_describe(det: str, cam: Camera, img: np.ndarray, mask, options: Skin
         t0 = time.perf_counter()
         sopt = replace(options.surf, upright=options.surf_upright)
         kp, desc = detect_and_describe_surf(img, options=sopt, mask=mask)
+        if options.surf_dark_only:
+            keep = np.flatnonzero(kp.sign > 0)
+            kp, desc = kp.subset(keep), desc[keep]
         timings["detect"] += time.perf_counter() - t0  # detection and description together
         return kp, desc
     t0 = time.perf_counter()

@@ -1,0 +1,36 @@
+import subprocess
+import sys
+
+import pytest
+
+from opticnav.cli.main import COMMANDS, _load, main
+
+
+def test_every_command_is_present_and_documented():
+    missing = [name for name in COMMANDS if _load(name) is None]
+    assert missing == []
+    for name in COMMANDS:
+        mod = _load(name)
+        assert mod.__doc__ and mod.__doc__.strip(), name
+        assert callable(mod.add_arguments) and callable(mod.run)
+
+
+@pytest.mark.parametrize("name", list(COMMANDS))
+def test_help_of_every_command(name, capsys):
+    with pytest.raises(SystemExit) as e:
+        main([name, "--help"])
+    assert e.value.code == 0
+    out = capsys.readouterr().out
+    first = _load(name).__doc__.strip().splitlines()[0]
+    assert first.split()[0] in out
+
+
+def test_no_command_prints_help_and_exits_2(capsys):
+    assert main([]) == 2
+    assert "COMMAND" in capsys.readouterr().out
+
+
+def test_console_entry_point_runs():
+    r = subprocess.run([sys.executable, "-m", "opticnav", "--version"], capture_output=True,
+                       text=True, timeout=120)
+    assert r.returncode == 0 and "opticnav" in r.stdout

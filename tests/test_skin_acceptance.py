@@ -1,0 +1,229 @@
+"""Acceptance of the skin pipeline on the rendered phantom, and the ``opticnav skin`` CLI.
+
+Phantoms: seeds 7 (plane) and 8 (cylinder); the parameters were tuned on other seeds
+(0-6). Time budget: a full 2592x1920 phantom takes ~100 s to render on 2 cores, so these
+tests render at half image size (1296x960) with the focal length doubled (the same
+~0.2 mm per pixel on the skin as the full-size camera, over a narrower field that still
+holds the skin patch) and one ray per pixel. Full-size figures are in the report of the
+implementation (measured by hand with the same code).
+
+Criteria (per detector): accuracy per mole -- in each camera pair, the inlier nearest to
+each true mole centre seen by both cameras (within 1 mm); RMS <= 0.10 mm (MSER), <= 0.15 mm
+(SURF). Precision: >= 99 % of the inliers within 0.25 mm of the true surface. Recall: >= 95 %
+of the moles >= 1.5 mm across seen by >= 2 cameras have an inlier within 1 mm.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+from scipy.spatial import cKDTree
+
+from opticnav.capture.reader import open_capture
+from opticnav.cli.main import main
+from opticnav.phantom.skin import SkinPhantomOptions, make_skin_phantom
+from opticnav.skin.pipeline import SkinOptions, process_capture, process_frame
+from opticnav.skin.preprocess import auto_roi, preprocess_image
+from opticnav.skin.results_io import FEATURES_COLUMNS, read_features
+
+pytestmark = pytest.mark.slow
+
+
+def _render(tmp_path_factory, surface: str, seed: int) -> Path:
+    out = tmp_path_factory.mktemp(f"skin_{surface}") / "ph"
+    make_skin_phantom(out, seed=seed, options=SkinPhantomOptions(
+        surface=surface, image_scale=0.5, focal_px=6000.0, supersample=1, workers=2))
+    return out
+
+
+@pytest.fixture(scope="module")
+def plane_phantom(tmp_path_factory):
+    return _render(tmp_path_factory, "plane", 7)
+
+
+@pytest.fixture(scope="module")
+def cylinder_phantom(tmp_path_factory):
+    return _render(tmp_path_factory, "cylinder", 8)
+
+
+def _truth(root: Path):
+    rows = list(csv.DictReader(open(root / "gt" / "skin_features.csv")))
+    xyz = np.array([[float(r[k]) for k in ("x_mm", "y_mm", "z_mm")] for r in rows])
+    diam = np.array([float(r["diameter_mm"]) for r in rows])
+    vis = [set(r["visible"].split("|")) if r["visible"] else set() for r in rows]
+    surf = json.loads((root / "gt" / "surface.json").read_text())["frames"][0]
+    return xyz, diam, vis, surf
+
+
+def _surface_distance(surf: dict, p: np.ndarray) -> np.ndarray:
+    if surf["type"] == "plane":
+        n = np.asarray(surf["normal"], float)
+        n /= np.linalg.norm(n)
+        return np.abs((p - np.asarray(surf["point_mm"])) @ n)
+    a = np.asarray(surf["axis_point_mm"], float)
+    u = np.asarray(surf["axis_dir"], float)
+    u /= np.linalg.norm(u)
+    v = p - a
+    v -= (v @ u)[:, None] * u
+    return np.abs(np.linalg.norm(v, axis=1) - surf["radius_mm"])
+
+
+def _scores(root: Path, dr) -> dict[str, float]:
+    xyz, diam, vis, surf = _truth(root)
+    dists, found, inliers = [], np.zeros(len(xyz), bool), []
+    for pr in dr.pairs:
+        p = pr.points[pr.inlier]
+        inliers.append(p)
+        if len(p) == 0:
+            continue
+        d, _ = cKDTree(p).query(xyz)
+        ok = np.array([pr.cam_a in v and pr.cam_b in v for v in vis]) & (d <= 1.0)
+        dists.append(d[ok])
+        found |= ok
+    d = np.concatenate(dists)
+    p = np.concatenate(inliers)
+    big = (diam >= 1.5) & np.array([len(v) >= 2 for v in vis])
+    return {"rms": float(np.sqrt(np.mean(d ** 2))), "n": len(d),
+            "precision": float(np.mean(_surface_distance(surf, p) <= 0.25)),
+            "recall": float(found[big].mean())}
+
+
+def _run(root: Path, options: SkinOptions | None = None):
+    options = SkinOptions() if options is None else options
+    cap = open_capture(root / "capture")
+    images = {c: cap.read(0, c) for c in cap.cameras}
+    return process_frame(cap.rig, images, options=options, rng=np.random.default_rng(0))
+
+
+RMS_MAX = {"mser": 0.10, "surf": 0.15}
+
+
+@pytest.mark.parametrize("surface", ["plane", "cylinder"])
+def test_acceptance(surface, plane_phantom, cylinder_phantom):
+    root = plane_phantom if surface == "plane" else cylinder_phantom
+    fr = _run(root)
+    for det in ("mser", "surf"):
+        dr = fr.detectors[det]
+        s = _scores(root, dr)
+        assert s["n"] > 500, (det, s)
+        assert s["rms"] <= RMS_MAX[det], (det, s)
+        assert s["precision"] >= 0.99, (det, s)
+        assert s["recall"] >= 0.95, (det, s)
+        # auto picks the right model; the area is plausible for the 180 x 250 mm patch
+        assert dr.surface == ("plane" if surface == "plane" else "quadric"), det
+        assert 150 < dr.area_cm2 < 450, (det, dr.area_cm2)
+        assert 0.3 < dr.features_per_cm2 < 3, det
+        assert 0 <= dr.discarded_ratio < 0.6, det
+        multi = dr.tracks.n_views >= 3
+        assert np.isfinite(dr.tracks.rms_px[multi & dr.tracks.consistent]).mean() > 0.9
+    assert all(v >= 0 for v in fr.timings_s.values())
+
+
+def test_cylinder_plane_model_loses_points(cylinder_phantom):
+    fr = _run(cylinder_phantom, SkinOptions(detectors=("mser",), surface="plane"))
+    auto = _run(cylinder_phantom, SkinOptions(detectors=("mser",)))
+    assert fr.detectors["mser"].surface == "plane"
+    assert fr.detectors["mser"].n_inliers < 0.5 * auto.detectors["mser"].n_inliers
+
+
+def test_auto_roi_on_phantom(plane_phantom):
+    xyz, _, vis, _ = _truth(plane_phantom)
+    cap = open_capture(plane_phantom / "capture")
+    cam = cap.rig["cam1"]
+    img = preprocess_image(cam, cap.read(0, "cam1"), options=SkinOptions().preprocess)
+    mask = auto_roi(cam.undistort_image(cap.read(0, "cam1")))
+    px = cam.undistort_points(cam.project(xyz[["cam1" in v for v in vis]]))
+    inside = mask[np.rint(px[:, 1]).astype(int), np.rint(px[:, 0]).astype(int)] > 0
+    assert inside.mean() > 0.97
+    assert mask[0, 0] == 0 and mask[-1, -1] == 0 and img.shape == mask.shape
+    fr = _run(plane_phantom, SkinOptions(detectors=("mser",), auto_roi=True))
+    s = _scores(plane_phantom, fr.detectors["mser"])
+    assert s["recall"] >= 0.95 and s["precision"] >= 0.99
+
+
+def _copy_capture(root: Path, dest: Path, cameras=None, n_frames=1) -> Path:
+    cap = dest / "capture"
+    (cap / "frames").mkdir(parents=True)
+    shutil.copy(root / "capture" / "rig.yaml", cap / "rig.yaml")
+    for f in range(n_frames):
+        d = cap / "frames" / f"{f:06d}"
+        d.mkdir()
+        for png in sorted((root / "capture" / "frames" / "000000").glob("*.png")):
+            if cameras is None or png.stem in cameras:
+                shutil.copy(png, d / png.name)
+    return cap
+
+
+def test_cli_writes_contract_files(plane_phantom, tmp_path):
+    cap = plane_phantom / "capture"
+    before = sorted(p.relative_to(cap) for p in cap.rglob("*"))
+    out = tmp_path / "res"
+    assert main(["skin", str(cap), "--out", str(out), "--detector", "mser", "--quiet"]) == 0
+    assert sorted(p.relative_to(cap) for p in cap.rglob("*")) == before  # capture untouched
+    header = (out / "features.csv").read_text().splitlines()[0]
+    assert header == ",".join(FEATURES_COLUMNS)
+    t = read_features(out / "features.csv")
+    assert len(t) > 1000 and set(t.detector) == {"mser"}
+    assert set(t.pair) == {"cam1|cam2", "cam1|cam3", "cam1|cam4", "cam2|cam3", "cam2|cam4",
+                           "cam3|cam4"}
+    s = json.loads((out / "summary.json").read_text())
+    d = s["detectors"]["mser"]
+    for k in ("n", "mean", "std", "rms", "min", "q1", "median", "q3", "max", "area_cm2",
+              "features_per_cm2", "discarded_ratio"):
+        assert k in d
+    assert d["n"] == int(t.inlier.sum())
+    assert d["rms"] == pytest.approx(np.sqrt(np.mean(t.triangulation_error_mm[t.inlier] ** 2)))
+    assert set(s["timings_s"]) >= {"preprocess", "detect", "describe", "match", "triangulate",
+                                   "msac", "area", "total"}
+    # raw pixels: the written u, v reproject the triangulated points to within a few px
+    rig = open_capture(cap).rig
+    a = t.select((t.pair == "cam1|cam2") & t.inlier)
+    assert np.median(np.linalg.norm(rig["cam1"].project(a.xyz_mm) - a.px_a, axis=1)) < 0.5
+
+
+def test_cli_bad_input_and_honest_empties(plane_phantom, tmp_path, capsys):
+    out = tmp_path / "o"
+    assert main(["skin", str(tmp_path / "nope"), "--out", str(out)]) == 2
+    assert "capture folder not found" in capsys.readouterr().err
+    cap = _copy_capture(plane_phantom, tmp_path / "a")
+    assert main(["skin", str(cap), "--out", str(cap / "res")]) == 2
+    assert "inside the capture" in capsys.readouterr().err
+    assert main(["skin", str(cap), "--out", str(out), "--frames", "x"]) == 2
+    assert main(["skin", str(cap), "--out", str(out), "--frames", "5"]) == 2
+    # ROIs wholly outside the image
+    (cap / "rois.json").write_text(json.dumps({"cam1": [[5000, 5000, 10, 10]]}))
+    assert main(["skin", str(cap), "--out", str(out)]) == 2
+    assert "rois.json" in capsys.readouterr().err
+    # one camera only: an empty but valid features.csv, exit 0, a message
+    one = _copy_capture(plane_phantom, tmp_path / "b", cameras={"cam1"})
+    assert main(["skin", str(one), "--out", str(out), "--quiet"]) == 0
+    assert "two are needed" in capsys.readouterr().err
+    assert (out / "features.csv").read_text().strip() == ",".join(FEATURES_COLUMNS)
+    # no features at all (blank images): header only, every count zero
+    blank = _copy_capture(plane_phantom, tmp_path / "c")
+    import cv2
+
+    for png in (blank / "frames" / "000000").glob("*.png"):
+        img = cv2.imread(str(png), cv2.IMREAD_GRAYSCALE)
+        cv2.imwrite(str(png), np.full_like(img, 120))
+    out2 = tmp_path / "o2"
+    assert main(["skin", str(blank), "--out", str(out2), "--detector", "mser"]) == 0
+    assert "no features found" in capsys.readouterr().err
+    assert len(read_features(out2 / "features.csv")) == 0
+    assert json.loads((out2 / "summary.json").read_text())["detectors"]["mser"]["n"] == 0
+
+
+def test_parallel_frames_match_serial(plane_phantom, tmp_path):
+    cap = open_capture(_copy_capture(plane_phantom, tmp_path, n_frames=2))
+    opts = SkinOptions(detectors=("mser",))
+    serial = process_capture(cap, options=opts, frames=[1])
+    par = process_capture(cap, options=opts, jobs=2)
+    assert [r.frame for r in par] == [0, 1]
+    a, b = serial[0].detectors["mser"], par[1].detectors["mser"]
+    assert a.n_inliers == b.n_inliers
+    assert np.array_equal(a.pairs[0].points, b.pairs[0].points)
