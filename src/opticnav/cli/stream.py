@@ -1,0 +1,222 @@
+"""Track markers and rigid bodies in real time and stream them to 3D Slicer (OpenIGTLink).
+
+  opticnav stream --rig rig.yaml --camera left=0 --camera right=1 \\
+      --dictionary DICT_4X4_50 --marker-length-mm 30 \\
+      --rigid-body Pointer=pointer.txt --tip Pointer=tip.json --igtl-port 18944
+
+Every --camera NAME=SOURCE (a cv2.VideoCapture index, a stream URL or a video
+file; one per rig camera) is read in lock-step through the same Tracker code path
+as ``opticnav markers``. --rigid-body NAME=FILE adds a body of several tags
+(SciKit-Surgery tag geometry: rows ``id cx cy cz x1 y1 z1 ... x4 y4 z4`` in mm);
+--tip NAME=tip.json (from ``opticnav pivot``) gives it a tip.
+
+OpenIGTLink (opticnav is the server, as PLUS is; in Slicer: OpenIGTLinkIF, new
+connector, type client, port --igtl-port): one TRANSFORM per frame for every
+marker seen (``Marker<id>``), every body (its name) and every tip (``<name>Tip``:
+the body's axes, origin at the tip). Matrices are world_from_marker / body in mm,
+the rig's frame taken as LPS (conventions.igtl_matrix; --frames-space RAS flips x
+and y). Messages are dropped while no client is connected (--wait-for-client S
+waits for one before the first frame).
+
+Prints the achieved frame rate and the latency (from the start of a frame's grab to
+its messages queued) every --report-every-s seconds and at the end. --out DIR
+also writes DIR/poses.csv, DIR/bodies.csv and DIR/stream.json (timing). Live
+cameras run until --max-frames or Ctrl-C.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from opticnav.errors import InputError
+from opticnav.geometry.rig import Rig, load_rig
+from opticnav.interop.igtl import DEFAULT_PORT, IgtlSender, check_device_name, device_name
+from opticnav.io.atomic import write_json
+from opticnav.markers.aruco import REFINE_METHODS, DetectorOptions, get_dictionary
+from opticnav.markers.bodies import (
+    BodyTrackingOptions,
+    load_tip,
+    rows_from_bodies,
+    write_bodies,
+)
+from opticnav.markers.live import TIP_SUFFIX, LiveFrame, LiveTracker
+from opticnav.markers.poses_io import rows_from_results, write_poses
+from opticnav.markers.rigid_body import RigidBodyModel, load_sksurgery_tag_geometry
+from opticnav.markers.tracking import METHODS, TrackingOptions
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--rig", required=True, metavar="RIG_YAML", help="rig file")
+    parser.add_argument("--camera", action="append", default=[], metavar="NAME=SOURCE",
+                        help="camera index, stream URL or video file of a rig camera")
+    parser.add_argument("--dictionary", default="DICT_4X4_50",
+                        help="ArUco dictionary name (default DICT_4X4_50)")
+    parser.add_argument("--marker-length-mm", type=float, default=30.0,
+                        help="side of a single marker's black square, mm (default 30)")
+    parser.add_argument("--refine", default="edge", choices=REFINE_METHODS,
+                        help="corner refinement (default edge)")
+    parser.add_argument("--method", default="refine", choices=METHODS,
+                        help="marker pose method (default refine)")
+    parser.add_argument("--rigid-body", action="append", default=[], metavar="NAME=FILE",
+                        help="rigid body of several tags (SciKit-Surgery tag geometry)")
+    parser.add_argument("--tip", action="append", default=[], metavar="NAME=TIP_JSON",
+                        help="tip of a rigid body (tip.json of opticnav pivot)")
+    parser.add_argument("--min-tags", type=int, default=1,
+                        help="tags needed for a rigid body pose (default 1)")
+    parser.add_argument("--bodies-only", action="store_true",
+                        help="send rigid bodies and tips only, not single markers")
+    parser.add_argument("--igtl-port", type=int, default=DEFAULT_PORT,
+                        help=f"OpenIGTLink server port (default {DEFAULT_PORT}; 0: any free)")
+    parser.add_argument("--igtl-host", default="127.0.0.1",
+                        help="127.0.0.1 (default, this machine only) or an interface name")
+    parser.add_argument("--frames-space", choices=("LPS", "RAS"), default="LPS",
+                        help="anatomical space the rig frame is taken to be (default LPS)")
+    parser.add_argument("--wait-for-client", type=float, default=0.0, metavar="SECONDS",
+                        help="wait up to this long for Slicer to connect before starting")
+    parser.add_argument("--linger-s", type=float, default=0.5,
+                        help="keep the connection this long after the last frame (default 0.5)")
+    parser.add_argument("--max-frames", type=int, help="stop after this many frames")
+    parser.add_argument("--report-every-s", type=float, default=1.0,
+                        help="print the frame rate every N seconds (default 1; 0: only at end)")
+    parser.add_argument("--out", metavar="DIR", help="also write poses.csv, bodies.csv here")
+
+
+def _pairs(specs: list[str], option: str) -> dict[str, str]:
+    out: dict[str, str] = {}
+    for s in specs:
+        name, sep, value = s.partition("=")
+        if not sep or not name or not value:
+            raise InputError(f"expected NAME=VALUE, got {s!r}", field=option)
+        if name in out:
+            raise InputError(f"{name!r} given twice", field=option)
+        out[name] = value
+    return out
+
+
+def parse_cameras(specs: list[str], rig: Rig) -> dict[str, str]:
+    cams = _pairs(specs, "camera")
+    for name in cams:
+        if name not in rig:
+            raise InputError(f"camera {name!r} is not in the rig (cameras: "
+                             f"{', '.join(rig.names)})", field="camera")
+    missing = [n for n in rig.names if n not in cams]
+    if missing:
+        raise InputError(f"no --camera for rig camera(s) {', '.join(missing)}", field="camera")
+    return {n: cams[n] for n in rig.names}
+
+
+def parse_bodies(body_specs: list[str], tip_specs: list[str],
+                 ) -> tuple[list[RigidBodyModel], dict[str, np.ndarray]]:
+    models = []
+    for name, path in _pairs(body_specs, "rigid-body").items():
+        try:
+            check_device_name(name)
+        except ValueError as e:
+            raise InputError(str(e), field="rigid-body") from None
+        models.append(load_sksurgery_tag_geometry(path, name=name))
+    tips = {}
+    names = [m.name for m in models]
+    for name, path in _pairs(tip_specs, "tip").items():
+        if name not in names:
+            raise InputError(f"tip for {name!r}, which is not a --rigid-body (bodies: "
+                             f"{', '.join(names) or 'none'})", field="tip")
+        try:
+            check_device_name(name + TIP_SUFFIX)
+        except ValueError as e:
+            raise InputError(str(e), field="tip") from None
+        tips[name] = load_tip(path)
+    return models, tips
+
+
+def _options(args) -> TrackingOptions:
+    get_dictionary(args.dictionary)
+    if args.max_frames is not None and args.max_frames <= 0:
+        raise InputError("must be positive", field="max-frames")
+    if not 0 <= args.igtl_port <= 65535:
+        raise InputError("expected 0..65535", field="igtl-port")
+    for f in ("wait_for_client", "linger_s", "report_every_s"):
+        if not getattr(args, f) >= 0:
+            raise InputError("must be >= 0", field=f.replace("_", "-"))
+    if args.min_tags < 1:
+        raise InputError("must be >= 1", field="min-tags")
+    return TrackingOptions(marker_length_mm=args.marker_length_mm, method=args.method,
+                           detector=DetectorOptions(dictionary=args.dictionary,
+                                                    refine=args.refine))
+
+
+def _stats(latency_s: list[float], wall_s: float, n: int) -> dict:
+    lat = 1000 * np.asarray(latency_s) if latency_s else np.full(1, np.nan)
+    return {"n_frames": n, "wall_s": wall_s, "fps": n / wall_s if wall_s > 0 else float("nan"),
+            "latency_ms_mean": float(np.mean(lat)), "latency_ms_p95": float(np.percentile(lat, 95)),
+            "latency_ms_max": float(np.max(lat))}
+
+
+def run(args) -> int:
+    options = _options(args)
+    rig = load_rig(args.rig)
+    specs = parse_cameras(args.camera, rig)
+    models, tips = parse_bodies(args.rigid_body, args.tip)
+    live = LiveTracker.from_sources(rig, specs, max_frames=args.max_frames, tracking=options,
+                                    bodies=models,
+                                    body_options=BodyTrackingOptions(min_tags=args.min_tags),
+                                    tips=tips)
+    sender = IgtlSender(args.igtl_port, host=args.igtl_host, frames_space=args.frames_space)
+    frames: list[LiveFrame] = []
+    latency: list[float] = []
+    sent = 0
+    seen_names: set[str] = set()
+    try:
+        sender.start()
+    except OSError as e:
+        raise InputError(f"cannot open the OpenIGTLink server ({e.strerror or e})",
+                         field="igtl-port") from None
+    port = sender.port  # the bound one (0 asks for any free port)
+    t_start = time.perf_counter()
+    try:
+        print(f"OpenIGTLink server on port {port}", flush=True)
+        if args.wait_for_client > 0:
+            ok = sender.wait_for_client(args.wait_for_client)
+            print("client connected" if ok else
+                  f"no client after {args.wait_for_client:g} s: streaming anyway", flush=True)
+        t_start = time.perf_counter()
+        t_report, n_report = t_start, 0
+        for lf in live:
+            poses = lf.poses(markers=not args.bodies_only)
+            sent += sender.send_poses(poses, timestamp=time.time())
+            t_sent = time.perf_counter()
+            latency.append(t_sent - lf.t_read_start_s)
+            seen_names.update(device_name(k) for k in poses)
+            frames.append(lf)
+            n_report += 1
+            if args.report_every_s > 0 and t_sent - t_report >= args.report_every_s:
+                rate = n_report / (t_sent - t_report)
+                print(f"frame {lf.index}: {rate:.1f} fps, latency "
+                      f"{1000 * np.mean(latency[-n_report:]):.1f} ms, "
+                      f"{len(lf.result.markers)} markers, {len(lf.bodies)} bodies", flush=True)
+                t_report, n_report = t_sent, 0
+        if sender.is_connected() and args.linger_s > 0:
+            time.sleep(args.linger_s)  # let the queued messages go out
+    except KeyboardInterrupt:
+        print("interrupted", file=sys.stderr)
+    finally:
+        wall = time.perf_counter() - t_start
+        sender.close()
+        live.close()
+    stats = _stats(latency, wall, len(frames))
+    stats.update({"messages_sent": sent, "devices": sorted(seen_names),
+                  "igtl_port": port})
+    print(f"{stats['n_frames']} frames in {wall:.2f} s: {stats['fps']:.1f} fps; latency mean "
+          f"{stats['latency_ms_mean']:.1f} ms, p95 {stats['latency_ms_p95']:.1f} ms; "
+          f"{sent} messages sent ({', '.join(stats['devices']) or 'nothing tracked'})")
+    if args.out:
+        out = Path(args.out)
+        write_poses(out / "poses.csv", rows_from_results(lf.result for lf in frames))
+        write_bodies(out / "bodies.csv", [r for lf in frames
+                                         for r in rows_from_bodies(lf.index, lf.bodies)])
+        write_json(out / "stream.json", stats)
+    return 0
