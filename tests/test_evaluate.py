@@ -114,3 +114,15 @@ def test_cli_roundtrip_and_bad_input(tmp_path, capsys):
     (tmp_path / "nan.csv").write_text(",".join(HEADER) + "\n0,0,x,0,0,0,0,0,0,a\n")
     with pytest.raises(InputError, match="x_mm"):
         read_poses(tmp_path / "nan.csv")
+
+
+def test_xy_platform_needs_the_whole_square(tmp_path, capsys):
+    xy = square_with_diagonals()[:200]  # only part of the first side and a bit more
+    truth = world_track(xy, Rigid3(np.eye(3), [0, 0, 600]))
+    with pytest.raises(ValueError, match="square"):
+        square_corner_frames(truth.positions_mm)
+    _write(tmp_path / "gt.csv", truth)
+    assert main(["evaluate", str(tmp_path / "gt.csv"), str(tmp_path / "gt.csv"),
+                 "--xy-platform"]) == 2
+    err = capsys.readouterr().err
+    assert "gt.csv" in err and "square" in err

@@ -54,7 +54,10 @@ def run(args) -> int:
     skin, mk = out / "skin_phantom", out / "markers_phantom"
     skin_res, mk_res = out / "skin_results", out / "markers_results"
     quick_skin = ["--set", "image_scale=0.5"] if args.quick else []
-    quick_mk = ["--frames", "30", "--calib-views", "12"] if args.quick else ["--frames", "150"]
+    # the XY platform's whole square with its diagonals (683 mm at 20 mm/s), sampled at 1 fps
+    # so that frames fall on the four corners (the homography of the thesis needs them)
+    quick_mk = ["--fps", "1", "--frames", "36",
+                "--calib-views", "12" if args.quick else "20"]
     times = {}
     times["skin phantom"] = _step(con, "render the skin phantom",
                                   ["phantom", "skin", str(skin), "--seed", s, "--set", "workers=2",
@@ -72,7 +75,7 @@ def run(args) -> int:
                              "--capture", str(skin / "capture")])
     times["markers phantom"] = _step(con, "render the stereo webcam phantom",
                                      ["phantom", "markers", str(mk), "--seed", s,
-                                      "--trajectory", "square", *quick_mk])
+                                      "--trajectory", "square", "--workers", "2", *quick_mk])
     times["calibrate"] = _step(con, "stereo calibration from the checkerboard views",
                                ["calibrate", "--board", "chessboard:9x6:25", str(mk / "calib"),
                                 "--out", str(mk_res / "rig.yaml")])

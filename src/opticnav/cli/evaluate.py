@@ -27,13 +27,18 @@ def run(args) -> int:
     from rich.console import Console
     from rich.table import Table
 
+    from opticnav.errors import InputError
     from opticnav.io.atomic import write_json
     from opticnav.markers.evaluate import evaluate, read_poses
     from opticnav.stats.descriptive import STAT_KEYS
 
     tracked = read_poses(args.poses)
     truth = read_poses(args.truth)
-    results = evaluate(tracked, truth, xy_platform=args.xy_platform)
+    try:
+        results = evaluate(tracked, truth, xy_platform=args.xy_platform)
+    except ValueError as e:  # XY-platform mode on a trajectory that is not the whole square
+        raise InputError(str(e).removeprefix("truth: "), path=args.truth,
+                         field="x_mm, y_mm, z_mm") from None
     con = Console()
     for r in results:
         t = Table(title=f"marker {r.marker_id}: detected in {r.n_tracked}/{r.n_truth} frames "

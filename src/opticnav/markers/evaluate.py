@@ -142,7 +142,14 @@ def square_corner_frames(truth: np.ndarray) -> np.ndarray:
             break
     if len(picked) < 4:
         raise ValueError("truth: the trajectory has no four square corners")
-    return hull[np.array(picked)][np.argsort(ang[np.array(picked)])]
+    corners = hull[np.array(picked)][np.argsort(ang[np.array(picked)])]
+    q = g2[corners]
+    sides = np.linalg.norm(np.roll(q, -1, axis=0) - q, axis=1)
+    diags = np.linalg.norm(q[:2] - q[2:], axis=1)
+    if np.ptp(sides) > 0.1 * sides.mean() or abs(diags[0] - diags[1]) > 0.1 * diags.mean():
+        raise ValueError("truth: the trajectory's four extreme points do not form a square "
+                         "(it does not cover the platform's whole square)")
+    return corners
 
 
 def evaluate_marker(tracked: PoseTrack | None, truth: PoseTrack, *, marker_id: int,

@@ -300,7 +300,7 @@ class PlanarScene:
 
     def _finish(self, bgr: np.ndarray) -> np.ndarray:
         bgr = np.clip(bgr, 0.0, None)
-        return bgr if self.colour else bgr @ BGR_TO_GREY
+        return bgr if self.colour else np.einsum("mc,c->m", bgr, BGR_TO_GREY)
 
     def _backdrop_radiance(self, origin, dirs):
         t = self.backdrop.intersect(origin, dirs)
@@ -320,27 +320,47 @@ class PlanarScene:
         """``shade(origin, dirs, rows)`` of the scene for one camera exposure."""
 
         def shade(origin, dirs, rows):
-            t_bg, rad_bg = self._backdrop_radiance(origin, dirs)
-            urows, inv = np.unique(np.asarray(rows) + row_offset, return_inverse=True)
+            t_bg = self.backdrop.intersect(origin, dirs)
+            rows = np.asarray(rows)
+            if exposure.line_s == 0 or len(rows) == 0:  # global shutter: one pose per instant
+                urows, inv = np.zeros(1), None
+            else:
+                urows, inv = np.unique(rows + row_offset, return_inverse=True)
             times = exposure.times(urows)  # (U, K)
             u, k = times.shape
             R, t = self.motion.pose_at(times.ravel())
             R = R.reshape(u, k, 3, 3)
             t = t.reshape(u, k, 3)
             acc = np.zeros((len(dirs), 3))
+            misses = np.zeros(len(dirs))
             for j in range(k):
                 Rj = R[:, j]  # world_from_object per unique row
-                o_l = np.einsum("uji,uj->ui", Rj, origin[None, :] - t[:, j])[inv]
-                Rr = Rj[inv]
-                d_l = np.einsum("mji,mj->mi", Rr, dirs)
+                o_l = np.einsum("uji,uj->ui", Rj, origin[None, :] - t[:, j])
+                if inv is None:
+                    o_l = o_l[0]
+                    d_l = np.einsum("mj,ji->mi", dirs, Rj[0])  # (faster than BLAS here)
+                    n_w = Rj[0][:, 2]
+                else:
+                    o_l = o_l[inv]
+                    Rr = Rj[inv]
+                    d_l = np.einsum("mji,mj->mi", Rr, dirs)
+                    n_w = Rr[:, :, 2]
                 with np.errstate(divide="ignore", invalid="ignore"):
-                    s = -o_l[:, 2] / d_l[:, 2]
-                    hit = (s > 0) & ~(s >= t_bg)
-                xy = o_l[:, :2] + np.where(hit, s, 0.0)[:, None] * d_l[:, :2]
+                    s = -o_l[..., 2] / d_l[:, 2]
+                    hit = (s > 0) & ~(s >= t_bg)  # in front of the camera and of the backdrop
+                idx = np.flatnonzero(hit)
+                if inv is not None:
+                    o_l, n_w = o_l[idx], n_w[idx]
+                xy = o_l[..., :2] + s[idx, None] * d_l[idx, :2]
                 alb, inside = self.obj.albedo(xy)
-                hit &= inside
-                irr = self.lighting.irradiance(Rr[:, :, 2])
-                acc += np.where(hit[:, None], alb * irr[:, None], rad_bg)
+                irr = np.atleast_1d(self.lighting.irradiance(n_w))
+                rad = alb * (irr[:, None] if irr.size > 1 else irr[0])
+                acc[idx[inside]] += rad[inside]
+                misses += 1.0
+                misses[idx[inside]] -= 1.0
+            bg = np.flatnonzero(misses)
+            if len(bg):
+                acc[bg] += misses[bg, None] * self._backdrop_radiance(origin, dirs[bg])[1]
             return self._finish(acc / k)
 
         return shade

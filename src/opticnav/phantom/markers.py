@@ -46,16 +46,19 @@ Outputs (all files written atomically):
   ``OUT/gt/calib_poses.csv``: ``frame, x_mm, y_mm, z_mm, rx, ry, rz`` (world_from_board;
   origin at the first inner corner, object points ``(i * 25, j * 25, 0)`` row-major)
 
-Images are rendered in parallel over (frame, camera) with ``workers`` processes; the
-result does not depend on the number of workers (each image has its own child
-generator of ``np.random.default_rng(seed)``).
+Images are rendered in parallel over (frame, camera) with ``workers`` processes (spawned,
+as forking after numba's OpenMP threads is unsafe, so a calling script needs the usual
+``if __name__ == "__main__":`` guard; the CLI uses 2); the result does not depend on
+the number of workers (each image has its own child generator of
+``np.random.default_rng(seed)``).
 """
 
 from __future__ import annotations
 
 import dataclasses
 import math
-import os
+import multiprocessing
+import tempfile
 import time
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, field
@@ -298,8 +301,8 @@ class MarkersPhantomOptions:
     calib_views: int = 20
     render_scale: float = 1.0  # < 1 renders a scaled rig (fewer pixels; for tests)
     sensor: SensorOptions = field(default_factory=SensorOptions)
-    object_supersample: int = 6  # supersampling of the marker's / board's window
-    workers: int = 2
+    object_supersample: int = 6  # supersampling of the marker's window (board: the sensor's)
+    workers: int = 1  # > 1: spawned processes (a calling script needs the __main__ guard)
 
     def __post_init__(self):
         def bad(name, why):
@@ -396,9 +399,21 @@ def _init_worker(state: dict) -> None:
     _STATE.update(state)
 
 
-def _background_task(name: str) -> np.ndarray:
+def _background_task(task) -> float:
+    """Render one camera's static backdrop into ``path`` (.npy); returns seconds."""
+    name, path = task
     s = _STATE
-    return render_background(s["rig"][name], s["scene"], supersample=s["sensor"].supersample)
+    t0 = time.perf_counter()
+    bg = render_background(s["rig"][name], s["scene"], supersample=s["sensor"].supersample)
+    np.save(path, bg)
+    return time.perf_counter() - t0
+
+
+def _background(name: str) -> np.ndarray:
+    cache = _STATE.setdefault("backgrounds", {})
+    if name not in cache:
+        cache[name] = np.load(_STATE["background_paths"][name])
+    return cache[name]
 
 
 def _image_task(task) -> float:
@@ -412,25 +427,31 @@ def _image_task(task) -> float:
         delay = s["right_delay_s"] if name != CAMERA_NAMES[0] else 0.0
         exposure = Exposure(index / s["fps"] + delay, s["line_s"], s["exposure_s"],
                             s["samples"])
-    else:
+        ss = s["object_supersample"]
+    else:  # the board's X-corners do not need the marker's finer supersampling
         scene = dataclasses.replace(s["calib_scene"], motion=s["calib_motions"][index])
         exposure = Exposure()
-    img = render_scene(cam, scene, exposure, background=s["backgrounds"][name],
-                       options=s["sensor"], rng=rng, supersample=s["object_supersample"])
+        ss = s["sensor"].supersample
+    img = render_scene(cam, scene, exposure, background=_background(name),
+                       options=s["sensor"], rng=rng, supersample=ss)
     write_image(path, img)
     return time.perf_counter() - t0
 
 
-def _run_tasks(fn, tasks, state, workers):
-    if workers <= 1 or len(tasks) <= 1:
+def _run_all(background_tasks, image_tasks, state, workers):
+    """Backgrounds first, then the images, in one pool (spawned: fork after OpenMP is unsafe)."""
+    if workers <= 1:
         _init_worker(state)
         try:
-            return [fn(t) for t in tasks]
+            return ([_background_task(t) for t in background_tasks],
+                    [_image_task(t) for t in image_tasks])
         finally:
             _STATE.clear()
-    with ProcessPoolExecutor(max_workers=min(workers, len(tasks)), initializer=_init_worker,
+    ctx = multiprocessing.get_context("spawn")
+    with ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=_init_worker,
                              initargs=(state,)) as pool:
-        return list(pool.map(fn, tasks))
+        bg = list(pool.map(_background_task, background_tasks))
+        return bg, list(pool.map(_image_task, image_tasks))
 
 
 # -- the phantom -----------------------------------------------------------------------
@@ -489,29 +510,29 @@ def make_markers_phantom(out_dir: str | Path, *, seed: int,
 
     state = {"rig": rig, "scene": scene, "calib_scene": calib_scene,
              "calib_motions": [StaticPose(p.R, p.t) for p in board_poses],
-             "sensor": o.sensor, "object_supersample": o.object_supersample, "fps": o.fps, "line_s": o.line_s,
+             "sensor": o.sensor, "object_supersample": o.object_supersample, "fps": o.fps,
+             "line_s": o.line_s,
              "exposure_s": o.exposure_ms * 1e-3, "samples": o.n_time_samples,
              "right_delay_s": o.right_delay_ms * 1e-3}
 
-    t0 = time.perf_counter()
-    bgs = _run_tasks(_background_task, list(CAMERA_NAMES), state, o.workers)
-    state["backgrounds"] = dict(zip(CAMERA_NAMES, bgs))
-    seconds["background"] = time.perf_counter() - t0
-
     tasks = []
-    for i in range(o.n_frames):
-        for name in CAMERA_NAMES:
-            tasks.append(("frame", i, name, out / "capture" / "frames" / f"{i:06d}" / f"{name}.png"))
-    for k in range(len(board_poses)):
-        for name in CAMERA_NAMES:
-            tasks.append(("calib", k, name, out / "calib" / "frames" / f"{k:06d}" / f"{name}.png"))
+    for kind, n, folder in (("frame", o.n_frames, out / "capture" / "frames"),
+                            ("calib", len(board_poses), out / "calib" / "frames")):
+        for i in range(n):
+            for name in CAMERA_NAMES:
+                tasks.append((kind, i, name, folder / f"{i:06d}" / f"{name}.png"))
     children = rng.spawn(len(tasks))
     tasks = [(*t, g) for t, g in zip(tasks, children)]
+    out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
-    times = _run_tasks(_image_task, tasks, state, o.workers)
+    with tempfile.TemporaryDirectory(prefix=".backgrounds-", dir=out) as cache:
+        paths = {name: str(Path(cache) / f"{name}.npy") for name in CAMERA_NAMES}
+        state["background_paths"] = paths
+        bg_times, times = _run_all(list(paths.items()), tasks, state, o.workers)
     wall = time.perf_counter() - t0
     n_cap = 2 * o.n_frames
-    seconds["images_wall"] = wall
+    seconds["background_per_camera"] = float(np.mean(bg_times))
+    seconds["wall"] = wall
     seconds["capture_image_mean"] = float(np.mean(times[:n_cap]))
     seconds["calib_image_mean"] = float(np.mean(times[n_cap:])) if len(times) > n_cap else 0.0
 
@@ -556,6 +577,3 @@ def make_markers_phantom(out_dir: str | Path, *, seed: int,
                    for k, p in enumerate(board_poses)])
     return MarkersPhantom(out, rig, o, poses, t_gt, tuple(board_poses), card, traj, seconds)
 
-
-def default_workers() -> int:
-    return max(1, min(2, os.cpu_count() or 1))

@@ -1,0 +1,157 @@
+"""Render a phantom (synthetic captures with exact ground truth): markers or skin.
+
+  opticnav phantom markers OUT --seed N [--marker-mm 30] [--distance-mm 600]
+      [--trajectory square|circle] [--frames N] [--exposure-ms 10]
+      [--rolling-shutter-us 0] [--colour] [--calib-views 20]
+  opticnav phantom skin OUT --seed N [--frames N] [--surface plane|cylinder]
+      [--set KEY=VALUE ...]
+
+OUT gets capture/ (rig.yaml, frames/), gt/ (poses.csv, rig_true.yaml, ...) and calib/
+(frames/, board.json), as shared/capture-format.md says. A non-empty OUT is refused
+unless --force; the phantom is written into OUT.tmp-XXXX and renamed to OUT when
+complete, so an error leaves no half-written output.
+"""
+
+from __future__ import annotations
+
+import ast
+import os
+import shutil
+import tempfile
+import time
+from pathlib import Path
+
+from opticnav.errors import InputError
+
+
+def add_arguments(parser) -> None:
+    sub = parser.add_subparsers(dest="phantom_kind", metavar="KIND", required=True)
+
+    m = sub.add_parser("markers", help="stereo webcams filming a moving ArUco marker",
+                       description="Stereo webcam rig (1920x1080, f ~1400 px, baseline "
+                       "~123 mm) filming an ArUco marker on an XY platform (square) or a "
+                       "robot arm (circle), plus a chessboard calibration recording.")
+    _common(m)
+    m.add_argument("--marker-mm", type=float, default=30.0, help="marker side, 15-40 mm")
+    m.add_argument("--dictionary", default="DICT_4X4_50", help="cv2.aruco dictionary")
+    m.add_argument("--marker-id", type=int, default=0)
+    m.add_argument("--distance-mm", type=float, default=600.0,
+                   help="trajectory distance from the left camera, 500-700 mm")
+    m.add_argument("--trajectory", choices=("square", "circle"), default="square")
+    m.add_argument("--frames", type=int, default=60, help="number of frames")
+    m.add_argument("--fps", type=float, default=30.0)
+    m.add_argument("--speed-mm-s", type=float, default=20.0)
+    m.add_argument("--square-mm", type=float, default=100.0, help="platform square side")
+    m.add_argument("--circle-radius-mm", type=float, default=60.0)
+    m.add_argument("--exposure-ms", type=float, default=10.0, help="exposure (motion blur)")
+    m.add_argument("--rolling-shutter-us", type=float, default=0.0,
+                   help="row time of the 1080-row sensor in us (0 = global shutter; "
+                        "a 1080p30 webcam is about 30)")
+    m.add_argument("--right-delay-ms", type=float, default=0.0,
+                   help="the right camera's frames start this much later (unsynchronized)")
+    m.add_argument("--colour", action="store_true", help="colour (BGR) images and scene")
+    m.add_argument("--calib-views", type=int, default=20,
+                   help="chessboard views (0: no calibration recording)")
+    m.add_argument("--render-scale", type=float, default=1.0,
+                   help="render a scaled rig (0.1-1; the rig.yaml is the scaled one)")
+    m.add_argument("--workers", type=int, default=2, help="render processes")
+    m.set_defaults(_phantom=_run_markers)
+
+    s = sub.add_parser("skin", help="skin phantom (opticnav.phantom.skin)",
+                       description="The skin phantom of opticnav.phantom.skin; further options "
+                       "(fields of SkinPhantomOptions) as KEY=VALUE, values Python literals.")
+    _common(s)
+    s.add_argument("--frames", type=int, default=None, help="number of frames (n_frames)")
+    s.add_argument("--surface", choices=("plane", "cylinder"), default=None)
+    s.add_argument("--set", dest="options", action="append", default=[], metavar="KEY=VALUE",
+                   help="an option of make_skin_phantom (repeatable)")
+    s.set_defaults(_phantom=_run_skin)
+
+
+def _common(p) -> None:
+    p.add_argument("out", type=Path, metavar="OUT", help="output folder")
+    p.add_argument("--seed", type=int, required=True)
+    p.add_argument("--force", action="store_true", help="replace a non-empty OUT")
+
+
+def _run_markers(args, tmp: Path) -> str:
+    from opticnav.phantom.markers import MarkersPhantomOptions, make_markers_phantom
+
+    try:
+        options = MarkersPhantomOptions(
+            marker_mm=args.marker_mm, dictionary=args.dictionary, marker_id=args.marker_id,
+            distance_mm=args.distance_mm, trajectory=args.trajectory, n_frames=args.frames,
+            fps=args.fps, speed_mm_s=args.speed_mm_s, square_mm=args.square_mm,
+            circle_radius_mm=args.circle_radius_mm, exposure_ms=args.exposure_ms,
+            line_time_us=args.rolling_shutter_us, right_delay_ms=args.right_delay_ms,
+            colour=args.colour, calib_views=args.calib_views,
+            render_scale=args.render_scale, workers=args.workers)
+    except ValueError as e:
+        raise InputError(str(e)) from None
+    ph = make_markers_phantom(tmp, seed=args.seed, options=options)
+    sec = ph.seconds
+    return (f"{options.n_frames} stereo frames, {len(ph.world_from_board)} calibration views; "
+            f"backdrop {sec['background_per_camera']:.1f} s per camera, then "
+            f"{sec['capture_image_mean']:.2f} s per capture image, "
+            f"{sec['calib_image_mean']:.2f} s per calibration image")
+
+
+def _parse_value(text: str):
+    try:
+        return ast.literal_eval(text)
+    except (ValueError, SyntaxError):
+        return text
+
+
+def _run_skin(args, tmp: Path) -> str:
+    try:
+        from opticnav.phantom import skin  # the skin phantom's own module
+    except ModuleNotFoundError as e:
+        if e.name != "opticnav.phantom.skin":
+            raise
+        raise InputError("the skin phantom (opticnav.phantom.skin) is not available") from None
+
+    options = {}
+    if args.frames is not None:
+        options["n_frames"] = args.frames
+    if args.surface is not None:
+        options["surface"] = args.surface
+    for item in args.options:
+        key, sep, value = item.partition("=")
+        if not sep or not key.isidentifier():
+            raise InputError(f"--set {item!r}: expected KEY=VALUE")
+        options[key] = _parse_value(value)
+    try:
+        if hasattr(skin, "SkinPhantomOptions"):
+            skin.make_skin_phantom(tmp, seed=args.seed,
+                                   options=skin.SkinPhantomOptions(**options))
+        else:
+            skin.make_skin_phantom(tmp, seed=args.seed, **options)
+    except (TypeError, ValueError) as e:
+        raise InputError(str(e)) from None
+    return "skin phantom"
+
+
+def run(args) -> int:
+    out: Path = args.out
+    if out.exists() and not out.is_dir():
+        raise InputError("exists and is not a folder", path=out)
+    if out.is_dir() and any(out.iterdir()) and not args.force:
+        raise InputError("folder is not empty (use --force to replace it)", path=out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f"{out.name}.tmp-", dir=out.parent))
+    t0 = time.perf_counter()
+    try:
+        what = args._phantom(args, tmp)
+        if out.exists():
+            old = Path(tempfile.mkdtemp(prefix=f"{out.name}.old-", dir=out.parent))
+            os.replace(out, old / out.name)
+            os.replace(tmp, out)
+            shutil.rmtree(old, ignore_errors=True)
+        else:
+            os.replace(tmp, out)
+    finally:
+        if tmp.exists():
+            shutil.rmtree(tmp, ignore_errors=True)
+    print(f"{out}: {what} ({time.perf_counter() - t0:.1f} s)")
+    return 0
