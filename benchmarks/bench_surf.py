@@ -57,7 +57,31 @@ def _best_of(fn, repeat: int) -> tuple[float, float, object]:
     return best_wall, best_cpu, out
 
 
-def main(*, h: int = 1920, w: int = 2592, n_images: int = 4, repeat: int = 3) -> None:
+TARGET_RATIO = 0.2  # SURF detect+describe time / SIFT detectAndCompute time (CPU and wall)
+
+
+def _stages(img, opts) -> list[tuple[str, float, float]]:
+    """(stage, wall, cpu) of one detect+describe call, stage by stage."""
+    from opticnav.features import surf as S
+
+    out = []
+
+    def run(name, fn):
+        w, c, r = _best_of(fn, 1)
+        out.append((name, w, c))
+        return r
+
+    ii = run("integral image", lambda: S.integral_image(img))
+    kp = run("Fast-Hessian (streamed, NMS, fit)", lambda: S._detect(ii, img.shape, opts, None))
+    xy = np.ascontiguousarray(kp.xy)
+    sc = np.ascontiguousarray(kp.scale * S.BAY_S_PER_SIGMA)
+    ang = run("orientation", lambda: S._k.orientations(ii, xy, sc))
+    run("descriptors", lambda: S._k.descriptors(ii, xy, sc, ang, False))
+    return out
+
+
+def main(*, h: int = 1920, w: int = 2592, n_images: int = 2, repeat: int = 3) -> int:
+    """Print the per-stage table and the SURF / SIFT ratios; 1 if the 0.2x target is missed."""
     rng = np.random.default_rng(0)
     print(f"generating {n_images} skin-like images {w}x{h} ...", flush=True)
     imgs = [skin_like(rng, h, w) for _ in range(n_images)]
@@ -70,8 +94,13 @@ def main(*, h: int = 1920, w: int = 2592, n_images: int = 4, repeat: int = 3) ->
           f"cv2 threads: {cv2.getNumThreads()}")
     print(f"SurfOptions: {opts}")
     print("wall = elapsed seconds; cpu = process CPU seconds over all threads (robust when the"
-          " machine is shared)")
-    print(f"{'image':>5} {'SURF wall':>9} {'SIFT wall':>9} {'ratio':>6} {'SURF cpu':>9} "
+          " machine is shared); best of", repeat)
+    stages = [_stages(imgs[0], opts) for _ in range(repeat)]
+    print(f"\n{'stage (image 0)':<36} {'wall':>8} {'cpu':>8}")
+    for j, (name, _, _) in enumerate(stages[0]):
+        print(f"{name:<36} {min(s[j][1] for s in stages):8.4f} "
+              f"{min(s[j][2] for s in stages):8.4f}")
+    print(f"\n{'image':>5} {'SURF wall':>9} {'SIFT wall':>9} {'ratio':>6} {'SURF cpu':>9} "
           f"{'SIFT cpu':>9} {'ratio':>6} {'SURF kp':>8} {'SIFT kp':>8}")
     tot = np.zeros(4)
     for i, img in enumerate(imgs):
@@ -81,12 +110,14 @@ def main(*, h: int = 1920, w: int = 2592, n_images: int = 4, repeat: int = 3) ->
         tot += (ws, wf, cs, cf)
         print(f"{i:>5} {ws:9.3f} {wf:9.3f} {ws / wf:6.3f} {cs:9.3f} {cf:9.3f} {cs / cf:6.3f} "
               f"{len(kp):8d} {len(kps):8d}")
-    print(f"{'sum':>5} {tot[0]:9.3f} {tot[1]:9.3f} {tot[0] / tot[1]:6.3f} {tot[2]:9.3f} "
-          f"{tot[3]:9.3f} {tot[2] / tot[3]:6.3f}   (best of {repeat} per image)")
-    ws, cs, _ = _best_of(lambda: [detect_and_describe_surf(im, options=opts) for im in imgs], 1)
-    wf, cf, _ = _best_of(lambda: [sift.detectAndCompute(im, None) for im in imgs], 1)
-    print(f"{'seq':>5} {ws:9.3f} {wf:9.3f} {ws / wf:6.3f} {cs:9.3f} {cf:9.3f} {cs / cf:6.3f}   "
-          f"({n_images} images back to back, one pass)")
+    wall_ratio, cpu_ratio = tot[0] / tot[1], tot[2] / tot[3]
+    print(f"{'sum':>5} {tot[0]:9.3f} {tot[1]:9.3f} {wall_ratio:6.3f} {tot[2]:9.3f} "
+          f"{tot[3]:9.3f} {cpu_ratio:6.3f}")
+    ok = cpu_ratio <= TARGET_RATIO and wall_ratio <= TARGET_RATIO
+    print(f"target <= {TARGET_RATIO}x SIFT: cpu {cpu_ratio:.3f}, wall {wall_ratio:.3f} -> "
+          f"{'PASS' if ok else 'FAIL'}")
+    return 0 if ok else 1
+
 
 if __name__ == "__main__":
-    main()
+    raise SystemExit(main())

@@ -22,6 +22,9 @@ from opticnav.features.surf import (
 )
 
 ISIC = Path("/work/shared/data/isic_uda1_dermoscopy_cc0/ISIC_0000000.jpg")
+#: the 512-px dermoscopy photo is low-contrast: the default threshold (20) keeps ~36 features
+LOW_CONTRAST = SurfOptions(hessian_threshold=4.0)
+DEFAULT = SurfOptions()
 
 
 # ------------------------------------------------------------------------------------ helpers
@@ -90,12 +93,12 @@ def strongest(kp: Keypoints, n: int) -> Keypoints:
     return kp.subset(np.argsort(-kp.response, kind="stable")[:n])
 
 
-def match_rate(img, angle_deg, ref=None):
+def match_rate(img, angle_deg, ref=None, options=DEFAULT):
     """Share of keypoints detected in both images whose descriptor nearest neighbour is the
     right keypoint (within 2 px of the rotated location)."""
     rot, m = rotate(img, angle_deg)
-    kp1, d1 = detect_and_describe_surf(img) if ref is None else ref
-    kp2, d2 = detect_and_describe_surf(rot)
+    kp1, d1 = detect_and_describe_surf(img, options=options) if ref is None else ref
+    kp2, d2 = detect_and_describe_surf(rot, options=options)
     p = map_points(kp1.xy, m)
     dist, _ = cKDTree(kp2.xy).query(p)
     both = dist < 2.0
@@ -307,9 +310,9 @@ def test_rotation_matching_synthetic_skin(seed):
 
 def test_rotation_matching_real_skin():
     img = isic_gray(512)
-    ref = detect_and_describe_surf(img)
+    ref = detect_and_describe_surf(img, options=LOW_CONTRAST)
     for a in range(0, 181, 30):
-        rate, n_both = match_rate(img, a, ref)
+        rate, n_both = match_rate(img, a, ref, LOW_CONTRAST)
         assert n_both > 100, (a, n_both)
         assert rate >= 0.90, (a, rate)
 
@@ -344,17 +347,17 @@ def _transforms():
             + [("zoom", f) for f in (0.5, 0.7, 1.4, 2.0)])
 
 
-def repeatability_table(img, *, n_max=400):
+def repeatability_table(img, *, n_max=400, options=DEFAULT):
     """Per transform: repeatability of SURF and of SIFT, each restricted to its ``n`` strongest
     keypoints per image (same n for both detectors, so neither wins by density)."""
     sift = cv2.SIFT_create(contrastThreshold=0.01)  # default 0.04 finds ~10 on real skin
-    surf_ref, sift_ref = detect_surf(img), sift_keypoints(img, sift)
+    surf_ref, sift_ref = detect_surf(img, options=options), sift_keypoints(img, sift)
     n = min(n_max, len(surf_ref), len(sift_ref))
     rows = []
     for kind, v in _transforms():
         tst, m = rotate(img, v) if kind == "rot" else zoom(img, v)
-        r_surf = repeatability(strongest(surf_ref, n), strongest(detect_surf(tst), n), m,
-                               tst.shape)
+        r_surf = repeatability(strongest(surf_ref, n),
+                               strongest(detect_surf(tst, options=options), n), m, tst.shape)
         r_sift = repeatability(strongest(sift_ref, n), strongest(sift_keypoints(tst, sift), n),
                                m, tst.shape)
         rows.append((kind, v, r_surf, r_sift))
@@ -372,11 +375,42 @@ def test_repeatability_surf_vs_sift_synthetic(seed):
 
 
 def test_repeatability_surf_vs_sift_real_skin():
-    n, rows = repeatability_table(isic_gray(512))
+    n, rows = repeatability_table(isic_gray(512), options=LOW_CONTRAST)
     assert n >= 200
     surf = np.mean([r[2] for r in rows])
     sift = np.mean([r[3] for r in rows])
     assert surf >= sift, rows
 
 
-MIN_SYNTHETIC_MATCH = 0.82  # measured 0.85-0.89 (SIFT: 0.86-0.89); see report
+MIN_SYNTHETIC_MATCH = 0.82  # measured 0.86-0.89 (SIFT: 0.86-0.89); target 0.90 not met
+
+
+def phantom_skin(seed, size=768):
+    """The phantom's skin albedo (~5.5 px/mm) as uint8."""
+    from opticnav.phantom.skin_texture import skin_texture_image
+    img = skin_texture_image(size, size, mm_per_px=0.18, rng=np.random.default_rng(seed))
+    return np.clip(np.rint(img * 255.0), 0, 255).astype(np.uint8)
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_rotation_matching_phantom_90(seed):
+    """Quarter turns keep the sampling lattice: matching is near perfect."""
+    img = phantom_skin(seed)
+    ref = detect_and_describe_surf(img, options=LOW_CONTRAST)
+    for a in (90, 180):
+        rate, n_both = match_rate(img, a, ref, LOW_CONTRAST)
+        assert n_both > 100, (a, n_both)
+        assert rate >= 0.90, (a, rate)
+
+
+@pytest.mark.xfail(strict=True, reason="requirement not met: 0.41-0.56 at 30/60/120/150 deg "
+                   "(SIFT 0.39-0.47). The phantom's moles are isolated round blobs: SURF's "
+                   "orientation has no cue and locks to the sampling lattice; with the right "
+                   "angle given, the descriptors match at 0.92-0.97")
+def test_rotation_matching_phantom_all_angles():
+    img = phantom_skin(0)
+    ref = detect_and_describe_surf(img, options=LOW_CONTRAST)
+    for a in range(30, 181, 30):
+        rate, n_both = match_rate(img, a, ref, LOW_CONTRAST)
+        assert n_both > 100, (a, n_both)
+        assert rate >= 0.90, (a, rate)

@@ -18,7 +18,9 @@ from numba import njit, prange
 
 @njit(cache=True)
 def integral(img, out):
-    """``out[1:, 1:] = img.cumsum(0).cumsum(1)`` (same additions, same order), out[0]=out[:,0]=0."""
+    """First pass of the integral image: ``out[1:, 1:] = img.cumsum(0)``, out[0]=out[:,0]=0.
+
+    ``cumsum_rows(out)`` completes it (same additions, same order as cumsum(0).cumsum(1))."""
     h, w = img.shape
     for c in range(w + 1):
         out[0, c] = 0.0
@@ -26,11 +28,12 @@ def integral(img, out):
         out[r + 1, 0] = 0.0
         for c in range(w):
             out[r + 1, c + 1] = out[r, c + 1] + img[r, c]
-    _cumsum_rows(out)
+    # the caller then runs cumsum_rows(out) (a cached parallel kernel must not be called from
+    # another jitted function: loaded from the cache, that segfaults)
 
 
 @njit(cache=True, parallel=True)
-def _cumsum_rows(out):
+def cumsum_rows(out):
     h1, w1 = out.shape
     for r in prange(1, h1):
         acc = out[r, 1]
@@ -73,96 +76,158 @@ def hessian_at(ii, y, x, size):
     return dxx * inv_area, dyy * inv_area, dxy * inv_area
 
 
+@njit(cache=True, inline="always")
+def _det_run(ra, rb, rc, rd, re, rf, rg, ry, ry1, rh, x_first, n, half, lobe, b, inv_area, out):
+    """``_det_row``'s inner loop for step 1 over n consecutive pixels from x_first, written
+    with 0-based slices (non-negative indices: no wrap-around checks, so LLVM vectorises)."""
+    o0 = x_first - lobe + 1
+    o1 = x_first + lobe
+    oa = x_first - half
+    ob = x_first + half + 1
+    oc = x_first - b
+    od = x_first + b + 1
+    og = x_first - lobe
+    oh = x_first + lobe + 1
+    ox = x_first
+    o1p = x_first + 1
+    a0, a1, b0, b1 = ra[o0:], ra[o1:], rb[o0:], rb[o1:]
+    c0, c1, d0, d1 = rc[o0:], rc[o1:], rd[o0:], rd[o1:]
+    ea, eb, ec, ed = re[oa:], re[ob:], re[oc:], re[od:]
+    fa, fb, fc, fd = rf[oa:], rf[ob:], rf[oc:], rf[od:]
+    gx, gg, gh, g1 = rg[ox:], rg[og:], rg[oh:], rg[o1p:]
+    yx, yg, yh, y1 = ry[ox:], ry[og:], ry[oh:], ry[o1p:]
+    zx, zg, zh, z1 = ry1[ox:], ry1[og:], ry1[oh:], ry1[o1p:]
+    hx, hg, hh, h1 = rh[ox:], rh[og:], rh[oh:], rh[o1p:]
+    s_xy = 0.9 * inv_area
+    for j in range(n):
+        dyy = (b1[j] - a1[j] - b0[j] + a0[j]) - 3.0 * (d1[j] - c1[j] - d0[j] + c0[j])
+        dxx = (fb[j] - eb[j] - fa[j] + ea[j]) - 3.0 * (fd[j] - ed[j] - fc[j] + ec[j])
+        dxy = ((yx[j] - gx[j] - yg[j] + gg[j]) + (hh[j] - zh[j] - h1[j] + z1[j])
+               - (yh[j] - gh[j] - y1[j] + g1[j]) - (hx[j] - zx[j] - hg[j] + zg[j]))
+        dxx *= inv_area
+        dyy *= inv_area
+        dxy *= s_xy
+        out[j] = dxx * dyy - dxy * dxy
+
+
+@njit(cache=True)
+def _det_row(ii, sizes, step, r, out, k_first, k_last):
+    """det(H) = Dxx Dyy - (0.9 Dxy)^2 of grid row ``r`` (pixel row r*step) for the filter
+    sizes k_first..k_last: ``out[k, c]`` at pixel (r*step, c*step); 0 where the filter does
+    not fit."""
+    h_img = ii.shape[0] - 1
+    w_img = ii.shape[1] - 1
+    n_cols = out.shape[1]
+    y = r * step
+    for k in range(k_first, k_last + 1):
+        size = sizes[k]
+        half = size // 2
+        if y < half or y > h_img - 1 - half:
+            for c in range(n_cols):
+                out[k, c] = 0.0
+            continue
+        c_lo = (half + step - 1) // step
+        c_hi = (w_img - 1 - half) // step  # inclusive
+        lobe = size // 3
+        b = (lobe - 1) // 2
+        inv_area = 1.0 / (size * size)
+        for c in range(min(c_lo, n_cols)):
+            out[k, c] = 0.0
+        for c in range(max(c_hi + 1, 0), n_cols):
+            out[k, c] = 0.0
+        # integral-image rows used by this row of samples
+        ra = ii[y - half]
+        rb = ii[y + half + 1]
+        rc = ii[y - b]
+        rd = ii[y + b + 1]
+        re = ii[y - lobe + 1]
+        rf = ii[y + lobe]
+        rg = ii[y - lobe]
+        ry = ii[y]
+        ry1 = ii[y + 1]
+        rh = ii[y + lobe + 1]
+        if step == 1:
+            _det_run(ra, rb, rc, rd, re, rf, rg, ry, ry1, rh, c_lo, c_hi - c_lo + 1, half, lobe,
+                     b, inv_area, out[k, c_lo:c_hi + 1])
+            continue
+        for c in range(c_lo, c_hi + 1):
+            x = c * step
+            x0 = x - lobe + 1
+            x1 = x + lobe
+            dyy = ((rb[x1] - ra[x1] - rb[x0] + ra[x0])
+                   - 3.0 * (rd[x1] - rc[x1] - rd[x0] + rc[x0]))
+            xa = x - half
+            xb = x + half + 1
+            xc = x - b
+            xd = x + b + 1
+            dxx = ((rf[xb] - re[xb] - rf[xa] + re[xa])
+                   - 3.0 * (rf[xd] - re[xd] - rf[xc] + re[xc]))
+            xg = x - lobe
+            xh = x + lobe + 1
+            x1p = x + 1
+            dxy = ((ry[x] - rg[x] - ry[xg] + rg[xg])
+                   + (rh[xh] - ry1[xh] - rh[x1p] + ry1[x1p])
+                   - (ry[xh] - rg[xh] - ry[x1p] + rg[x1p])
+                   - (rh[x] - ry1[x] - rh[xg] + ry1[xg]))
+            dxx *= inv_area
+            dyy *= inv_area
+            dxy *= 0.9 * inv_area
+            out[k, c] = dxx * dyy - dxy * dxy
+
+
 @njit(cache=True, parallel=True)
 def hessian_octave(ii, sizes, step, out):
     """det(H) = Dxx Dyy - (0.9 Dxy)^2 for every filter size on the octave's sampling grid.
 
     ``out`` has shape (len(sizes), Hs, Ws); grid point (r, c) is pixel (r*step, c*step).
-    Grid points where the filter does not fit inside the image are set to 0.
+    Grid points where the filter does not fit inside the image are set to 0. (Reference /
+    test helper: the detector streams the same rows through ``detect_octave``.)
     """
-    h_img = ii.shape[0] - 1
-    w_img = ii.shape[1] - 1
     n_layers, n_rows, n_cols = out.shape
     for r in prange(n_rows):
-        y = r * step
-        for k in range(n_layers):
-            size = sizes[k]
-            half = size // 2
-            if y < half or y > h_img - 1 - half:
-                for c in range(n_cols):
-                    out[k, r, c] = 0.0
-                continue
-            c_lo = (half + step - 1) // step
-            c_hi = (w_img - 1 - half) // step  # inclusive
-            lobe = size // 3
-            b = (lobe - 1) // 2
-            inv_area = 1.0 / (size * size)
-            for c in range(min(c_lo, n_cols)):
-                out[k, r, c] = 0.0
-            for c in range(max(c_hi + 1, 0), n_cols):
-                out[k, r, c] = 0.0
-            # row indices of the integral image used by this row of samples
-            ya = y - half
-            yb = y + half + 1
-            yc = y - b
-            yd = y + b + 1
-            ye = y - lobe + 1
-            yf = y + lobe
-            yg = y - lobe
-            yh = y + lobe + 1
-            if step == 1:
-                for x in range(c_lo, c_hi + 1):
-                    dyy = (_box(ii, ya, x - lobe + 1, yb, x + lobe)
-                           - 3.0 * _box(ii, yc, x - lobe + 1, yd, x + lobe))
-                    dxx = (_box(ii, ye, x - half, yf, x + half + 1)
-                           - 3.0 * _box(ii, ye, x - b, yf, x + b + 1))
-                    dxy = (_box(ii, yg, x - lobe, y, x)
-                           + _box(ii, y + 1, x + 1, yh, x + lobe + 1)
-                           - _box(ii, yg, x + 1, y, x + lobe + 1)
-                           - _box(ii, y + 1, x - lobe, yh, x))
-                    dxx *= inv_area
-                    dyy *= inv_area
-                    dxy *= 0.9 * inv_area
-                    out[k, r, x] = dxx * dyy - dxy * dxy
-                continue
-            for c in range(c_lo, c_hi + 1):
-                x = c * step
-                dyy = (_box(ii, ya, x - lobe + 1, yb, x + lobe)
-                       - 3.0 * _box(ii, yc, x - lobe + 1, yd, x + lobe))
-                dxx = (_box(ii, ye, x - half, yf, x + half + 1)
-                       - 3.0 * _box(ii, ye, x - b, yf, x + b + 1))
-                dxy = (_box(ii, yg, x - lobe, y, x)
-                       + _box(ii, y + 1, x + 1, yh, x + lobe + 1)
-                       - _box(ii, yg, x + 1, y, x + lobe + 1)
-                       - _box(ii, y + 1, x - lobe, yh, x))
-                dxx *= inv_area
-                dyy *= inv_area
-                dxy *= 0.9 * inv_area
-                out[k, r, c] = dxx * dyy - dxy * dxy
+        row = np.empty((n_layers, n_cols), np.float32)
+        _det_row(ii, sizes, step, r, row, 0, n_layers - 1)
+        out[:, r, :] = row
 
 
 @njit(cache=True)
-def _is_local_max(det, k, r, c, v):
-    """Strict 3x3x3 maximum, ties broken lexicographically (earlier neighbour wins)."""
-    for dr in range(-1, 2):  # same layer first: rejects most candidates
+def _det_px(ii, y, x, size):
+    """det(H) (as ``_det_row``, float64) at pixel (y, x); 0 where the filter does not fit."""
+    half = size // 2
+    if y < half or y > ii.shape[0] - 2 - half or x < half or x > ii.shape[1] - 2 - half:
+        return 0.0
+    dxx, dyy, dxy = hessian_at(ii, y, x, size)
+    dxy *= 0.9
+    return dxx * dyy - dxy * dxy
+
+
+@njit(cache=True, inline="always")
+def _is_max_in_layer(p, q, n, k, c, v):
+    """v = q[k, c] is a strict maximum of its 3x3 neighbourhood in rows p (above), q, n
+    (below) of layer k, ties broken lexicographically (an earlier neighbour wins)."""
+    if q[k, c - 1] >= v or q[k, c + 1] > v:
+        return False
+    if p[k, c - 1] >= v or p[k, c] >= v or p[k, c + 1] >= v:
+        return False
+    if n[k, c - 1] > v or n[k, c] > v or n[k, c + 1] > v:
+        return False
+    return True
+
+
+@njit(cache=True)
+def _beats_layer(ii, p, q, n, kn, stored, size, y, x, step, c, v, earlier):
+    """v beats the 3x3 neighbourhood of layer kn (rows p, q, n of the ring buffer if
+    ``stored``, else evaluated on demand at pixel (y, x) +- step with filter ``size``).
+    ``earlier``: layer kn precedes (ties lose)."""
+    for dr in range(-1, 2):
         for dc in range(-1, 2):
-            if dr == 0 and dc == 0:
-                continue
-            nv = det[k, r + dr, c + dc]
-            if dr < 0 or (dr == 0 and dc < 0):
-                if nv >= v:
-                    return False
-            elif nv > v:
+            if stored:
+                row = p if dr < 0 else (q if dr == 0 else n)
+                nv = row[kn, c + dc]
+            else:
+                nv = np.float32(_det_px(ii, y + dr * step, x + dc * step, size))
+            if nv > v or (earlier and nv == v):
                 return False
-    for dk in (-1, 1):
-        for dr in range(-1, 2):
-            for dc in range(-1, 2):
-                nv = det[k + dk, r + dr, c + dc]
-                if dk < 0:
-                    if nv >= v:
-                        return False
-                elif nv > v:
-                    return False
     return True
 
 
@@ -175,30 +240,6 @@ def _row_limits(sizes, k, step, n_rows, n_cols, h_img, w_img):
     lo_c = (half + step - 1) // step + 1
     hi_c = min((w_img - 1 - half) // step - 1, n_cols - 2)
     return max(lo_r, 1), hi_r, max(lo_c, 1), hi_c
-
-
-@njit(cache=True, parallel=True)
-def count_maxima(det, sizes, step, threshold, h_img, w_img, flags):
-    """Number of thresholded 3x3x3 maxima per grid row (summed over the middle layers).
-
-    ``flags`` (uint8, det's shape) is set to 1 at the maxima (only rows with maxima are
-    written, so it must start zeroed).
-    """
-    n_layers, n_rows, n_cols = det.shape
-    counts = np.zeros(n_rows, np.int64)
-    for r in prange(n_rows):
-        n = 0
-        for k in range(1, n_layers - 1):
-            lo_r, hi_r, lo_c, hi_c = _row_limits(sizes, k, step, n_rows, n_cols, h_img, w_img)
-            if r < lo_r or r > hi_r:
-                continue
-            for c in range(lo_c, hi_c + 1):
-                v = det[k, r, c]
-                if v > threshold and _is_local_max(det, k, r, c, v):
-                    flags[k, r, c] = 1
-                    n += 1
-        counts[r] = n
-    return counts
 
 
 @njit(cache=True)
@@ -224,114 +265,181 @@ def _solve3(a, g):
 
 
 @njit(cache=True)
-def _fit(det, k, r, c):
-    """Quadratic fit around grid point: returns (ok, offset (dc, dr, dk), interpolated value)."""
-    v = det[k, r, c]
+def _fit(ii, sizes, k, y, x, f):
+    """Quadratic fit of det(H) around pixel (y, x), layer k, samples f px apart.
+
+    The 19 samples are evaluated on demand from the integral image. Returns (ok, offset
+    (dx, dy, dk) in samples / layers, interpolated value).
+    """
+    s0 = sizes[k - 1]
+    s1 = sizes[k]
+    s2 = sizes[k + 1]
+    v = _det_px(ii, y, x, s1)
+    vxp = _det_px(ii, y, x + f, s1)
+    vxm = _det_px(ii, y, x - f, s1)
+    vyp = _det_px(ii, y + f, x, s1)
+    vym = _det_px(ii, y - f, x, s1)
+    vkp = _det_px(ii, y, x, s2)
+    vkm = _det_px(ii, y, x, s0)
     g = np.empty(3)
     a = np.empty((3, 3))
-    g[0] = 0.5 * (det[k, r, c + 1] - det[k, r, c - 1])
-    g[1] = 0.5 * (det[k, r + 1, c] - det[k, r - 1, c])
-    g[2] = 0.5 * (det[k + 1, r, c] - det[k - 1, r, c])
-    a[0, 0] = det[k, r, c + 1] + det[k, r, c - 1] - 2.0 * v
-    a[1, 1] = det[k, r + 1, c] + det[k, r - 1, c] - 2.0 * v
-    a[2, 2] = det[k + 1, r, c] + det[k - 1, r, c] - 2.0 * v
-    a[0, 1] = 0.25 * (det[k, r + 1, c + 1] - det[k, r + 1, c - 1]
-                      - det[k, r - 1, c + 1] + det[k, r - 1, c - 1])
-    a[0, 2] = 0.25 * (det[k + 1, r, c + 1] - det[k + 1, r, c - 1]
-                      - det[k - 1, r, c + 1] + det[k - 1, r, c - 1])
-    a[1, 2] = 0.25 * (det[k + 1, r + 1, c] - det[k + 1, r - 1, c]
-                      - det[k - 1, r + 1, c] + det[k - 1, r - 1, c])
+    g[0] = 0.5 * (vxp - vxm)
+    g[1] = 0.5 * (vyp - vym)
+    g[2] = 0.5 * (vkp - vkm)
+    a[0, 0] = vxp + vxm - 2.0 * v
+    a[1, 1] = vyp + vym - 2.0 * v
+    a[2, 2] = vkp + vkm - 2.0 * v
+    a[0, 1] = 0.25 * (_det_px(ii, y + f, x + f, s1) - _det_px(ii, y + f, x - f, s1)
+                      - _det_px(ii, y - f, x + f, s1) + _det_px(ii, y - f, x - f, s1))
+    a[0, 2] = 0.25 * (_det_px(ii, y, x + f, s2) - _det_px(ii, y, x - f, s2)
+                      - _det_px(ii, y, x + f, s0) + _det_px(ii, y, x - f, s0))
+    a[1, 2] = 0.25 * (_det_px(ii, y + f, x, s2) - _det_px(ii, y - f, x, s2)
+                      - _det_px(ii, y + f, x, s0) + _det_px(ii, y - f, x, s0))
     a[1, 0] = a[0, 1]
     a[2, 0] = a[0, 2]
     a[2, 1] = a[1, 2]
-    ok, x = _solve3(a, g)
-    x[0] = -x[0]
-    x[1] = -x[1]
-    x[2] = -x[2]
-    value = v + 0.5 * (g[0] * x[0] + g[1] * x[1] + g[2] * x[2])
-    return ok, x, value
+    ok, xo = _solve3(a, g)
+    xo[0] = -xo[0]
+    xo[1] = -xo[1]
+    xo[2] = -xo[2]
+    value = v + 0.5 * (g[0] * xo[0] + g[1] * xo[1] + g[2] * xo[2])
+    return ok, xo, value
+
+
+@njit(cache=True)
+def _refine(ii, sizes, k, r, c, f, threshold, max_iter):
+    """Interpolate the maximum found at fine-grid sample (k, r, c) (pixel (r f, c f)).
+
+    Brown & Lowe: fit a 3-D quadratic; while an offset exceeds 0.5 move to the neighbouring
+    sample and refit (at most ``max_iter`` fits); reject if it does not converge, leaves the
+    usable grid, or falls below the threshold. Returns (ok, x, y, L, value, sign, k, r, c) with
+    the final sample's indices.
+    """
+    n_layers = sizes.shape[0]
+    h_img = ii.shape[0] - 1
+    w_img = ii.shape[1] - 1
+    n_rows = (h_img - 1) // f + 1
+    n_cols = (w_img - 1) // f + 1
+    kk = np.int64(k)
+    rr = np.int64(r)
+    cc = np.int64(c)
+    good = False
+    x = np.zeros(3)
+    value = 0.0
+    pk = np.int64(-1)
+    pr = np.int64(-1)
+    pc = np.int64(-1)
+    for _ in range(max_iter):
+        ok, x, value = _fit(ii, sizes, kk, rr * f, cc * f, f)
+        if not ok:
+            break
+        if abs(x[0]) <= 0.5 and abs(x[1]) <= 0.5 and abs(x[2]) <= 0.5:
+            good = True
+            break
+        nc = cc + 1 if x[0] > 0.5 else (cc - 1 if x[0] < -0.5 else cc)
+        nr = rr + 1 if x[1] > 0.5 else (rr - 1 if x[1] < -0.5 else rr)
+        nk = kk + 1 if x[2] > 0.5 else (kk - 1 if x[2] < -0.5 else kk)
+        if nk == pk and nr == pr and nc == pc:
+            # oscillating between two samples (peak half-way): keep this fit
+            good = abs(x[0]) < 1.0 and abs(x[1]) < 1.0 and abs(x[2]) < 1.0
+            break
+        pk = kk
+        pr = rr
+        pc = cc
+        kk = nk
+        rr = nr
+        cc = nc
+        if kk < 1 or kk > n_layers - 2:
+            break
+        lo_r, hi_r, lo_c, hi_c = _row_limits(sizes, kk, f, n_rows, n_cols, h_img, w_img)
+        if rr < lo_r or rr > hi_r or cc < lo_c or cc > hi_c:
+            break
+    if not (good and value > threshold):
+        return False, 0.0, 0.0, 0.0, 0.0, np.int8(0), kk, rr, cc
+    dxx, dyy, _dxy = hessian_at(ii, rr * f, cc * f, sizes[kk])
+    sgn = np.int8(1) if dxx + dyy >= 0.0 else np.int8(-1)
+    return (True, (cc + x[0]) * f, (rr + x[1]) * f,
+            sizes[kk] + x[2] * (sizes[kk + 1] - sizes[kk]), value, sgn, kk, rr, cc)
 
 
 @njit(cache=True, parallel=True)
-def refine_maxima(ii, det, sizes, step, threshold, counts, flags, max_iter):
-    """Detect, interpolate and describe-prepare the maxima counted by ``count_maxima``.
+def detect_octave(ii, sizes, step, fine, threshold, n_bands, cap, max_iter):
+    """Fast-Hessian keypoints of one octave: det(H) rows are streamed, never stored whole.
 
-    Returns arrays of length sum(counts): x, y (px), size (interpolated filter size L),
-    response (interpolated det), sign (Laplacian sign, int8) and keep (bool). A maximum is
-    refined as Brown & Lowe: fit a 3-D quadratic; while an offset exceeds 0.5 move to the
-    neighbouring sample and refit (at most ``max_iter`` fits); reject if it does not converge
-    or leaves the usable grid.
+    The octave is searched on a grid of ``step`` px (grid point (r, c) = pixel (r step,
+    c step)), split into ``n_bands`` bands of rows run in parallel. Each band computes det(H)
+    rows for all filter sizes into a 3-row ring buffer and tests the middle row for strict
+    3x3x3 maxima above ``threshold`` (inner layers only). Each maximum is then interpolated
+    (``_refine``) on the grid of ``fine`` px (``step`` = ``fine`` or a multiple of it;
+    the fine-grid samples are evaluated on demand).
+
+    Returns (counts (n_bands,), and per band up to ``cap`` rows of) x, y, L, value, sign and
+    the final fine-grid sample key k * 2**42 + r * 2**21 + c (for de-duplication).
+    ``counts[b] > cap`` means band b overflowed (call again with a larger cap).
     """
-    n_layers, n_rows, n_cols = det.shape
     h_img = ii.shape[0] - 1
     w_img = ii.shape[1] - 1
-    offsets = np.zeros(n_rows + 1, np.int64)
-    for r in range(n_rows):
-        offsets[r + 1] = offsets[r] + counts[r]
-    n = offsets[n_rows]
-    xs = np.zeros(n)
-    ys = np.zeros(n)
-    ls = np.zeros(n)
-    resp = np.zeros(n)
-    sign = np.zeros(n, np.int8)
-    keep = np.zeros(n, np.bool_)
-    for r in prange(n_rows):
-        if counts[r] == 0:
+    n_layers = sizes.shape[0]
+    n_rows = (h_img - 1) // step + 1
+    n_cols = (w_img - 1) // step + 1
+    ratio = step // fine
+    counts = np.zeros(n_bands, np.int64)
+    xs = np.zeros((n_bands, cap))
+    ys = np.zeros((n_bands, cap))
+    ls = np.zeros((n_bands, cap))
+    resp = np.zeros((n_bands, cap))
+    sign = np.zeros((n_bands, cap), np.int8)
+    key = np.zeros((n_bands, cap), np.int64)
+    rows_per_band = (n_rows + n_bands - 1) // n_bands
+    for bnd in prange(n_bands):
+        r0 = bnd * rows_per_band
+        r1 = min(r0 + rows_per_band, n_rows)
+        if r0 >= r1:
             continue
-        j = offsets[r]
-        for k in range(1, n_layers - 1):
-            lo_r, hi_r, lo_c, hi_c = _row_limits(sizes, k, step, n_rows, n_cols, h_img, w_img)
-            if r < lo_r or r > hi_r:
+        buf = np.zeros((3, n_layers, n_cols), np.float32)
+        n_found = 0
+        first = max(r0 - 1, 0)
+        last = min(r1, n_rows - 1)
+        for rr in range(first, last + 1):
+            # only the inner layers are stored; the outer two are evaluated on demand
+            _det_row(ii, sizes, step, rr, buf[rr % 3], 1, n_layers - 2)
+            r = rr - 1  # row to test: needs rows r-1, r, r+1
+            if r < r0 or r >= r1 or r < 1:
                 continue
-            for c in range(lo_c, hi_c + 1):
-                if flags[k, r, c] == 0:
+            p = buf[(r - 1) % 3]
+            q = buf[r % 3]
+            nx = buf[rr % 3]
+            for k in range(1, n_layers - 1):
+                lo_r, hi_r, lo_c, hi_c = _row_limits(sizes, k, step, n_rows, n_cols,
+                                                     h_img, w_img)
+                if r < lo_r or r > hi_r:
                     continue
-                v = det[k, r, c]
-                kk = np.int64(k)
-                rr = np.int64(r)
-                cc = np.int64(c)
-                good = False
-                x = np.zeros(3)
-                value = v
-                pk = np.int64(-1)
-                pr = np.int64(-1)
-                pc = np.int64(-1)
-                for _ in range(max_iter):
-                    ok, x, value = _fit(det, kk, rr, cc)
+                for c in range(lo_c, hi_c + 1):
+                    v = q[k, c]
+                    if v <= threshold or not _is_max_in_layer(p, q, nx, k, c, v):
+                        continue
+                    y0 = r * step
+                    x0 = c * step
+                    if not _beats_layer(ii, p, q, nx, k - 1, k - 1 >= 1, sizes[k - 1], y0,
+                                        x0, step, c, v, True):
+                        continue
+                    if not _beats_layer(ii, p, q, nx, k + 1, k + 1 <= n_layers - 2,
+                                        sizes[k + 1], y0, x0, step, c, v, False):
+                        continue
+                    ok, x, y, L, val, sg, fk, fr, fc = _refine(
+                        ii, sizes, k, r * ratio, c * ratio, fine, threshold, max_iter)
                     if not ok:
-                        break
-                    if abs(x[0]) <= 0.5 and abs(x[1]) <= 0.5 and abs(x[2]) <= 0.5:
-                        good = True
-                        break
-                    nc = cc + 1 if x[0] > 0.5 else (cc - 1 if x[0] < -0.5 else cc)
-                    nr = rr + 1 if x[1] > 0.5 else (rr - 1 if x[1] < -0.5 else rr)
-                    nk = kk + 1 if x[2] > 0.5 else (kk - 1 if x[2] < -0.5 else kk)
-                    if nk == pk and nr == pr and nc == pc:
-                        # oscillating between two samples (peak half-way): keep this fit
-                        good = abs(x[0]) < 1.0 and abs(x[1]) < 1.0 and abs(x[2]) < 1.0
-                        break
-                    pk = kk
-                    pr = rr
-                    pc = cc
-                    kk = nk
-                    rr = nr
-                    cc = nc
-                    if kk < 1 or kk > n_layers - 2:
-                        break
-                    lo_r2, hi_r2, lo_c2, hi_c2 = _row_limits(sizes, kk, step, n_rows, n_cols,
-                                                             h_img, w_img)
-                    if rr < lo_r2 or rr > hi_r2 or cc < lo_c2 or cc > hi_c2:
-                        break
-                if good and value > threshold:
-                    xs[j] = (cc + x[0]) * step
-                    ys[j] = (rr + x[1]) * step
-                    ls[j] = sizes[kk] + x[2] * (sizes[kk + 1] - sizes[kk])
-                    resp[j] = value
-                    dxx, dyy, _dxy = hessian_at(ii, rr * step, cc * step, sizes[kk])
-                    sign[j] = 1 if dxx + dyy >= 0.0 else -1
-                    keep[j] = True
-                j += 1
-    return xs, ys, ls, resp, sign, keep
+                        continue
+                    if n_found < cap:
+                        xs[bnd, n_found] = x
+                        ys[bnd, n_found] = y
+                        ls[bnd, n_found] = L
+                        resp[bnd, n_found] = val
+                        sign[bnd, n_found] = sg
+                        key[bnd, n_found] = (fk << 42) + (fr << 21) + fc
+                    n_found += 1
+        counts[bnd] = n_found
+    return counts, xs, ys, ls, resp, sign, key
 
 
 # ---------------------------------------------------------------------------------------------
@@ -526,3 +634,4 @@ def descriptors(ii, xy, scale, angle, extended):
                 out[p, d] = acc[d] * scl
         valid[p] = ok
     return out, valid
+

@@ -8,6 +8,10 @@ is a from-scratch implementation with numba kernels (``_surf_kernels.py``):
   15, 27, 39, 51 in octave 2; 27, 51, 75, 99; ... i.e. ``L = 3 (2**(o+1) (i+1) + 1)``),
   each divided by the filter area L**2, ``det = Dxx Dyy - (0.9 Dxy)**2``, evaluated on a grid
   of step ``initial_step_px * 2**o`` (grid point (r, c) is pixel (r*step, c*step));
+  the det(H) rows are streamed in parallel row bands through a 3-row ring buffer fused with
+  the non-maximum suppression, so no full-size response array is ever stored; only the inner
+  layers are buffered, the lowest and highest layer of each octave (needed only around
+  candidates) are evaluated on demand, as are the samples of the quadratic fit;
 * threshold, strict 3x3x3 non-maximum suppression in (x, y, scale), then quadratic
   interpolation in (x, y, scale) as Brown & Lowe (2002): fit, and while an offset exceeds
   half a sample move to the neighbouring sample and refit (at most 5 fits), else reject;
@@ -78,8 +82,9 @@ class SurfOptions:
 
     hessian_threshold:   minimum det(H) of a maximum (box filters divided by their area,
                          intensities on the 0..255 scale, see the module docstring). The
-                         default 4.0 suits low-contrast 8-bit skin (dermoscopy: ~400 features
-                         on a 512 x 384 px image); raise it (e.g. 20-50) for contrasty scenes.
+                         default 20 gives ~900 (phantom skin) to ~2,300 (dense synthetic
+                         spots) features on a 2592 x 1920 image; low-contrast dermoscopy
+                         photos need ~2-4 (4: ~450 features on a 512 x 384 px image).
     n_octaves:           number of octaves (octaves whose filters do not fit are skipped).
     n_scales_per_octave: filter sizes per octave (>= 3): 9, 15, 21, 27 in octave 1, 15, 27, 39,
                          51 in octave 2, ...; maxima are searched in the inner ones.
@@ -91,7 +96,7 @@ class SurfOptions:
                          False = Bay's exact filter layout.
     """
 
-    hessian_threshold: float = 4.0
+    hessian_threshold: float = 20.0
     n_octaves: int = 4
     n_scales_per_octave: int = 4
     initial_step_px: int = 1
@@ -145,6 +150,7 @@ def integral_image(img) -> np.ndarray:
         a = a.astype(np.float64)
     ii = np.empty((a.shape[0] + 1, a.shape[1] + 1), np.float64)
     _k.integral(np.ascontiguousarray(a), ii)
+    _k.cumsum_rows(ii)
     return ii
 
 
@@ -185,17 +191,19 @@ def _detect(ii, shape, options: SurfOptions, mask) -> Keypoints:
         # the middle layers need layer k+1 and a 3x3 neighbourhood inside the image
         if sizes[2] + 2 * step > min(h, w):
             break
-        n_rows = (h - 1) // step + 1
-        n_cols = (w - 1) // step + 1
-        det = np.empty((len(sizes), n_rows, n_cols), np.float32)
-        _k.hessian_octave(ii, sizes, step, det)
-        flags = np.zeros(det.shape, np.uint8)
-        counts = _k.count_maxima(det, sizes, step, thr, h, w, flags)
-        if counts.sum() == 0:
-            continue
-        xs, ys, ls, resp, sign, keep = _k.refine_maxima(ii, det, sizes, step, thr, counts,
-                                                       flags, _MAX_FIT_ITER)
-        parts.append((xs[keep], ys[keep], ls[keep], resp[keep], sign[keep]))
+        n_bands = max(1, min(64, ((h - 1) // step + 1) // 16))
+        cap = 256
+        while True:
+            counts, xs, ys, ls, resp, sign, key = _k.detect_octave(
+                ii, sizes, step, step, thr, n_bands, cap, _MAX_FIT_ITER)
+            if counts.max() <= cap:
+                break
+            cap = int(counts.max())
+        sel = np.arange(cap)[None, :] < counts[:, None]
+        key = key[sel]
+        _, first = np.unique(key, return_index=True)  # two maxima refined to one sample
+        first.sort()
+        parts.append(tuple(a[sel][first] for a in (xs, ys, ls, resp, sign)))
     if not parts:
         return Keypoints.empty()
     xs, ys, ls, resp, sign = (np.concatenate(p) for p in zip(*parts))
