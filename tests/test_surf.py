@@ -114,7 +114,8 @@ def match_rate(img, angle_deg, ref=None, options=DEFAULT):
     ("hessian_threshold", -1.0), ("hessian_threshold", float("nan")),
     ("n_octaves", 0), ("n_octaves", 2.5), ("n_scales_per_octave", 2),
     ("initial_step_px", 0), ("upright", "yes"), ("extended", 1),
-    ("max_keypoints", -3), ("extra_fine_layer", None),
+    ("max_keypoints", -3), ("extra_fine_layer", None), ("sidelobe_ratio", -1.0),
+    ("sidelobe_ratio", float("inf")),
 ])
 def test_options_validation(field, value):
     with pytest.raises(ValueError, match=f"SurfOptions.{field}"):
@@ -295,6 +296,22 @@ def test_gaussian_blob_position_scale_sign(sigma, dark):
         assert kp.sign[i] == (1 if dark else -1)
 
 
+def test_sidelobes_of_a_strong_blob_are_dropped():
+    """A sharp dark disc gives opposite-sign (bright) box-filter sidelobe maxima on the image
+    diagonals around it; they are dropped by default, kept with sidelobe_ratio=0."""
+    n, c, r = 160, 80.0, 9.0
+    y, x = np.mgrid[:n, :n]
+    d = np.hypot(x - c, y - c)
+    img = 0.75 - 0.55 * np.clip((r + 0.75 - d) / 1.5, 0.0, 1.0)
+    raw = detect_surf(img, options=SurfOptions(hessian_threshold=4.0, sidelobe_ratio=0))
+    kp = detect_surf(img, options=SurfOptions(hessian_threshold=4.0))
+    ghosts = raw.sign < 0
+    assert ghosts.sum() >= 4 and np.all(raw.response[ghosts] < 0.2 * raw.response.max())
+    assert np.all(kp.sign == 1) and len(kp) == (~ghosts).sum()
+    i = np.argmax(kp.response)
+    assert np.hypot(*(kp.xy[i] - c)) < 0.3
+
+
 # --------------------------------------------------------- 4. descriptor matching, rotation
 
 
@@ -390,6 +407,19 @@ def phantom_skin(seed, size=768):
     from opticnav.phantom.skin_texture import skin_texture_image
     img = skin_texture_image(size, size, mm_per_px=0.18, rng=np.random.default_rng(seed))
     return np.clip(np.rint(img * 255.0), 0, 255).astype(np.uint8)
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_repeatability_surf_vs_sift_phantom(seed):
+    """Acceptance criterion: on the phantom's skin texture SURF is at least as repeatable as
+    SIFT over rotations 30-180 deg and zooms 0.5-2 (mean; measured SURF 0.959 / 0.965 vs SIFT
+    0.835 / 0.886 for seeds 0 / 1; without sidelobe suppression SURF was 0.763 / 0.726)."""
+    n, rows = repeatability_table(phantom_skin(seed), options=LOW_CONTRAST)
+    assert n >= 100
+    surf = np.mean([r[2] for r in rows])
+    sift = np.mean([r[3] for r in rows])
+    assert surf >= sift, rows
+    assert min(r[2] for r in rows if r[0] == "rot") >= 0.85, rows
 
 
 @pytest.mark.parametrize("seed", [0, 1, 2])

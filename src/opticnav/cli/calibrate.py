@@ -210,7 +210,7 @@ def print_report(report: CalibrationReport, file=None) -> None:
     from rich.console import Console
     from rich.table import Table
 
-    con = Console(file=file or sys.stdout, width=140)
+    con = Console(file=file or sys.stdout, width=170)
     t = Table(title="Cameras (intrinsics after any joint refinement; σ: mono fit)")
     for h in ("camera", "size", "found", "blur", "dup", "used", "RMS px", "hold-out px",
               "coverage", "fx ± σ", "fy ± σ", "cx ± σ", "cy ± σ"):

@@ -33,6 +33,18 @@ Beyond Bay's layout, octave 1 gets an extra 3 x 3 filter (L = 3, ``extra_fine_la
 L = 9, so that L = 9 is an inner layer: blobs of sigma ~1.5-2.3 px are found too (Bay's
 layout starts at sigma ~2.3 px).
 
+Second deviation, sidelobe suppression (``sidelobe_ratio``, default 10; 0 = off): the box
+filters' det(H) has sidelobes around every strong blob: with the blob in one corner of an
+L x L window (Dxx's and Dyy's outer lobes and one Dxy quadrant), the box det is positive with
+the opposite Laplacian sign, at ~0.2-1 % of the blob's peak for a Gaussian blob and 2-20 % for
+the phantom's sharp-edged moles. These maxima are artefacts: the Gaussian det(H) there is
+negative (a saddle), and they sit on the image *axes'* diagonals of the blob, so they do not
+rotate with the image (at 30-150 degrees 3-13 % of them were re-detected, at 90 degrees 88 %).
+On the phantom skin texture every opposite-sign maximum was one (~40 % of all features at
+threshold 4), which cut SURF's rotation repeatability to ~0.6-0.7. A maximum is dropped if an
+opposite-sign maximum at least ``sidelobe_ratio`` times stronger lies within 1.2 x its
+filter half-size L/2 (Chebyshev distance, the box's own shape).
+
 All positions and sizes of the orientation / descriptor wavelets are continuous (bilinear
 interpolation of the integral image): nothing is rounded to whole pixels.
 
@@ -51,6 +63,7 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
+from scipy.spatial import cKDTree
 
 from opticnav._checks import as_gray_image
 from opticnav.features import _surf_kernels as _k
@@ -66,6 +79,9 @@ __all__ = [
 ]
 
 _MAX_FIT_ITER = 5
+#: a sidelobe maximum's parent blob lies within this factor of the sidelobe's filter half-size
+#: L/2 (Chebyshev distance; measured on the phantom's moles: median 0.85, max 1.3)
+_SIDELOBE_REACH = 1.2
 
 #: Gaussian-equivalent sigma per box-filter size L: a Gaussian blob of sigma ``L / 5.5`` gives
 #: the strongest (interpolated) det response at filter size L (measured over sigma 2..12 px;
@@ -94,6 +110,10 @@ class SurfOptions:
     max_keypoints:       keep only the strongest ``max_keypoints`` (None = all).
     extra_fine_layer:    add an L = 3 filter below L = 9 in octave 1 (module docstring);
                          False = Bay's exact filter layout.
+    sidelobe_ratio:      drop box-filter sidelobe maxima: a maximum is dropped if an
+                         opposite-sign maximum at least this many times stronger lies inside
+                         1.2 x its L x L filter window (module docstring); 0 = keep all, as
+                         Bay's SURF does.
     """
 
     hessian_threshold: float = 20.0
@@ -104,13 +124,15 @@ class SurfOptions:
     extended: bool = False
     max_keypoints: int | None = None
     extra_fine_layer: bool = True
+    sidelobe_ratio: float = 10.0
 
     def __post_init__(self):
-        t = self.hessian_threshold
-        if isinstance(t, bool) or not isinstance(t, (int, float)) or not math.isfinite(t) \
-                or t < 0:
-            raise ValueError(f"SurfOptions.hessian_threshold: expected a finite number >= 0, "
-                             f"got {t!r}")
+        for name in ("hessian_threshold", "sidelobe_ratio"):
+            t = getattr(self, name)
+            if isinstance(t, bool) or not isinstance(t, (int, float)) \
+                    or not math.isfinite(t) or t < 0:
+                raise ValueError(f"SurfOptions.{name}: expected a finite number >= 0, "
+                                 f"got {t!r}")
         for name, lo, hi in (("n_octaves", 1, 10), ("n_scales_per_octave", 3, 16),
                              ("initial_step_px", 1, 64)):
             v = getattr(self, name)
@@ -180,6 +202,28 @@ def _check_mask(mask, shape):
     return m != 0
 
 
+def _sidelobes(xs, ys, ls, resp, sign, ratio) -> np.ndarray:
+    """True for sidelobe maxima: an opposite-sign maximum at least ``ratio`` times stronger
+    lies within ``_SIDELOBE_REACH`` x the half-size of their box filter (Chebyshev distance,
+    the box's own shape). See ``SurfOptions.sidelobe_ratio``.
+    """
+    n = len(xs)
+    out = np.zeros(n, bool)
+    if n < 2:
+        return out
+    xy = np.column_stack([xs, ys])
+    half = _SIDELOBE_REACH * 0.5 * ls
+    near = cKDTree(xy).query_ball_point(xy, r=half * math.sqrt(2.0) + 1e-9, p=2.0,
+                                        return_sorted=False)
+    cnt = np.fromiter((len(j) for j in near), np.intp, n)
+    i = np.repeat(np.arange(n), cnt)
+    j = np.fromiter((k for js in near for k in js), np.intp, int(cnt.sum()))
+    hit = ((sign[i] != sign[j]) & (resp[j] >= ratio * resp[i])
+           & (np.maximum(np.abs(xs[i] - xs[j]), np.abs(ys[i] - ys[j])) <= half[i]))
+    out[i[hit]] = True
+    return out
+
+
 def _detect(ii, shape, options: SurfOptions, mask) -> Keypoints:
     h, w = shape
     thr = float(options.hessian_threshold)
@@ -208,6 +252,8 @@ def _detect(ii, shape, options: SurfOptions, mask) -> Keypoints:
         return Keypoints.empty()
     xs, ys, ls, resp, sign = (np.concatenate(p) for p in zip(*parts))
     ok = (xs >= 0) & (xs <= w - 1) & (ys >= 0) & (ys <= h - 1)
+    if options.sidelobe_ratio > 0:
+        ok &= ~_sidelobes(xs, ys, ls, resp, sign, options.sidelobe_ratio)
     if mask is not None:
         xi = np.clip(np.rint(xs), 0, w - 1).astype(np.intp)
         yi = np.clip(np.rint(ys), 0, h - 1).astype(np.intp)
