@@ -23,6 +23,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass
+from functools import lru_cache
 
 import cv2
 import numpy as np
@@ -96,6 +97,22 @@ def render_radiance(camera: Camera, shade: Shade, *, supersample: int = 3,
     return out
 
 
+@lru_cache(maxsize=8)
+def _vignetting_gain(h: int, w: int, strength: float) -> np.ndarray:
+    """Radial gain 1 - strength * (r / r_corner)^2, (H, W) float32 (cached: it is per camera)."""
+    yy = ((np.arange(h, dtype=np.float32) - (h - 1) / 2) ** 2)[:, None]
+    xx = ((np.arange(w, dtype=np.float32) - (w - 1) / 2) ** 2)[None, :]
+    r2 = (yy + xx) / np.float32(((w - 1) / 2) ** 2 + ((h - 1) / 2) ** 2)
+    gain = (1.0 - strength * r2).astype(np.float32)
+    gain.setflags(write=False)
+    return gain
+
+
+#: above this many electrons shot noise is drawn from the normal approximation of the
+#: Poisson law (its relative error in the tails is then far below one 8-bit step)
+_NORMAL_SHOT_NOISE_E = 100.0
+
+
 def sensor(radiance: np.ndarray, *, options: SensorOptions, rng: np.random.Generator,
            ) -> np.ndarray:
     """Turn pixel-integrated radiance (H, W[, 3]) into an 8-bit image with blur and noise."""
@@ -104,15 +121,16 @@ def sensor(radiance: np.ndarray, *, options: SensorOptions, rng: np.random.Gener
         img = cv2.GaussianBlur(img, (0, 0), options.blur_sigma_px, borderType=cv2.BORDER_REFLECT)
     h, w = img.shape[:2]
     if options.vignetting > 0:
-        yy, xx = np.mgrid[0:h, 0:w].astype(np.float32)
-        r2 = ((xx - (w - 1) / 2) ** 2 + (yy - (h - 1) / 2) ** 2) / (((w - 1) / 2) ** 2
-                                                                    + ((h - 1) / 2) ** 2)
-        gain = 1.0 - options.vignetting * r2
+        gain = _vignetting_gain(h, w, float(options.vignetting))
         img = img * (gain if img.ndim == 2 else gain[:, :, None])
-    electrons = np.clip(img * options.exposure, 0, None) * options.full_well_e
-    electrons = rng.poisson(electrons).astype(np.float32)
-    electrons += rng.normal(0.0, options.read_noise_e, size=electrons.shape).astype(np.float32)
-    dn = electrons * (255.0 / options.full_well_e) + options.black_level_dn
+    electrons = np.clip(img * np.float32(options.exposure * options.full_well_e), 0, None)
+    low = electrons < _NORMAL_SHOT_NOISE_E
+    noisy = electrons + np.sqrt(electrons) * rng.standard_normal(electrons.shape,
+                                                                 dtype=np.float32)
+    if np.any(low):
+        noisy[low] = rng.poisson(electrons[low]).astype(np.float32)
+    noisy += rng.normal(0.0, options.read_noise_e, size=noisy.shape).astype(np.float32)
+    dn = noisy * np.float32(255.0 / options.full_well_e) + np.float32(options.black_level_dn)
     return np.clip(np.rint(dn), 0, 255).astype(np.uint8)
 
 
