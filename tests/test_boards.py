@@ -3,12 +3,12 @@
 from __future__ import annotations
 
 import json
-from pathlib import Path
 
 import cv2
 import numpy as np
 import pytest
 
+from _data import SHARED_DATA
 from opticnav.errors import InputError
 from opticnav.markers.boards import (
     CharucoSpec,
@@ -19,9 +19,7 @@ from opticnav.markers.boards import (
     parse_board_spec,
 )
 
-DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
-if not DATA.is_dir():
-    DATA = Path("/work/shared/data")
+DATA = SHARED_DATA
 CHARUCO = DATA / "opencv_aruco_charuco_tutorial"
 
 

@@ -2,12 +2,11 @@
 
 from __future__ import annotations
 
-from pathlib import Path
-
 import cv2
 import numpy as np
 import pytest
 
+from _data import SHARED_DATA
 from opticnav.errors import InputError
 from opticnav.geometry.camera import Camera
 from opticnav.geometry.rig import Rig
@@ -27,7 +26,7 @@ from opticnav.markers.bodies import (
 from opticnav.markers.rigid_body import dice_model, load_sksurgery_tag_geometry
 from opticnav.markers.tracking import Tracker, TrackingOptions
 
-DATA = Path(__file__).resolve().parents[2] / "shared" / "data" / "sksurgery_arucotracker_videos"
+DATA = SHARED_DATA / "sksurgery_arucotracker_videos"
 SIZE = (960, 540)
 IDS = (3, 4, 5, 6, 7)
 

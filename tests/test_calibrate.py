@@ -11,6 +11,7 @@ import cv2
 import numpy as np
 import pytest
 
+from _data import SHARED_DATA
 from opticnav.cli.main import build_parser, main
 from opticnav.errors import InputError
 from opticnav.geometry.camera import Camera
@@ -24,9 +25,7 @@ from opticnav.markers.calibrate import (
     coverage_share,
 )
 
-DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
-if not DATA.is_dir():
-    DATA = Path("/work/shared/data")
+DATA = SHARED_DATA
 STEREO = DATA / "opencv_stereo_chessboard_9x6"
 CHARUCO = DATA / "opencv_aruco_charuco_tutorial"
 SPEC = ChessboardSpec(9, 6, 25.0)

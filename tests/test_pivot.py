@@ -1,13 +1,13 @@
-from pathlib import Path
 
 import numpy as np
 import pytest
 
+from _data import SHARED_DATA
 from opticnav.geometry.rigid import Rigid3
 from opticnav.geometry.rotation import matrix_from_rodrigues
 from opticnav.markers.pivot import load_pose_matrices, pivot_calibration, pivot_calibration_ransac
 
-DATA = Path(__file__).resolve().parents[2] / "shared" / "data" / "sksurgery_pivot_calibration_ndi"
+DATA = SHARED_DATA / "sksurgery_pivot_calibration_ndi"
 
 
 def synthetic_pivot(rng, n=200, tip=(10.0, -150.0, 5.0), pivot=(30.0, 20.0, -700.0)):

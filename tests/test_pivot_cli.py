@@ -8,12 +8,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from _data import SHARED_DATA
 from opticnav.cli.main import main
 from opticnav.geometry.rigid import Rigid3
 from opticnav.markers.bodies import BodyRow, load_tip, write_bodies
 from opticnav.markers.poses_io import PoseRow, write_poses
 
-NDI = Path(__file__).resolve().parents[2] / "shared" / "data" / "sksurgery_pivot_calibration_ndi"
+NDI = SHARED_DATA / "sksurgery_pivot_calibration_ndi"
 TIP = np.array([10.0, -150.0, 5.0])
 PIVOT = np.array([30.0, 20.0, -700.0])
 

@@ -1,9 +1,9 @@
-from pathlib import Path
 
 import cv2
 import numpy as np
 import pytest
 
+from _data import SHARED_DATA
 from opticnav.errors import InputError
 from opticnav.geometry.camera import Camera
 from opticnav.geometry.rigid import Rigid3
@@ -15,7 +15,7 @@ from opticnav.markers.rigid_body import (
     rigid_body_pnp,
 )
 
-DATA = Path(__file__).resolve().parents[2] / "shared" / "data" / "sksurgery_arucotracker_videos"
+DATA = SHARED_DATA / "sksurgery_arucotracker_videos"
 
 
 def test_dice_geometry():

@@ -124,6 +124,26 @@ def test_acceptance(surface, plane_phantom, cylinder_phantom):
     assert all(v >= 0 for v in fr.timings_s.values())
 
 
+def test_cylinder_targets_do_not_depend_on_msac_sampling(cylinder_phantom):
+    """Precision and recall on the cylinder hold for other MSAC random streams.
+
+    Regression: the quadric's refit on the MSAC inliers was the plain algebraic fit, biased
+    on a shallow patch, so it was discarded and the surface was one random 9-point sample's
+    quadric, locally 0.1-0.3 mm off the skin: SURF precision 0.98-0.995 and recall 0.90-1.0
+    with the rng alone (seeds 1-8). With Taubin's refit: SURF precision >= 0.992, recall
+    >= 0.994; MSER >= 0.993 / >= 0.965 (same seeds, rngs 0-2).
+    """
+    cap = open_capture(cylinder_phantom / "capture")
+    images = {c: cap.read(0, c) for c in cap.cameras}
+    for r in (1, 2):
+        fr = process_frame(cap.rig, images, options=SkinOptions(),
+                           rng=np.random.default_rng(r))
+        for det in ("mser", "surf"):
+            s = _scores(cylinder_phantom, fr.detectors[det])
+            assert s["precision"] >= 0.99 and s["recall"] >= 0.95, (r, det, s)
+            assert fr.detectors[det].surface == "quadric", (r, det)
+
+
 def test_cylinder_plane_model_loses_points(cylinder_phantom):
     fr = _run(cylinder_phantom, SkinOptions(detectors=("mser",), surface="plane"))
     auto = _run(cylinder_phantom, SkinOptions(detectors=("mser",)))

@@ -131,3 +131,36 @@ def test_quadric_degeneracy():
     assert not quadric_is_degenerate(fit_quadric(cyl))
     two = np.column_stack([u, v, np.where(np.arange(400) % 2, 650.0, 652.0)])
     assert quadric_is_degenerate(fit_quadric(two))  # two parallel planes
+
+
+def _skin_cylinder(seed: int, n: int = 1500, noise_mm: float = 0.08, outliers: float = 0.3):
+    """A phantom-like skin patch (180 x 250 mm of a R = 320 mm cylinder) with radial noise
+    and radial outliers: (true points, noisy points, outlier mask)."""
+    rng = np.random.default_rng(seed)
+    u, v = rng.uniform(-90, 90, n), rng.uniform(-125, 125, n)
+    ang = u / 320.0
+    true = np.column_stack([v, 320 * np.sin(ang), 970 - 320 * np.cos(ang)])
+    nrm = np.column_stack([np.zeros(n), -np.sin(ang), np.cos(ang)])
+    pts = true + rng.normal(0, noise_mm, n)[:, None] * nrm
+    out = rng.random(n) < outliers
+    pts[out] += rng.uniform(-20, 20, (int(out.sum()), 1)) * nrm[out]
+    return true, pts, out
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_quadric_refit_follows_a_shallow_noisy_skin_patch(seed):
+    """The regression behind the phantom's unstable precision / recall: the plain algebraic
+    least-squares quadric of noisy points on a shallow cylinder patch bends away from the
+    true sheet by 0.3-0.6 mm (its bias towards a small gradient over the data), so MSAC's
+    refit was discarded and its result was one random 9-point sample's quadric (0.2-1.1 mm
+    off, 86-99 % of the true inliers kept, depending on the rng). Taubin's fit: ~0.03 mm."""
+    from opticnav.geometry.robust import fit_quadric, fit_quadric_msac
+
+    true, pts, out = _skin_cylinder(seed)
+    assert fit_quadric(pts[~out]).distance(true, iterations=5).max() < 0.06
+    for r in range(2):
+        res = fit_quadric_msac(pts, max_distance_mm=0.25, rng=np.random.default_rng(r),
+                               max_iterations=4000)
+        assert res.params.distance(true, iterations=5).max() < 0.06
+        assert res.inliers[~out].mean() > 0.99
+        assert not res.inliers[out & (np.abs(pts - true).max(axis=1) > 0.5)].any()

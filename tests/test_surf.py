@@ -2,13 +2,12 @@
 
 from __future__ import annotations
 
-from pathlib import Path
-
 import cv2
 import numpy as np
 import pytest
 from scipy.spatial import cKDTree
 
+from _data import SHARED_DATA
 from opticnav.features import _surf_kernels as K
 from opticnav.features.keypoints import Keypoints
 from opticnav.features.repeatability import map_points, repeatability
@@ -21,7 +20,7 @@ from opticnav.features.surf import (
     integral_image,
 )
 
-ISIC = Path("/work/shared/data/isic_uda1_dermoscopy_cc0/ISIC_0000000.jpg")
+ISIC = SHARED_DATA / "isic_uda1_dermoscopy_cc0" / "ISIC_0000000.jpg"
 #: the 512-px dermoscopy photo is low-contrast: the default threshold (20) keeps ~36 features
 LOW_CONTRAST = SurfOptions(hessian_threshold=4.0)
 DEFAULT = SurfOptions()

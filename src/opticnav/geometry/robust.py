@@ -12,7 +12,8 @@ A model is anything satisfying the ``Model`` protocol: ``min_samples``,
 the observations (e.g. (N, 3) points, or (N, 4) stacked correspondences).
 
 Models here: ``PlaneModel`` (residual: point-plane distance, mm) and
-``QuadricModel`` (general quadric, residual: first-order geometric distance, mm).
+``QuadricModel`` (general quadric, Taubin-fitted, residual: first-order geometric
+distance, mm).
 """
 
 from __future__ import annotations
@@ -358,21 +359,60 @@ class Quadric:
         return g / np.linalg.norm(g, axis=1, keepdims=True)
 
 
+def _quadric_gradient_design(u: np.ndarray) -> tuple[np.ndarray, ...]:
+    """d/dx, d/dy, d/dz of the first 9 columns of ``_quadric_design`` (the constant's is 0)."""
+    x, y, z = u[:, 0], u[:, 1], u[:, 2]
+    o, two = np.zeros_like(x), np.full_like(x, 2.0)
+    return (np.stack([2 * x, o, o, 2 * y, 2 * z, o, two, o, o], axis=1),
+            np.stack([o, 2 * y, o, 2 * x, o, 2 * z, o, two, o], axis=1),
+            np.stack([o, o, 2 * z, o, 2 * x, 2 * y, o, o, two], axis=1))
+
+
 def _fit_quadric_lsq(points: np.ndarray, *, rel_tol: float = 1e-9) -> Quadric | None:
-    """Algebraic least-squares quadric (smallest right singular vector), normalised data."""
+    """Quadric through (N >= 9, 3) points, fitted on centred, scaled data.
+
+    Nine points (a minimal MSAC sample): the quadric through them (the design matrix's null
+    vector). More points: Taubin's fit (1991), min sum Q(p_i)^2 / sum |grad Q(p_i)|^2, the
+    first-order approximation of the sum of squared geometric distances. NOT the plain
+    algebraic fit (min sum Q^2 with |coefficients| = 1): that one is biased towards
+    quadrics whose gradient is small over the data -- on a shallow skin patch it bends the
+    sheet away from the data by up to ~1 mm (measured: median first-order distance of the
+    true-surface points 0.34 mm after an algebraic refit of the MSAC inliers, 0.035 mm
+    after Taubin's), so MSAC's refit on the inliers made things worse and was discarded,
+    and the result was the quadric of one random 9-point sample, locally ~0.1-0.3 mm off.
+    """
     if len(points) < 9 or not np.all(np.isfinite(points)):
         return None
     o = points.mean(axis=0)
     s = float(np.sqrt(np.mean(np.sum((points - o) ** 2, axis=1))))
     if not s > 0:
         return None
-    D = _quadric_design((points - o) / s)
+    u = (points - o) / s
+    D = _quadric_design(u)
     if len(D) < 10:  # a minimal sample: pad so that the SVD yields the null vector
         D = np.vstack([D, np.zeros((10 - len(D), 10))])
-    _, S, Vt = np.linalg.svd(D, full_matrices=False)
-    if S[-2] < rel_tol * S[0]:
-        return None  # a family of quadrics fits (e.g. coplanar points)
-    v = Vt[-1]
+        _, S, Vt = np.linalg.svd(D, full_matrices=False)
+        if S[-2] < rel_tol * S[0]:
+            return None  # a family of quadrics fits (e.g. coplanar points)
+        v = Vt[-1]
+    else:
+        # Taubin: the constant term is eliminated (c = -mean(D9) . v9), then
+        # min |Dc v9|^2 / v9^T N v9 with N = sum of the gradient designs' Gram matrices;
+        # N = L L^T, w = L^T v9: the smallest right singular vector of Dc L^-T.
+        mu = D[:, :9].mean(axis=0)
+        Dc = D[:, :9] - mu
+        N = sum(G.T @ G for G in _quadric_gradient_design(u))
+        try:
+            L = np.linalg.cholesky(N)
+        except np.linalg.LinAlgError:
+            return None
+        B = np.linalg.solve(L, Dc.T).T  # Dc L^-T
+        _, S, Vt = np.linalg.svd(B, full_matrices=False)
+        if S[-2] < rel_tol * S[0]:
+            return None  # a family of quadrics fits (e.g. coplanar points)
+        v9 = np.linalg.solve(L.T, Vt[-1])
+        v = np.concatenate([v9, [-mu @ v9]])
+        v /= np.linalg.norm(v)
     A = np.array([[v[0], v[3], v[4]], [v[3], v[1], v[5]], [v[4], v[5], v[2]]])
     return Quadric(A, v[6:9].copy(), float(v[9]), o, s)
 
@@ -382,8 +422,9 @@ class QuadricModel:
 
     Choice (measured, see tests): the height-field quadratic z' = f(x', y') over the
     best plane cannot represent a cylinder (its x^4 / (8 R^3) term is ~0.8 mm over a
-    200 mm patch of R = 250 mm), so the general quadric (10 coefficients, algebraic
-    fit on centred, scaled data) is used; it contains the cylinder exactly.
+    200 mm patch of R = 250 mm), so the general quadric (10 coefficients; exact through a
+    minimal sample, Taubin's fit on more points, centred, scaled data) is used; it
+    contains the cylinder exactly.
     """
 
     min_samples = 9
@@ -396,7 +437,8 @@ class QuadricModel:
 
 
 def fit_quadric(points) -> Quadric | None:
-    """Algebraic least-squares quadric through (N >= 9, 3) points; None if degenerate."""
+    """Least-squares quadric through (N >= 9, 3) points (Taubin's fit above 9); None if
+    degenerate."""
     return _fit_quadric_lsq(as_points(points, 3, "points", allow_nan=False))
 
 

@@ -17,7 +17,8 @@ Per frame:
    camera are inconsistent and left alone) are also triangulated from all their views
    (DLT + reprojection refinement): ``DetectorResult.tracks``.
 5. **msac**: a plane (or quadric) by MSAC over all pairs' points of the detector; inliers
-   within ``max_distance_mm``. ``surface="auto"`` rule: fit both; take the quadric when it
+   within ``max_distance_mm``, refitted on them (the quadric by Taubin's fit, see
+   ``geometry.robust``). ``surface="auto"`` rule: fit both; take the quadric when it
    keeps at least ``auto_min_gain`` (default 5 %) more points than the plane AND at least
    10 more, else the plane (the simpler model wins ties: on a flat back both keep the same
    points, on a curved one the plane loses those far from its best band). A quadric that
