@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-import os
 import shutil
 from pathlib import Path
 
@@ -309,12 +308,8 @@ def test_phantom_acceptance_half_scale(tmp_path):
                                              "--calib-views", "10"), pp_sigmas=3.0)
 
 
-@pytest.mark.slow
-def test_phantom_acceptance_full_scale(tmp_path):
-    """The acceptance run itself: 1920x1080, the phantom's 20 views (minutes of rendering)."""
-    if not os.environ.get("OPTICNAV_ACCEPTANCE"):
-        pytest.skip("full-scale phantom rendering takes minutes: set OPTICNAV_ACCEPTANCE=1")
-    _assert_acceptance(*_phantom_calibration(tmp_path))
+# The full-scale acceptance (1920x1080, 20 views) runs in tests/test_markers_acceptance.py,
+# together with tracking on the calibrated rig.
 
 
 # -- bad input: InputError -> exit 2, naming the camera / file / field ----------------------
