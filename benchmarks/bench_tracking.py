@@ -128,8 +128,10 @@ def main(argv: list[str] | None = None) -> int:
           f"{r['plain_ms']:.1f} ms/frame")
     print("  tracker stages (ms/frame): " + ", ".join(f"{k} {v:.2f}"
                                                     for k, v in r["stages_ms"].items()))
-    print(f"  ratio tracker / plain = {r['ratio']:.2f}x (target <= 0.6), frames lost: {r['lost']}")
-    return 0 if r["lost"] == 0 else 1
+    ok = r["lost"] == 0 and r["ratio"] <= 0.6
+    print(f"  ratio tracker / plain = {r['ratio']:.2f}x (target <= 0.6), frames lost: {r['lost']}"
+          f" -> {'PASS' if ok else 'MISSED'}")
+    return 0 if ok else 1
 
 
 if __name__ == "__main__":

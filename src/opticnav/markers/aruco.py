@@ -86,7 +86,7 @@ class EdgeFitOptions:
     step_px: float = 0.25
     profile_half_px: float | None = None
     end_margin: float = 0.12
-    passes: int = 2
+    passes: int = 1  # a second pass changes the corners by < 0.001 px median (phantom)
     max_shift_px: float = 3.0
     outlier_sigma: float = 3.0
     locator: str = "area"

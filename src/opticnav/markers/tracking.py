@@ -193,7 +193,8 @@ class MarkerPose:
     cameras: the cameras that saw it (rig order); reprojection_rms_px: RMS over all
     observing cameras and corners of the pose's reprojection error;
     corners_world_mm (4, 3): triangulated corners (NaN for one camera);
-    corners_px: the detected corners per camera; camera_poses: per-camera PnP;
+    corners_px: the detected corners per camera; camera_poses: per-camera PnP (computed
+    for a marker seen by one camera, the pnp method or compare_methods, else empty);
     by_method: poses of other methods (with ``compare_methods``).
     """
 
@@ -401,15 +402,19 @@ def estimate_marker_pose(marker_id: int, cameras: Sequence[Camera],
     pxs = [np.asarray(p, dtype=np.float64).reshape(4, 2) for p in corners_px]
     model = marker_model_mm(marker_length_mm)
     names = tuple(c.name for c in cams)
-    cam_poses = {}
-    for c, p in zip(cams, pxs):
-        cp = pnp_pose(c, p, model)
-        if cp is not None:
-            cam_poses[c.name] = cp
+    def per_camera_pnp() -> dict[str, CameraPose]:
+        out = {}
+        for c, p in zip(cams, pxs):
+            cp = pnp_pose(c, p, model)
+            if cp is not None:
+                out[c.name] = cp
+        return out
+
     by_method: dict[str, Rigid3] = {}
     corners_world = np.full((4, 3), np.nan)
     tri_err = float("nan")
     if len(cams) == 1:
+        cam_poses = per_camera_pnp()
         if not cam_poses:
             return None
         pose, rms = refine_pose(cams, pxs, cam_poses[names[0]].world_from_marker, model)
@@ -418,6 +423,10 @@ def estimate_marker_pose(marker_id: int, cameras: Sequence[Camera],
     corners_world, tri_err = triangulate_corners(cams, pxs)
     tri_pose = _kabsch_pose(corners_world, model)
     want = set(METHODS) if compare_methods else {method}
+    # per-camera PnP only where it is used: for the pnp method, for the comparison, or as
+    # the start of the refinement when the corners could not be triangulated
+    need_pnp = "pnp" in want or tri_pose is None
+    cam_poses = per_camera_pnp() if need_pnp else {}
     if tri_pose is not None:
         by_method["triangulate"] = tri_pose
     if "refine" in want:
