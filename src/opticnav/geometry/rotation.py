@@ -98,3 +98,12 @@ def matrix_from_quaternion(q) -> np.ndarray:
 def rotation_angle(R) -> float:
     """Rotation angle of R in radians, in [0, pi]."""
     return float(np.linalg.norm(rodrigues_from_matrix(R)))
+
+
+def skew_rows(v) -> np.ndarray:
+    """(N, 3) vectors -> (N, 3, 3) cross-product matrices: skew(v) @ x = v x x."""
+    v = np.asarray(v, dtype=np.float64)
+    z = np.zeros(len(v))
+    return np.stack([np.stack([z, -v[:, 2], v[:, 1]], 1),
+                     np.stack([v[:, 2], z, -v[:, 0]], 1),
+                     np.stack([-v[:, 1], v[:, 0], z], 1)], 1)

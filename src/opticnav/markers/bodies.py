@@ -43,6 +43,7 @@ from opticnav.errors import InputError
 from opticnav.geometry.camera import Camera
 from opticnav.geometry.rig import Rig
 from opticnav.geometry.rigid import Rigid3
+from opticnav.geometry.rotation import project_to_rotation, skew_rows
 from opticnav.geometry.triangulation import projection_jacobian
 from opticnav.io.atomic import write_csv
 from opticnav.markers.rigid_body import RigidBodyModel, fit_rigid_body, rigid_body_pnp
@@ -122,16 +123,8 @@ class BodyResult:
 
 # -- refinement (pure) --------------------------------------------------------------------
 
-def _skew_rows(v: np.ndarray) -> np.ndarray:
-    z = np.zeros(len(v))
-    return np.stack([np.stack([z, -v[:, 2], v[:, 1]], 1),
-                     np.stack([v[:, 2], z, -v[:, 0]], 1),
-                     np.stack([-v[:, 1], v[:, 0], z], 1)], 1)
 
 
-def _orthonormal(R: np.ndarray) -> np.ndarray:
-    U, _, Vt = np.linalg.svd(R)
-    return U @ np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt))]) @ Vt
 
 
 Observation = tuple[Camera, np.ndarray, np.ndarray]  # camera, (n, 3) body mm, (n, 2) raw px
@@ -161,7 +154,7 @@ def refine_body_pose(observations: Sequence[Observation], world_from_body: Rigid
             RX = X @ R.T
             proj, J = projection_jacobian(cam, RX + t)
             rs.append(proj - px)
-            Jw = -np.einsum("nij,njk->nik", J, _skew_rows(RX))  # left perturbation
+            Jw = -np.einsum("nij,njk->nik", J, skew_rows(RX))  # left perturbation
             Js.append(np.concatenate([Jw, J], axis=2))
         return np.concatenate(rs).reshape(-1), np.concatenate(Js).reshape(-1, 6)
 
@@ -178,7 +171,7 @@ def refine_body_pose(observations: Sequence[Observation], world_from_body: Rigid
         except np.linalg.LinAlgError:
             break
         dR, _ = cv2.Rodrigues(step[:3].reshape(3, 1))
-        Rn, tn = _orthonormal(dR @ R), t + step[3:]
+        Rn, tn = project_to_rotation(dR @ R), t + step[3:]
         rn, Jn = residual_jac(Rn, tn)
         cn = float(rn @ rn) if np.all(np.isfinite(rn)) else np.inf
         if cn <= cost:

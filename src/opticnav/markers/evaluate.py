@@ -21,11 +21,8 @@ import numpy as np
 
 from opticnav.errors import InputError
 from opticnav.geometry.rigid import align
-from opticnav.geometry.rotation import matrix_from_rodrigues
-from opticnav.io.tables import read_table
+from opticnav.markers.poses_io import read_poses as read_pose_rows
 from opticnav.stats.descriptive import describe
-
-POSE_COLUMNS = ("frame", "marker_id", "x_mm", "y_mm", "z_mm", "rx", "ry", "rz")
 
 
 @dataclass(frozen=True)
@@ -39,21 +36,17 @@ class PoseTrack:
 
 def read_poses(path: str | Path) -> dict[int, PoseTrack]:
     """Read a poses.csv (ours or a ground truth) into one PoseTrack per marker id."""
-    t = read_table(path, required=POSE_COLUMNS, numeric=POSE_COLUMNS)
+    by_id: dict[int, list] = {}
+    for row in read_pose_rows(path):
+        by_id.setdefault(row.marker_id, []).append(row)
     out: dict[int, PoseTrack] = {}
-    if not np.all(np.isfinite(np.stack([t[c] for c in POSE_COLUMNS]))):
-        raise InputError("NaN or empty value in a pose column", path=path)
-    ids = t["marker_id"].astype(int)
-    for mid in np.unique(ids):
-        sel = ids == mid
-        order = np.argsort(t["frame"][sel], kind="stable")
-        frames = t["frame"][sel][order].astype(int)
+    for mid, rows in sorted(by_id.items()):
+        rows.sort(key=lambda r: r.frame)
+        frames = np.array([r.frame for r in rows], dtype=int)
         if np.any(np.diff(frames) == 0):
             raise InputError(f"marker {mid}: a frame appears twice", path=path, field="frame")
-        pos = np.stack([t["x_mm"], t["y_mm"], t["z_mm"]], axis=1)[sel][order]
-        rv = np.stack([t["rx"], t["ry"], t["rz"]], axis=1)[sel][order]
-        rots = np.stack([matrix_from_rodrigues(r) for r in rv]) if len(rv) else np.zeros((0, 3, 3))
-        out[int(mid)] = PoseTrack(frames, pos, rots)
+        out[mid] = PoseTrack(frames, np.array([r.world_from_marker.t for r in rows]),
+                             np.array([r.world_from_marker.R for r in rows]))
     return out
 
 

@@ -56,6 +56,7 @@ from opticnav.errors import InputError
 from opticnav.geometry.camera import Camera
 from opticnav.geometry.rig import Rig
 from opticnav.geometry.rigid import Rigid3, align
+from opticnav.geometry.rotation import project_to_rotation, skew_rows
 from opticnav.geometry.triangulation import (
     projection_jacobian,
     triangulate_midpoint,
@@ -231,12 +232,6 @@ class FrameResult:
 
 # -- pose estimation (pure) ---------------------------------------------------------------
 
-def _skew_rows(v: np.ndarray) -> np.ndarray:
-    """(N, 3) -> (N, 3, 3) cross-product matrices."""
-    z = np.zeros(len(v))
-    return np.stack([np.stack([z, -v[:, 2], v[:, 1]], 1),
-                     np.stack([v[:, 2], z, -v[:, 0]], 1),
-                     np.stack([-v[:, 1], v[:, 0], z], 1)], 1)
 
 
 def _exp_so3(w: np.ndarray) -> np.ndarray:
@@ -244,10 +239,6 @@ def _exp_so3(w: np.ndarray) -> np.ndarray:
     return R
 
 
-def _orthonormal(R: np.ndarray) -> np.ndarray:
-    U, _, Vt = np.linalg.svd(R)
-    D = np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt))])
-    return U @ D @ Vt
 
 
 def reprojection_residuals(cameras: Sequence[Camera], corners_px: Sequence[np.ndarray],
@@ -277,7 +268,7 @@ def refine_pose(cameras: Sequence[Camera], corners_px: Sequence[np.ndarray],
         rs, Js = [], []
         for cam in cameras:
             px, J = projection_jacobian(cam, X)  # (4, 2), (4, 2, 3)
-            Jw = -np.einsum("nij,njk->nik", J, _skew_rows(RM))  # left perturbation
+            Jw = -np.einsum("nij,njk->nik", J, skew_rows(RM))  # left perturbation
             rs.append(px)
             Js.append(np.concatenate([Jw, J], axis=2))  # (4, 2, 6)
         r = np.concatenate(rs) - obs
@@ -295,7 +286,7 @@ def refine_pose(cameras: Sequence[Camera], corners_px: Sequence[np.ndarray],
             step = -np.linalg.solve(H + lam * np.diag(np.diag(H) + 1e-12), g)
         except np.linalg.LinAlgError:
             break
-        Rn = _orthonormal(_exp_so3(step[:3]) @ R)
+        Rn = project_to_rotation(_exp_so3(step[:3]) @ R)
         tn = t + step[3:]
         rn, Jn = residual_jac(Rn, tn)
         cn = float(rn @ rn) if np.all(np.isfinite(rn)) else np.inf
