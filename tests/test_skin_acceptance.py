@@ -1,6 +1,7 @@
 """Acceptance of the skin pipeline on the rendered phantom, and the ``opticnav skin`` CLI.
 
-Phantoms: seeds 7 (plane) and 8 (cylinder); the parameters were tuned on other seeds
+Phantoms: seeds 7 (plane) and 8 (cylinder) at half size, 31 and 32 at full size; the parameters
+were tuned on other seeds
 (0-6). Time budget: a full 2592x1920 phantom takes ~100 s to render on 2 cores, so these
 tests render at half image size (1296x960) with the focal length doubled (the same
 ~0.2 mm per pixel on the skin as the full-size camera, over a narrower field that still
@@ -247,3 +248,17 @@ def test_parallel_frames_match_serial(plane_phantom, tmp_path):
     a, b = serial[0].detectors["mser"], par[1].detectors["mser"]
     assert a.n_inliers == b.n_inliers
     assert np.array_equal(a.pairs[0].points, b.pairs[0].points)
+
+
+@pytest.mark.parametrize(("surface", "seed"), [("plane", 31), ("cylinder", 32)])
+def test_acceptance_full_size(tmp_path, surface, seed):
+    """The criteria on full-size 2592x1920 captures (about 20 s to render each on 2 cores)."""
+    out = tmp_path / "ph"
+    make_skin_phantom(out, seed=seed, options=SkinPhantomOptions(surface=surface, workers=2))
+    fr = _run(out)
+    for det in ("mser", "surf"):
+        s = _scores(out, fr.detectors[det])
+        assert s["rms"] <= RMS_MAX[det], (det, s)
+        assert s["precision"] >= 0.99, (det, s)
+        assert s["recall"] >= 0.95, (det, s)
+        assert fr.detectors[det].surface == ("plane" if surface == "plane" else "quadric")
