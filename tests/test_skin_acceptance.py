@@ -1,12 +1,9 @@
 """Acceptance of the skin pipeline on the rendered phantom, and the ``opticnav skin`` CLI.
 
-Phantoms: seeds 7 (plane) and 8 (cylinder) at half size, 31 and 32 at full size; the parameters
-were tuned on other seeds
-(0-6). Time budget: a full 2592x1920 phantom takes ~100 s to render on 2 cores, so these
-tests render at half image size (1296x960) with the focal length doubled (the same
-~0.2 mm per pixel on the skin as the full-size camera, over a narrower field that still
-holds the skin patch) and one ray per pixel. Full-size figures are in the report of the
-implementation (measured by hand with the same code).
+Phantoms: seeds 7 (plane) and 8 (cylinder) at half size (1296x960 with the focal length
+doubled: the same ~0.2 mm per pixel on the skin over a narrower field that still holds the
+patch, one ray per pixel), and seeds 31 (plane) and 32 (cylinder) at the full 2592x1920
+(about 20 s to render each on 2 cores); the parameters were tuned on other seeds (0-6).
 
 Criteria (per detector): accuracy per mole -- in each camera pair, the inlier nearest to
 each true mole centre seen by both cameras (within 1 mm); RMS <= 0.10 mm (MSER), <= 0.15 mm
