@@ -12,6 +12,7 @@ With --out writes DIR/evaluation.json.
 from __future__ import annotations
 
 import argparse
+import sys
 from pathlib import Path
 
 
@@ -39,7 +40,7 @@ def run(args) -> int:
     except ValueError as e:  # XY-platform mode on a trajectory that is not the whole square
         raise InputError(str(e).removeprefix("truth: "), path=args.truth,
                          field="x_mm, y_mm, z_mm") from None
-    con = Console()
+    con = Console(width=None if sys.stdout.isatty() else 140, highlight=False)
     for r in results:
         t = Table(title=f"marker {r.marker_id}: detected in {r.n_tracked}/{r.n_truth} frames "
                         f"({100 * r.detection_rate:.1f} %)")
