@@ -110,7 +110,7 @@ class ExperimentOptions:
     circle_frames: int = 24
     motion_blur_mm: float = 0.2        # marker travel during one exposure
     calibrate: bool = True
-    calib_views: int = 16
+    calib_views: int = 20  # as the phantom; 16 views left the principal point 1.8 px off (seed 0)
     render_scale: float = 1.0          # < 1: a scaled-down rig (tests only; 1 = 1080p)
     background_supersample: int = 1   # the static backdrop (the object: object_supersample)
     object_supersample: int = 4
