@@ -35,16 +35,14 @@ from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import cv2
 import numpy as np
 
 from opticnav._checks import as_array
 from opticnav.errors import InputError
 from opticnav.geometry.camera import Camera
+from opticnav.geometry.pose import Observation, refine_pose
 from opticnav.geometry.rig import Rig
 from opticnav.geometry.rigid import Rigid3
-from opticnav.geometry.rotation import project_to_rotation, skew_rows
-from opticnav.geometry.triangulation import projection_jacobian
 from opticnav.io.atomic import write_csv
 from opticnav.markers.rigid_body import RigidBodyModel, fit_rigid_body, rigid_body_pnp
 
@@ -127,7 +125,7 @@ class BodyResult:
 
 
 
-Observation = tuple[Camera, np.ndarray, np.ndarray]  # camera, (n, 3) body mm, (n, 2) raw px
+# (camera, (n, 3) body points mm, (n, 2) raw px): geometry.pose.Observation
 
 
 def reprojection_rms_px(observations: Sequence[Observation], world_from_body: Rigid3) -> float:
@@ -141,51 +139,8 @@ def refine_body_pose(observations: Sequence[Observation], world_from_body: Rigid
                      max_iterations: int = 20) -> tuple[Rigid3, float]:
     """LM on the 6 pose parameters minimising the reprojection error of every observed
     body point (mm, body frame) in its camera. Returns the pose and its RMS (px)."""
-    if not observations:
-        raise ValueError("observations: at least one (camera, points, pixels) needed")
-    obs = [(cam, as_array(X, (None, 3), "points"), as_array(px, (len(X), 2), "pixels"))
-           for cam, X, px in observations]
-    n = sum(len(X) for _, X, _ in obs)
-    R, t = world_from_body.R.copy(), world_from_body.t.copy()
-
-    def residual_jac(R, t):
-        rs, Js = [], []
-        for cam, X, px in obs:
-            RX = X @ R.T
-            proj, J = projection_jacobian(cam, RX + t)
-            rs.append(proj - px)
-            Jw = -np.einsum("nij,njk->nik", J, skew_rows(RX))  # left perturbation
-            Js.append(np.concatenate([Jw, J], axis=2))
-        return np.concatenate(rs).reshape(-1), np.concatenate(Js).reshape(-1, 6)
-
-    r, J = residual_jac(R, t)
-    cost = float(r @ r) if np.all(np.isfinite(r)) else np.inf
-    lam = 1e-4
-    for _ in range(int(max_iterations)):
-        if not np.isfinite(cost):
-            break
-        H = J.T @ J
-        g = J.T @ r
-        try:
-            step = -np.linalg.solve(H + lam * np.diag(np.diag(H) + 1e-12), g)
-        except np.linalg.LinAlgError:
-            break
-        dR, _ = cv2.Rodrigues(step[:3].reshape(3, 1))
-        Rn, tn = project_to_rotation(dR @ R), t + step[3:]
-        rn, Jn = residual_jac(Rn, tn)
-        cn = float(rn @ rn) if np.all(np.isfinite(rn)) else np.inf
-        if cn <= cost:
-            small = (np.linalg.norm(step[:3]) < 1e-10 and np.linalg.norm(step[3:]) < 1e-8) \
-                or cost - cn <= 1e-14 * max(cost, 1e-30)
-            R, t, r, J, cost = Rn, tn, rn, Jn, cn
-            lam = max(lam / 10, 1e-12)
-            if small:
-                break
-        else:
-            lam *= 10
-            if lam > 1e8:
-                break
-    return Rigid3(R, t), float(np.sqrt(cost / max(n, 1)))
+    return refine_pose(observations, world_from_body, max_iterations=max_iterations,
+                       step_tol_rad=1e-10, step_tol_mm=1e-8, cost_rtol=1e-14)
 
 
 # -- fitting one body (pure) ----------------------------------------------------------------

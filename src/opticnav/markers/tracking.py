@@ -54,11 +54,10 @@ import numpy as np
 
 from opticnav.errors import InputError
 from opticnav.geometry.camera import Camera
+from opticnav.geometry.pose import refine_pose as geometry_refine_pose
 from opticnav.geometry.rig import Rig
 from opticnav.geometry.rigid import Rigid3, align
-from opticnav.geometry.rotation import project_to_rotation, skew_rows
 from opticnav.geometry.triangulation import (
-    projection_jacobian,
     triangulate_midpoint,
     triangulate_points,
 )
@@ -232,15 +231,6 @@ class FrameResult:
 
 # -- pose estimation (pure) ---------------------------------------------------------------
 
-
-
-def _exp_so3(w: np.ndarray) -> np.ndarray:
-    R, _ = cv2.Rodrigues(np.asarray(w, dtype=np.float64).reshape(3, 1))
-    return R
-
-
-
-
 def reprojection_residuals(cameras: Sequence[Camera], corners_px: Sequence[np.ndarray],
                            world_from_marker: Rigid3, model_mm: np.ndarray) -> np.ndarray:
     """(C, 4, 2) projected model corners minus observed corners (px)."""
@@ -259,52 +249,10 @@ def refine_pose(cameras: Sequence[Camera], corners_px: Sequence[np.ndarray],
 
     Returns the refined world_from_marker and its reprojection RMS (px).
     """
-    R, t = world_from_marker.R.copy(), world_from_marker.t.copy()
-    obs = np.concatenate([np.asarray(p, dtype=np.float64).reshape(-1, 2) for p in corners_px])
-
-    def residual_jac(R, t):
-        RM = model_mm @ R.T
-        X = RM + t
-        rs, Js = [], []
-        for cam in cameras:
-            px, J = projection_jacobian(cam, X)  # (4, 2), (4, 2, 3)
-            Jw = -np.einsum("nij,njk->nik", J, skew_rows(RM))  # left perturbation
-            rs.append(px)
-            Js.append(np.concatenate([Jw, J], axis=2))  # (4, 2, 6)
-        r = np.concatenate(rs) - obs
-        return r.reshape(-1), np.concatenate(Js).reshape(-1, 6)
-
-    r, J = residual_jac(R, t)
-    cost = float(r @ r) if np.all(np.isfinite(r)) else np.inf
-    lam = 1e-4
-    for _ in range(max_iterations):
-        if not np.isfinite(cost):
-            break
-        H = J.T @ J
-        g = J.T @ r
-        try:
-            step = -np.linalg.solve(H + lam * np.diag(np.diag(H) + 1e-12), g)
-        except np.linalg.LinAlgError:
-            break
-        Rn = project_to_rotation(_exp_so3(step[:3]) @ R)
-        tn = t + step[3:]
-        rn, Jn = residual_jac(Rn, tn)
-        cn = float(rn @ rn) if np.all(np.isfinite(rn)) else np.inf
-        if cn <= cost:
-            R, t, r, J = Rn, tn, rn, Jn
-            # converged: rotation step < 1e-8 rad and translation step < 1e-6 mm
-            small = (np.linalg.norm(step[:3]) < 1e-8 and np.linalg.norm(step[3:]) < 1e-6) \
-                or cost - cn <= 1e-12 * max(cost, 1e-30)
-            cost = cn
-            lam = max(lam / 10, 1e-12)
-            if small:
-                break
-        else:
-            lam *= 10
-            if lam > 1e8:
-                break
-    rms = float(np.sqrt(cost / max(len(obs), 1)))
-    return Rigid3(R, t), rms
+    obs = [(cam, model_mm, np.asarray(p, dtype=np.float64).reshape(-1, 2))
+           for cam, p in zip(cameras, corners_px)]
+    return geometry_refine_pose(obs, world_from_marker, max_iterations=max_iterations,
+                                step_tol_rad=1e-8, step_tol_mm=1e-6, cost_rtol=1e-12)
 
 
 def pnp_pose(camera: Camera, corners_px: np.ndarray, model_mm: np.ndarray) -> CameraPose | None:

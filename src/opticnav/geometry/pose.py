@@ -1,0 +1,76 @@
+"""Non-linear refinement of one rigid object's pose from its points seen in cameras."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import cv2
+import numpy as np
+
+from opticnav._checks import as_array
+from opticnav.geometry.camera import Camera
+from opticnav.geometry.rigid import Rigid3
+from opticnav.geometry.rotation import project_to_rotation, skew_rows
+from opticnav.geometry.triangulation import projection_jacobian
+
+#: (camera, object points (N, 3) mm in the object frame, observed raw pixels (N, 2))
+Observation = tuple[Camera, np.ndarray, np.ndarray]
+
+
+def refine_pose(observations: Sequence[Observation], world_from_object: Rigid3, *,
+                max_iterations: int = 20, step_tol_rad: float = 1e-8,
+                step_tol_mm: float = 1e-6, cost_rtol: float = 1e-12,
+                ) -> tuple[Rigid3, float]:
+    """Levenberg-Marquardt on the 6 pose parameters (rotation by left perturbation).
+
+    Minimises the reprojection error (distortion included) of every observed object
+    point in its camera. Stops when a step is below ``step_tol_rad`` and ``step_tol_mm``
+    or the cost falls by less than ``cost_rtol`` relatively. Returns the pose and the RMS
+    reprojection error per point (px).
+    """
+    if not observations:
+        raise ValueError("observations: at least one (camera, points, pixels) needed")
+    obs = [(cam, as_array(X, (None, 3), "points"), as_array(px, (len(X), 2), "pixels"))
+           for cam, X, px in observations]
+    n = sum(len(X) for _, X, _ in obs)
+    R, t = world_from_object.R.copy(), world_from_object.t.copy()
+
+    def residual_jac(R, t):
+        rs, Js = [], []
+        for cam, X, px in obs:
+            RX = X @ R.T
+            proj, J = projection_jacobian(cam, RX + t)
+            rs.append(proj - px)
+            Jw = -np.einsum("nij,njk->nik", J, skew_rows(RX))  # left perturbation
+            Js.append(np.concatenate([Jw, J], axis=2))
+        return np.concatenate(rs).reshape(-1), np.concatenate(Js).reshape(-1, 6)
+
+    r, J = residual_jac(R, t)
+    cost = float(r @ r) if np.all(np.isfinite(r)) else np.inf
+    lam = 1e-4
+    for _ in range(int(max_iterations)):
+        if not np.isfinite(cost):
+            break
+        H = J.T @ J
+        g = J.T @ r
+        try:
+            step = -np.linalg.solve(H + lam * np.diag(np.diag(H) + 1e-12), g)
+        except np.linalg.LinAlgError:
+            break
+        dR, _ = cv2.Rodrigues(step[:3].reshape(3, 1))
+        Rn, tn = project_to_rotation(dR @ R), t + step[3:]
+        rn, Jn = residual_jac(Rn, tn)
+        cn = float(rn @ rn) if np.all(np.isfinite(rn)) else np.inf
+        if cn <= cost:
+            small = (np.linalg.norm(step[:3]) < step_tol_rad
+                     and np.linalg.norm(step[3:]) < step_tol_mm) \
+                or cost - cn <= cost_rtol * max(cost, 1e-30)
+            R, t, r, J, cost = Rn, tn, rn, Jn, cn
+            lam = max(lam / 10, 1e-12)
+            if small:
+                break
+        else:
+            lam *= 10
+            if lam > 1e8:
+                break
+    return Rigid3(R, t), float(np.sqrt(cost / max(n, 1)))
