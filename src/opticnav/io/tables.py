@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import csv
+import math
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -64,3 +65,21 @@ def _is_float(x: str) -> bool:
         return True
     except ValueError:
         return x == ""
+
+
+def parse_number(text: str, *, path: str | Path, line: int, column: str,
+                 integer: bool = False, finite: bool = True) -> float | int:
+    """One CSV cell as int or float; InputError naming the file, line and column.
+
+    ``finite``: reject NaN and infinities (floats only).
+    """
+    text = text.strip()
+    try:
+        v = int(text) if integer else float(text)
+    except (TypeError, ValueError):
+        kind = "an integer" if integer else "a number"
+        raise InputError(f"line {line}: {text!r} is not {kind}", path=path,
+                         field=column) from None
+    if finite and not integer and not math.isfinite(v):
+        raise InputError(f"line {line}: not finite", path=path, field=column)
+    return v

@@ -44,6 +44,7 @@ from opticnav.geometry.pose import Observation, refine_pose
 from opticnav.geometry.rig import Rig
 from opticnav.geometry.rigid import Rigid3
 from opticnav.io.atomic import write_csv
+from opticnav.io.tables import parse_number
 from opticnav.markers.rigid_body import RigidBodyModel, fit_rigid_body, rigid_body_pnp
 
 BODY_COLUMNS = ("frame", "body", "x_mm", "y_mm", "z_mm", "rx", "ry", "rz", "residual_mm",
@@ -309,14 +310,8 @@ def write_bodies(path: str | Path, rows: Iterable[BodyRow]) -> None:
 
 
 def _field(rec, idx, col, path, line, kind=float, *, finite=True):
-    text = rec[idx[col]].strip()
-    try:
-        v = kind(text)
-    except ValueError:
-        raise InputError(f"line {line}: {text!r} is not a number", path=path, field=col) from None
-    if finite and kind is float and not math.isfinite(v):
-        raise InputError(f"line {line}: not finite", path=path, field=col)
-    return v
+    return parse_number(rec[idx[col]], path=path, line=line, column=col,
+                        integer=kind is int, finite=finite)
 
 
 def read_bodies(path: str | Path) -> list[BodyRow]:

@@ -11,7 +11,6 @@ after the listed ones are ignored.
 from __future__ import annotations
 
 import csv
-import math
 from collections.abc import Iterable
 from dataclasses import dataclass
 from pathlib import Path
@@ -21,6 +20,7 @@ import numpy as np
 from opticnav.errors import InputError
 from opticnav.geometry.rigid import Rigid3
 from opticnav.io.atomic import write_csv
+from opticnav.io.tables import parse_number
 
 POSE_COLUMNS = ("frame", "marker_id", "x_mm", "y_mm", "z_mm", "rx", "ry", "rz",
                 "triangulation_error_mm", "cameras")
@@ -66,14 +66,9 @@ def write_poses(path: str | Path, rows: Iterable[PoseRow]) -> None:
 
 
 def _num(text: str, path: Path, line: int, col: str, *, integer: bool = False):
-    try:
-        v = int(text) if integer else float(text)
-    except (TypeError, ValueError):
-        kind = "an integer" if integer else "a number"
-        raise InputError(f"line {line}: {text!r} is not {kind}", path=path, field=col) from None
-    if not integer and col != "triangulation_error_mm" and not math.isfinite(v):
-        raise InputError(f"line {line}: not finite", path=path, field=col)
-    return v
+    # the triangulation error may be NaN (a marker seen by one camera)
+    return parse_number(text, path=path, line=line, column=col, integer=integer,
+                        finite=col != "triangulation_error_mm")
 
 
 def read_poses(path: str | Path) -> list[PoseRow]:
