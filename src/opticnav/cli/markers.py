@@ -35,14 +35,14 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from opticnav.cli._common import add_marker_arguments
 from opticnav.errors import InputError
 from opticnav.geometry.rig import Rig, load_rig
 from opticnav.io.atomic import write_json
-from opticnav.markers.aruco import REFINE_METHODS, DetectorOptions, get_dictionary
+from opticnav.markers.aruco import DetectorOptions, get_dictionary
 from opticnav.markers.poses_io import rows_from_results, write_poses
 from opticnav.markers.tracking import (
     COLOUR_SPACES,
-    METHODS,
     ColourMask,
     FrameResult,
     Tracker,
@@ -55,14 +55,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("capture", nargs="?", metavar="CAPTURE",
                         help="capture folder (rig.yaml + frames/ or <camera>.mp4)")
     parser.add_argument("--out", required=True, metavar="DIR", help="output folder")
-    parser.add_argument("--dictionary", default="DICT_4X4_50",
-                        help="ArUco dictionary name (default DICT_4X4_50)")
-    parser.add_argument("--marker-length-mm", type=float, default=30.0,
-                        help="side of the marker's black square, mm (default 30)")
-    parser.add_argument("--refine", default="edge", choices=REFINE_METHODS,
-                        help="corner refinement (default edge)")
-    parser.add_argument("--method", default="refine", choices=METHODS,
-                        help="pose method (default refine)")
+    add_marker_arguments(parser)
     parser.add_argument("--colour-space", choices=COLOUR_SPACES,
                         help="colour mask space (with --lower/--upper)")
     parser.add_argument("--lower", help="mask lower bound a,b,c (0-255)")

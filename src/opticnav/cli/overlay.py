@@ -29,10 +29,11 @@ from pathlib import Path
 import cv2
 
 from opticnav.capture.reader import open_capture
+from opticnav.cli._common import add_marker_arguments
 from opticnav.errors import InputError
 from opticnav.geometry.rigid import Rigid3
 from opticnav.io.atomic import write_image, write_json
-from opticnav.markers.aruco import REFINE_METHODS, DetectorOptions, get_dictionary
+from opticnav.markers.aruco import DetectorOptions, get_dictionary
 from opticnav.markers.bodies import BodyTracker
 from opticnav.markers.overlay import (
     MODEL_SPACES,
@@ -62,12 +63,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     anchor.add_argument("--anchor-body", metavar="NAME", help="place on rigid body NAME")
     parser.add_argument("--rigid-body", action="append", default=[], metavar="NAME=FILE",
                         help="rigid body of several tags (SciKit-Surgery tag geometry)")
-    parser.add_argument("--dictionary", default="DICT_4X4_50",
-                        help="ArUco dictionary name (default DICT_4X4_50)")
-    parser.add_argument("--marker-length-mm", type=float, default=30.0,
-                        help="side of the marker's black square, mm (default 30)")
-    parser.add_argument("--refine", default="edge", choices=REFINE_METHODS,
-                        help="corner refinement (default edge)")
+    add_marker_arguments(parser, method=False)
     parser.add_argument("--style", choices=OVERLAY_MODES, default="fill",
                         help="fill (default), wireframe or both")
     parser.add_argument("--alpha", type=float, default=0.4, help="fill opacity (default 0.4)")

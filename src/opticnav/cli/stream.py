@@ -33,11 +33,12 @@ from pathlib import Path
 
 import numpy as np
 
+from opticnav.cli._common import add_marker_arguments
 from opticnav.errors import InputError
 from opticnav.geometry.rig import Rig, load_rig
 from opticnav.interop.igtl import DEFAULT_PORT, IgtlSender, check_device_name, device_name
 from opticnav.io.atomic import write_json
-from opticnav.markers.aruco import REFINE_METHODS, DetectorOptions, get_dictionary
+from opticnav.markers.aruco import DetectorOptions, get_dictionary
 from opticnav.markers.bodies import (
     BodyTrackingOptions,
     load_tip,
@@ -47,21 +48,14 @@ from opticnav.markers.bodies import (
 from opticnav.markers.live import TIP_SUFFIX, LiveFrame, LiveTracker
 from opticnav.markers.poses_io import rows_from_results, write_poses
 from opticnav.markers.rigid_body import RigidBodyModel, load_sksurgery_tag_geometry
-from opticnav.markers.tracking import METHODS, TrackingOptions
+from opticnav.markers.tracking import TrackingOptions
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--rig", required=True, metavar="RIG_YAML", help="rig file")
     parser.add_argument("--camera", action="append", default=[], metavar="NAME=SOURCE",
                         help="camera index, stream URL or video file of a rig camera")
-    parser.add_argument("--dictionary", default="DICT_4X4_50",
-                        help="ArUco dictionary name (default DICT_4X4_50)")
-    parser.add_argument("--marker-length-mm", type=float, default=30.0,
-                        help="side of a single marker's black square, mm (default 30)")
-    parser.add_argument("--refine", default="edge", choices=REFINE_METHODS,
-                        help="corner refinement (default edge)")
-    parser.add_argument("--method", default="refine", choices=METHODS,
-                        help="marker pose method (default refine)")
+    add_marker_arguments(parser)
     parser.add_argument("--rigid-body", action="append", default=[], metavar="NAME=FILE",
                         help="rigid body of several tags (SciKit-Surgery tag geometry)")
     parser.add_argument("--tip", action="append", default=[], metavar="NAME=TIP_JSON",
