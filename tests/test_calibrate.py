@@ -212,6 +212,9 @@ def test_real_stereo_matches_opencv(stereo_cli):
     rms_cv, *_, T, _E, _F = cv2.stereoCalibrate(O, L, R, Kl, dl, Kr, dr, (640, 480),
                                                 flags=cv2.CALIB_FIX_INTRINSIC)
     pair = report["pairs"][0]
+    # X-junction corners; 3 of right05.jpg's are refused (there the printed black squares do
+    # not touch) and keep cornerSubPix's position
+    assert all(c["xfit_share"] >= 0.99 for c in report["cameras"])
     assert pair["rms_fixed_px"] == pytest.approx(rms_cv, abs=1e-6)  # same maths
     assert report["rms_px"] <= rms_cv + 1e-9                         # joint refinement
     assert pair["rms_fixed_px"] < 0.45                               # reference ~0.45 px
@@ -234,12 +237,32 @@ def test_real_stereo_matches_opencv(stereo_cli):
 
 def test_real_stereo_fixed_window_reproduces_opencv_reference():
     _need(STEREO)
-    dets = [detect_board(cv2.imread(str(f), cv2.IMREAD_GRAYSCALE), SPEC, subpix_half_px=11)
-            for f in sorted(STEREO.glob("left*.jpg"))]
+    dets = [detect_board(cv2.imread(str(f), cv2.IMREAD_GRAYSCALE), SPEC, subpix_half_px=11,
+                         refine="opencv") for f in sorted(STEREO.glob("left*.jpg"))]
     _, rep = calibrate_rig({"left": dets}, options=FAST)
     c = rep.camera("left")
     assert c.rms_px == pytest.approx(0.408, abs=0.005)  # SOURCE.txt's reference check
     assert c.K[0][0] == pytest.approx(536.07, abs=0.3)
+
+
+def test_real_stereo_xfit_corners_fit_better_than_cornersubpix():
+    """On the real webcam images, the X-junction corners leave smaller calibration residuals
+    than cornerSubPix's on the same images, in the fit and on held-out views."""
+    _need(STEREO)
+    files = {c: sorted(STEREO.glob(f"{c}*.jpg")) for c in ("left", "right")}
+    res = {}
+    for refine in ("opencv", "xfit"):
+        views = {c: [detect_board(cv2.imread(str(f), cv2.IMREAD_GRAYSCALE), SPEC,
+                                  refine=refine) for f in fs] for c, fs in files.items()}
+        res[refine] = calibrate_rig(views)[1]
+    for c in ("left", "right"):
+        a, b = res["opencv"].camera(c), res["xfit"].camera(c)
+        assert a.xfit_share is None and b.xfit_share >= 0.99
+        assert b.rms_px < 0.95 * a.rms_px, (c, a.rms_px, b.rms_px)    # 0.181 -> 0.155 (left)
+        assert b.holdout_rms_px < 0.95 * a.holdout_rms_px
+    pa, pb = res["opencv"].pairs[0], res["xfit"].pairs[0]
+    assert pb.rms_fixed_px < pa.rms_fixed_px and pb.epipolar_rms_px < pa.epipolar_rms_px
+    assert abs(pb.baseline_mm - 83.6) < 0.5
 
 
 def test_real_charuco_intrinsics_match_reference():

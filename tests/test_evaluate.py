@@ -3,6 +3,8 @@ import pytest
 
 from opticnav.cli.main import main
 from opticnav.errors import InputError
+from opticnav.geometry.camera import Camera
+from opticnav.geometry.rig import Rig
 from opticnav.geometry.rigid import Rigid3
 from opticnav.geometry.rotation import matrix_from_rodrigues, rodrigues_from_matrix
 from opticnav.io.atomic import write_csv
@@ -11,6 +13,7 @@ from opticnav.markers.evaluate import (
     evaluate_marker,
     homography_error,
     read_poses,
+    rig_triangulation_error,
     square_corner_frames,
 )
 
@@ -126,3 +129,43 @@ def test_xy_platform_needs_the_whole_square(tmp_path, capsys):
                  "--xy-platform"]) == 2
     err = capsys.readouterr().err
     assert "gt.csv" in err and "square" in err
+
+
+# -- rig_triangulation_error ------------------------------------------------------------
+
+def _stereo(f=1400.0, baseline=123.0, dist=None):
+    K = np.array([[f, 0, 959.5], [0, f, 539.5], [0, 0, 1]])
+    d = np.zeros(5) if dist is None else np.asarray(dist)
+    return Rig((Camera("left", 1920, 1080, K, d),
+                Camera("right", 1920, 1080, K, d, Rigid3(np.eye(3), [-baseline, 0, 0]))))
+
+
+def test_rig_triangulation_error_zero_for_the_true_rig():
+    rig = _stereo(dist=[-0.1, 0.05, 0.001, -0.001, 0.0])
+    P = np.random.default_rng(0).uniform([-80, -60, 500], [80, 60, 700], (200, 3))
+    e = rig_triangulation_error(rig, rig, P, a="left", b="right")
+    assert e.shape == (200,) and np.nanmax(e) < 1e-9
+
+
+def test_rig_triangulation_error_of_a_focal_error_is_the_depth_scale():
+    """Parallel rig, no distortion: z = f b / d, so a focal error eps gives z' = z (1 + eps)
+    while x = (u - cx) z / f is unchanged: the error is exactly z * eps."""
+    eps = 2e-4
+    true, est = _stereo(), _stereo(f=1400.0 * (1 + eps))
+    P = np.random.default_rng(1).uniform([-80, -60, 500], [80, 60, 700], (100, 3))
+    e = rig_triangulation_error(est, true, P, a="left", b="right")
+    np.testing.assert_allclose(e, P[:, 2] * eps, rtol=1e-6)
+    # outside the image: NaN
+    far = rig_triangulation_error(est, true, [[5000.0, 0, 600]], a="left", b="right")
+    assert np.isnan(far[0])
+
+
+def test_rig_triangulation_error_bad_input():
+    rig = _stereo()
+    other = Rig((rig["left"], Camera("middle", 1920, 1080, rig["right"].K)))
+    with pytest.raises(ValueError, match="rig_true: has no camera 'right'"):
+        rig_triangulation_error(rig, other, [[0, 0, 600.0]], a="left", b="right")
+    with pytest.raises(ValueError, match="rig_est: has no camera 'middle'"):
+        rig_triangulation_error(rig, other, [[0, 0, 600.0]], a="left", b="middle")
+    with pytest.raises(ValueError, match=r"points_a_mm: expected shape \(N, 3\)"):
+        rig_triangulation_error(rig, rig, [0, 0, 600.0], a="left", b="right")

@@ -5,7 +5,13 @@ import pytest
 
 from opticnav.geometry.camera import Camera
 from opticnav.geometry.rigid import Rigid3
-from opticnav.phantom.render import SensorOptions, camera_rays_band, render_radiance, sensor
+from opticnav.phantom.render import (
+    SensorOptions,
+    camera_rays_band,
+    render_radiance,
+    sensor,
+    subpixel_offsets,
+)
 from opticnav.phantom.surfaces import Plane
 
 
@@ -47,10 +53,41 @@ def test_rays_hit_what_the_camera_projects():
     assert dirs.shape == (2 * 2 * 640 * 2, 3) and rows.min() == 10 and rows.max() == 11
     plane = Plane(np.array([0.0, 0, 0]), np.array([0.0, 0, 1]))
     pts = origin + plane.intersect(origin, dirs)[:, None] * dirs
-    px = cam.project(pts)
-    # sub-pixel centres of rows 10-11 at supersample 2: offsets -0.25 and +0.25
-    v = px[:, 1].reshape(4, 1280)
-    assert np.allclose(v, np.array([9.75, 10.25, 10.75, 11.25])[:, None], atol=1e-6)
+    px = cam.project(pts).reshape(2, 2, 640, 2, 2)  # [row, j, column, i, (u, v)]
+    ox, oy = subpixel_offsets(2)
+    u = np.arange(640)[None, None, :, None] + ox[None, :, None, :]
+    v = np.arange(10, 12)[:, None, None, None] + oy[None, :, None, :]
+    assert np.allclose(px[..., 0], u, atol=1e-6) and np.allclose(px[..., 1], v, atol=1e-6)
+    assert np.allclose(rows.reshape(2, 2, 640, 2), np.arange(10, 12)[:, None, None, None])
+
+
+@pytest.mark.parametrize("s", [2, 3, 6])
+def test_subpixel_pattern_is_n_rooks(s):
+    ox, oy = subpixel_offsets(s)
+    # one sample per s x s cell, and s*s distinct columns and rows evenly spaced
+    cells = {(int((x + 0.5) * s), int((y + 0.5) * s)) for x, y in zip(ox.ravel(), oy.ravel())}
+    assert len(cells) == s * s
+    for o in (ox, oy):
+        levels = np.sort(o.ravel())
+        assert np.allclose(levels, (np.arange(s * s) + 0.5) / (s * s) - 0.5)
+
+
+@pytest.mark.parametrize("s", [3, 6])
+def test_axis_aligned_edge_is_located_to_the_pattern_resolution(s):
+    """The coverage of a vertical edge places it within 1 / (2 s^2) px for every sub-pixel
+    position (a regular grid: only within 1 / (2 s) px)."""
+    K = np.array([[500.0, 0, 9.5], [0, 500.0, 9.5], [0, 0, 1]])
+    cam = Camera("c", 20, 20, K)
+    worst = 0.0
+    for edge_u in np.linspace(9.0, 10.0, 23):
+        x_mm = (edge_u - 9.5) * 500.0 / 500.0
+        def shade(o, d, rows, x_mm=x_mm):
+            p = o + (500.0 / d[:, 2])[:, None] * d
+            return (p[:, 0] > x_mm).astype(float)
+        rad = render_radiance(cam, shade, supersample=s)
+        found = 20 - 0.5 - rad[10].sum()  # dark pixels' total width, from the left edge at -0.5
+        worst = max(worst, abs(found - edge_u))
+    assert worst <= 1 / (2 * s * s) + 1e-9
 
 
 def test_radiance_of_a_half_plane_edge_is_area_weighted():
@@ -61,8 +98,8 @@ def test_radiance_of_a_half_plane_edge_is_area_weighted():
         p = o + (500.0 / d[:, 2])[:, None] * d
         return (p[:, 0] > 0.1).astype(float)
     rad = render_radiance(cam, shade, supersample=8)
-    # pixel 49 covers [48.5, 49.5]: dark; in pixel 50, 7 of the 8 sub-pixel columns
-    # (centres 49.5625 + k/8) lie beyond the edge at 49.6
+    # pixel 49 covers [48.5, 49.5]: dark; in pixel 50, 58 of the 64 sub-pixel columns
+    # (centres 49.5 + (k + 0.5) / 64, k = 0..63) lie beyond the edge at 49.6
     assert rad[50, 49] == 0.0
-    assert rad[50, 50] == pytest.approx(7 / 8, abs=1e-6)
+    assert rad[50, 50] == pytest.approx(58 / 64, abs=1e-6)
     assert rad[50, 51] == 1.0

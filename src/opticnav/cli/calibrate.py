@@ -17,6 +17,8 @@ Writes rig.yaml (world = first camera) and calibration_report.json beside it
 (or --report PATH); --sksurgery DIR also writes SciKit-Surgery's text files
 (stereo rigs). Blur (board edge width, px) and near-duplicate views are
 rejected before calibrating; see opticnav.markers.calibrate for the measures.
+Chessboard corners are refined by a fit of the blurred X-junction model
+(opticnav.markers.xcorner; --corner-refine opencv keeps cornerSubPix's).
 """
 
 from __future__ import annotations
@@ -34,6 +36,7 @@ from opticnav.geometry.rig import Rig, save_rig
 from opticnav.io.atomic import write_json
 from opticnav.markers.boards import (
     CHESSBOARD_METHODS,
+    CORNER_REFINEMENTS,
     BoardSpec,
     Detection,
     detect_board,
@@ -60,6 +63,9 @@ def add_arguments(p) -> None:
     p.add_argument("--detector", choices=CHESSBOARD_METHODS, default="classic",
                    help="chessboard detector: classic (findChessboardCorners + cornerSubPix)"
                         " or sb (findChessboardCornersSB)")
+    p.add_argument("--corner-refine", choices=CORNER_REFINEMENTS, default="xfit",
+                   help="chessboard corners: xfit (fit of the blurred X-junction model, "
+                        "default) or opencv (the detector's own sub-pixel corners)")
     p.add_argument("--max-edge-width-px", type=float, default=4.0,
                    help="reject views whose board edge width exceeds this (blur; default 4)")
     p.add_argument("--no-blur-check", action="store_true", help="keep blurred views")
@@ -126,7 +132,8 @@ def parse_camera_args(items: list[str]) -> dict[str, list[Path]]:
     return out
 
 
-def detect_globs(files: dict[str, list[Path]], spec: BoardSpec, method: str):
+def detect_globs(files: dict[str, list[Path]], spec: BoardSpec, method: str,
+                 refine: str = "xfit"):
     sizes = _Sizes()
     views = {}
     for cam, paths in files.items():
@@ -134,13 +141,13 @@ def detect_globs(files: dict[str, list[Path]], spec: BoardSpec, method: str):
         for p in paths:
             img = _read_image(p)
             sizes.check(cam, img, p)
-            dets.append(detect_board(img, spec, method=method))
+            dets.append(detect_board(img, spec, method=method, refine=refine))
         views[cam] = dets
     n = len(next(iter(files.values())))
     return views, list(range(n))
 
 
-def detect_recording(root: Path, spec: BoardSpec, method: str):
+def detect_recording(root: Path, spec: BoardSpec, method: str, refine: str = "xfit"):
     from opticnav.capture.reader import open_capture
 
     cap = open_capture(root, require_rig=False)
@@ -157,7 +164,7 @@ def detect_recording(root: Path, spec: BoardSpec, method: str):
             where = (cap.image_path(fr.index, c) if cap.layout == "frames"
                      else f"{cap.videos[c]} frame {fr.index}")
             sizes.check(c, img, where)
-            views[c].append(detect_board(img, spec, method=method))
+            views[c].append(detect_board(img, spec, method=method, refine=refine))
     if not ids:
         raise InputError("no frames in the calibration recording", path=root)
     return views, ids
@@ -213,7 +220,7 @@ def print_report(report: CalibrationReport, file=None) -> None:
     con = Console(file=file or sys.stdout, width=170)
     t = Table(title="Cameras (intrinsics after any joint refinement; σ: mono fit)")
     for h in ("camera", "size", "found", "blur", "dup", "used", "RMS px", "hold-out px",
-              "coverage", "fx ± σ", "fy ± σ", "cx ± σ", "cy ± σ"):
+              "coverage", "X-fit", "fx ± σ", "fy ± σ", "cx ± σ", "cy ± σ"):
         t.add_column(h, justify="right" if h != "camera" else "left")
     for c in report.cameras:
         K = np.asarray(c.K_final or c.K)
@@ -221,6 +228,7 @@ def print_report(report: CalibrationReport, file=None) -> None:
         t.add_row(c.name, f"{c.width}x{c.height}", f"{c.n_detected}/{c.n_frames}",
                   str(c.n_rejected_blur), str(c.n_rejected_duplicate), str(c.n_used),
                   _fmt(c.rms_px), _fmt(c.holdout_rms_px), f"{100 * c.coverage:.0f} %",
+                  "-" if c.xfit_share is None else f"{100 * c.xfit_share:.0f} %",
                   f"{K[0, 0]:.2f}±{s['fx']:.2f}", f"{K[1, 1]:.2f}±{s['fy']:.2f}",
                   f"{K[0, 2]:.2f}±{s['cx']:.2f}", f"{K[1, 2]:.2f}±{s['cy']:.2f}")
     con.print(t)
@@ -263,9 +271,11 @@ def run(args) -> int:
     except ValueError as e:
         raise InputError(str(e), field="options") from None
     if args.camera:
-        views, ids = detect_globs(parse_camera_args(args.camera), spec, args.detector)
+        views, ids = detect_globs(parse_camera_args(args.camera), spec, args.detector,
+                                  args.corner_refine)
     else:
-        views, ids = detect_recording(Path(args.calib_dir), spec, args.detector)
+        views, ids = detect_recording(Path(args.calib_dir), spec, args.detector,
+                                      args.corner_refine)
     rig, report = calibrate_rig(views, board=spec.to_json(), frame_ids=ids, options=options)
     out = Path(args.out)
     save_rig(rig, out)

@@ -35,6 +35,9 @@ import numpy as np
 from opticnav.errors import InputError
 
 CHESSBOARD_METHODS = ("classic", "sb")
+#: chessboard corner refinement: the X-junction model fit (``opticnav.markers.xcorner``),
+#: or the detector's own (``cornerSubPix`` for ``classic``, ``CALIB_CB_ACCURACY`` for ``sb``)
+CORNER_REFINEMENTS = ("xfit", "opencv")
 
 
 @dataclass(frozen=True)
@@ -263,6 +266,8 @@ class Detection:
     # True for a chessboard: its corner grid maps onto itself under a 180-degree turn,
     # so the detector's order may be reversed between cameras (see ``reversed``).
     symmetric: bool = False
+    # share of the corners refined by the X-junction fit (NaN: the fit was not used)
+    xfit_share: float = float("nan")
 
     def __post_init__(self):
         ip = np.ascontiguousarray(self.image_points, dtype=np.float64).reshape(-1, 2)
@@ -284,7 +289,7 @@ class Detection:
         if not self.symmetric:
             raise ValueError("Detection.reversed: only for symmetric (chessboard) detections")
         return Detection(self.image_points[::-1], self.object_points, self.ids,
-                         self.image_size, self.sharpness_px, True)
+                         self.image_size, self.sharpness_px, True, self.xfit_share)
 
 
 def _gray(image) -> np.ndarray:
@@ -328,7 +333,7 @@ def _subpix_half_window(points: np.ndarray, cols: int) -> int:
 
 
 def detect_chessboard(gray, spec: ChessboardSpec, *, method: str = "classic",
-                      max_detect_px: int = 1280,
+                      refine: str = "xfit", max_detect_px: int = 1280,
                       subpix_half_px: int | None = None) -> Detection | None:
     """Find all inner corners of a chessboard; None if not found.
 
@@ -341,9 +346,16 @@ def detect_chessboard(gray, spec: ChessboardSpec, *, method: str = "classic",
     the fixed window gives a mono RMS of 0.41 px, the adaptive one 0.18 px).
     ``sb``: ``findChessboardCornersSB`` with
     ``CALIB_CB_ACCURACY`` (slower).
+
+    ``refine="xfit"`` (default) then fits the blurred X-junction model at every
+    corner (``opticnav.markers.xcorner``; 0.006 px median error on the phantom
+    against 0.034 px for ``cornerSubPix``), keeping the detector's corner where a
+    fit is refused; ``refine="opencv"`` keeps the detector's corners.
     """
     if method not in CHESSBOARD_METHODS:
         raise ValueError(f"method: expected one of {CHESSBOARD_METHODS}, got {method!r}")
+    if refine not in CORNER_REFINEMENTS:
+        raise ValueError(f"refine: expected one of {CORNER_REFINEMENTS}, got {refine!r}")
     g = _gray(gray)
     h, w = g.shape
     ps = spec.pattern_size
@@ -369,9 +381,16 @@ def detect_chessboard(gray, spec: ChessboardSpec, *, method: str = "classic",
         crit = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_MAX_ITER, 50, 1e-3)
         pts = cv2.cornerSubPix(g, pts.astype(np.float32).reshape(-1, 1, 2), (hw, hw),
                                (-1, -1), crit).reshape(-1, 2).astype(np.float64)
+    share = float("nan")
+    if refine == "xfit":
+        from opticnav.markers.xcorner import refine_xcorners
+
+        fit = refine_xcorners(g, pts, (spec.rows, spec.cols))
+        pts = fit.points
+        share = float(np.mean(fit.refined))
     sharp = edge_width_px(g, ps, pts)
     return Detection(pts, spec.object_points(), np.arange(spec.n_corners), (w, h), sharp,
-                     symmetric=True)
+                     symmetric=True, xfit_share=share)
 
 
 def detect_charuco(gray, spec: CharucoSpec, *, min_corners: int = 6) -> Detection | None:
@@ -394,14 +413,17 @@ def detect_charuco(gray, spec: CharucoSpec, *, min_corners: int = 6) -> Detectio
     return Detection(pts, obj, ids, (w, h), sharp)
 
 
-def detect_board(image, spec: BoardSpec, *, method: str = "classic",
+def detect_board(image, spec: BoardSpec, *, method: str = "classic", refine: str = "xfit",
                  subpix_half_px: int | None = None) -> Detection | None:
     """Detect ``spec`` in a grey or BGR image; None when the board is not found.
 
-    ``method`` and ``subpix_half_px`` apply to chessboards (see ``detect_chessboard``).
+    ``method``, ``refine`` and ``subpix_half_px`` apply to chessboards (see
+    ``detect_chessboard``); ChArUco corners are OpenCV's (the X-junction model does
+    not hold beside the markers).
     """
     if isinstance(spec, ChessboardSpec):
-        return detect_chessboard(image, spec, method=method, subpix_half_px=subpix_half_px)
+        return detect_chessboard(image, spec, method=method, refine=refine,
+                                 subpix_half_px=subpix_half_px)
     if isinstance(spec, CharucoSpec):
         return detect_charuco(image, spec)
     raise ValueError(f"spec: expected ChessboardSpec or CharucoSpec, got {type(spec).__name__}")

@@ -128,6 +128,8 @@ class CameraReport:
     rejected_duplicate: list = field(default_factory=list)
     K_final: list | None = None      # after joint refinement (if any)
     dist_final: list | None = None
+    # share of the used corners refined by the X-junction fit (None: the fit was not used)
+    xfit_share: float | None = None
 
 
 @dataclass
@@ -212,6 +214,14 @@ def coverage_share(points_px: Sequence[np.ndarray], size: tuple[int, int],
         ok = (ix >= 0) & (ix < gx) & (iy >= 0) & (iy < gy)
         hit[iy[ok], ix[ok]] = True
     return float(hit.mean())
+
+
+def _xfit_share(dets: Sequence[Detection]) -> float | None:
+    """Share of the corners of ``dets`` refined by the X-junction fit; None if never used."""
+    used = [(d.xfit_share, len(d)) for d in dets if np.isfinite(d.xfit_share)]
+    if not used:
+        return None
+    return float(sum(s * n for s, n in used) / sum(n for _, n in used))
 
 
 def _rms(res: np.ndarray) -> float:
@@ -581,7 +591,8 @@ def calibrate_rig(views: Mapping[str, Sequence[Detection | None]], *,
                            for f, d in enumerate(raw[ci]) if d is not None},
             rejected_blur=[fid[f] for f in sorted(blur[ci])],
             rejected_duplicate=[fid[f] for f in sorted(dup) if raw[ci][f] is not None
-                                and f not in blur[ci]]))
+                                and f not in blur[ci]],
+            xfit_share=_xfit_share(dets)))
 
     cams = [Camera(c, *sizes[ci], monos[ci].K, monos[ci].dist) for ci, c in enumerate(names)]
     warnings = []
@@ -590,6 +601,10 @@ def calibrate_rig(views: Mapping[str, Sequence[Detection | None]], *,
             warnings.append(f"camera '{r.name}': corners cover only {100 * r.coverage:.0f} % of "
                             f"the image ({options.coverage_grid[0]}x{options.coverage_grid[1]} "
                             "grid); distortion is poorly constrained near the edges")
+        if r.xfit_share is not None and r.xfit_share < 0.9:
+            warnings.append(f"camera '{r.name}': the X-junction fit was refused for "
+                            f"{100 * (1 - r.xfit_share):.0f} % of the corners (their detector "
+                            "corners were kept): blurred, low-contrast or saturated board?")
         if r.holdout_rms_px is not None and r.holdout_rms_px > 2 * r.rms_px + 0.1:
             warnings.append(f"camera '{r.name}': hold-out RMS {r.holdout_rms_px:.3f} px is much "
                             f"larger than the fit RMS {r.rms_px:.3f} px (over-fitting: add views)")

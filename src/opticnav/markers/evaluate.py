@@ -20,6 +20,7 @@ import cv2
 import numpy as np
 
 from opticnav.errors import InputError
+from opticnav.geometry.rig import Rig
 from opticnav.geometry.rigid import align
 from opticnav.markers.poses_io import read_poses as read_pose_rows
 from opticnav.stats.descriptive import describe
@@ -198,3 +199,35 @@ def evaluate(tracked: dict[int, PoseTrack], truth: dict[int, PoseTrack], *,
     """Evaluate every marker of the ground truth."""
     return [evaluate_marker(tracked.get(mid), tr, marker_id=mid, xy_platform=xy_platform)
             for mid, tr in sorted(truth.items())]
+
+
+def rig_triangulation_error(rig_est: Rig, rig_true: Rig, points_a_mm, *, a: str,
+                            b: str) -> np.ndarray:
+    """Error (N,) mm of a calibrated stereo pair, free of any tracker or detector.
+
+    ``points_a_mm`` (N, 3) are points in camera ``a``'s frame (OpenCV axes, mm).
+    They are projected into ``a`` and ``b`` with the *true* rig (exact pixels), then
+    triangulated (midpoint) with the *estimated* rig and taken back into its camera
+    ``a`` frame; the result is the distance to the original point. It is what a
+    perfect detector would get with ``rig_est``: a focal-length or baseline error
+    shows as a depth scale, a rotation error as a shear. NaN where the pixels fall
+    outside the true images or the rays are parallel.
+    """
+    from opticnav._checks import as_points
+    from opticnav.geometry.triangulation import triangulate_pair
+
+    P = as_points(points_a_mm, 3, "points_a_mm", allow_nan=False)
+    for rig, what in ((rig_est, "rig_est"), (rig_true, "rig_true")):
+        for c in (a, b):
+            if c not in rig.names:
+                raise ValueError(f"{what}: has no camera {c!r} (cameras {list(rig.names)})")
+    ta, tb = rig_true[a], rig_true[b]
+    world = ta.cam_from_world.inverse().apply(P)
+    pa, pb = ta.project(world), tb.project(world)
+    inside = ta.in_image(pa) & tb.in_image(pb)
+    ea, eb = rig_est[a], rig_est[b]
+    r = triangulate_pair(ea, eb, np.where(inside[:, None], pa, 0.0),
+                         np.where(inside[:, None], pb, 0.0))
+    back = ea.cam_from_world.apply(r.points)
+    err = np.linalg.norm(back - P, axis=1)
+    return np.where(inside & np.all(np.isfinite(back), axis=1), err, np.nan)

@@ -393,8 +393,10 @@ def _read_done(d: Path) -> dict | None:
 
 
 def render_identity(spec: RenderSpec, options: ExperimentOptions, calib_views: int) -> dict:
-    return {"seed": options.seed, "fields": phantom_fields(spec, options,
-                                                           calib_views=calib_views),
+    from opticnav.phantom.render import RENDERER_VERSION
+
+    return {"seed": options.seed, "renderer": RENDERER_VERSION,
+            "fields": phantom_fields(spec, options, calib_views=calib_views),
             "threshold_margin": options.threshold_margin, "hue_margin": options.hue_margin,
             "colour_spaces": list(COLOUR_SPACES) if spec.colour else []}
 
@@ -634,7 +636,7 @@ def run_experiment(out_dir: str | Path, options: ExperimentOptions, *,
                         true_rig = str(rig_file)
                     _check_same_rig(rig_file, Path(true_rig))
                     if what.key == "calib":
-                        ident = {"render": result["identity"]}
+                        ident = {"render": result["identity"], "corner_refine": "xfit"}
                         cf = executor.submit(_calibrate_task, str(out / "renders" / "calib"),
                                              str(out / "calibration"), ident)
                         pending[cf] = ("calibrate", None)

@@ -83,7 +83,7 @@ from opticnav.phantom.aruco_scene import (
     render_scene,
 )
 from opticnav.phantom.checkerboard import Chessboard, sample_calibration_poses
-from opticnav.phantom.render import SensorOptions
+from opticnav.phantom.render import RENDERER_VERSION, SensorOptions
 
 CAMERA_NAMES = ("left", "right")
 FULL_SIZE = (1920, 1080)
@@ -565,6 +565,7 @@ def make_markers_phantom(out_dir: str | Path, *, seed: int,
                           "corner_order": ["TL", "TR", "BR", "BL"]}})
     write_json(out / "gt" / "trajectory.json", tj)
     write_json(out / "gt" / "phantom.json", {"kind": "markers", "seed": int(seed),
+                                             "renderer": RENDERER_VERSION,
                                              "options": o.to_json(),
                                              "aruco_dictionary_size":
                                              int(aruco_dictionary(o.dictionary)

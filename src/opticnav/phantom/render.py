@@ -1,6 +1,7 @@
 """Per-pixel ray casting through the opticnav camera model, and the sensor model.
 
-Every output pixel is integrated over ``supersample x supersample`` sub-pixel rays.
+Every output pixel is integrated over ``supersample x supersample`` sub-pixel rays,
+placed in the n-rooks pattern of ``subpixel_offsets``.
 Each ray is cast through the *same* ``Camera`` the pipeline uses: the sub-pixel's
 distorted pixel position is undistorted exactly (Newton's method per sub-pixel,
 ``Camera.rays``), so lens distortion is rendered as the inverse of the model the
@@ -32,6 +33,10 @@ from opticnav.geometry.camera import Camera
 
 Shade = Callable[[np.ndarray, np.ndarray, np.ndarray], np.ndarray]
 
+#: changes whenever the same options render different images (caches key on it):
+#: 2 = n-rooks sub-pixel pattern (1: a regular grid)
+RENDERER_VERSION = 2
+
 
 @dataclass(frozen=True)
 class SensorOptions:
@@ -57,23 +62,39 @@ class SensorOptions:
             raise ValueError("SensorOptions.full_well_e/exposure: must be > 0")
 
 
-def _subpixel_offsets(s: int) -> np.ndarray:
-    """Sub-pixel centre offsets within a pixel whose centre is at 0."""
-    return (np.arange(s) + 0.5) / s - 0.5
+def subpixel_offsets(s: int) -> tuple[np.ndarray, np.ndarray]:
+    """Sub-pixel sample offsets (x, y), each (s, s) indexed [j, i], within a pixel centred at 0.
+
+    The canonical multi-jittered pattern (Chiu, Shirley and Wang 1994, without the
+    jitter): one sample in each of the s x s cells, and the s * s samples fall in
+    s * s distinct columns and s * s distinct rows (the n-rooks property). A
+    regular s x s grid quantizes the position of an edge parallel to a pixel axis
+    to 1 / s px (up to 1 / (2 s) px of error, constant along the whole edge: 0.17 px
+    at s = 3, which biases a chessboard corner by as much); this pattern quantizes
+    it to 1 / s^2 px at the same cost, and any edge's coverage error averages out
+    along its length.
+    """
+    j, i = np.mgrid[0:s, 0:s].astype(np.float64)
+    ox = (i + (j + 0.5) / s) / s - 0.5
+    oy = (j + (i + 0.5) / s) / s - 0.5
+    return ox, oy
 
 
 def camera_rays_band(camera: Camera, row0: int, row1: int, supersample: int):
     """World rays for the sub-pixels of output rows [row0, row1).
 
     Returns origin (3,), dirs (M, 3) unit, rows (M,) with M = (row1-row0)*s * W*s,
-    ordered row-major over the sub-pixel grid of the band.
+    ordered [row, j, column, i] (row-major over an s x s block per pixel, the
+    offsets of ``subpixel_offsets``).
     """
     s = supersample
-    off = _subpixel_offsets(s)
-    us = (np.arange(camera.width)[:, None] + off[None, :]).ravel()
-    vs = (np.arange(row0, row1)[:, None] + off[None, :]).ravel()
-    uu, vv = np.meshgrid(us, vs)
-    px = np.stack([uu.ravel(), vv.ravel()], axis=1)
+    ox, oy = subpixel_offsets(s)
+    n_rows = row1 - row0
+    u = np.arange(camera.width, dtype=np.float64)[None, None, :, None] + ox[None, :, None, :]
+    v = np.arange(row0, row1, dtype=np.float64)[:, None, None, None] + oy[None, :, None, :]
+    shape = (n_rows, s, camera.width, s)
+    px = np.stack([np.broadcast_to(u, shape).ravel(), np.broadcast_to(v, shape).ravel()],
+                  axis=1)
     origin = camera.center_world
     _, dirs = camera.rays(px)
     rows = np.repeat(np.arange(row0, row1), s * camera.width * s)
