@@ -196,3 +196,21 @@ def test_colour_bounds_hue_seam():
     assert b["upper"][0] - b["lower"][0] < 30
     seam = colour_bounds(bgr_of_hue([177, 179, 0, 2]), "hls", margin=20, hue_margin=8)
     assert seam["hue_wraps"] and (seam["lower"][0], seam["upper"][0]) == (0, 179)
+
+
+def test_colour_masks_keep_the_card_all_round_the_inclined_circle(tmp_path):
+    """The circle turns the card away from the light (30 % darker at its far side). The
+    inRange bounds come from 4 of its 12 frames (0, 3, 6, 9); every colour space must
+    still find the marker in every frame, the 8 others included."""
+    out = tmp_path / "out"
+    rc = main(["experiment", "markers", str(out), "--quick", "--sizes", "30", "--distances",
+               "600", "--trajectories", "circle", "--circle-frames", "12", "--colour-spaces",
+               "rgb,hsv,hls", "--refinements", "edge", "--render-scale", "0.5",
+               "--no-calibrate", "--jobs", "2", "--no-progress"])
+    assert rc == 0
+    done = json.loads((out / "renders" / "colour-circle-m30-d600" / "done.json").read_text())
+    assert done["identity"]["threshold_frames"] == 4
+    for space in ("rgb", "hsv", "hls"):
+        ev = json.loads((out / "tracks" / "colour-circle-m30-d600" / f"true-edge-{space}"
+                         / "evaluation.json").read_text())
+        assert ev["n_truth"] == 12 and ev["detection_rate"] == 1.0, (space, ev["n_tracked"])

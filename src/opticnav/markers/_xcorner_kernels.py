@@ -23,22 +23,7 @@ _SQRT2 = math.sqrt(2.0)
 _K = math.sqrt(2.0 / math.pi)
 
 
-@njit(cache=True, fastmath=False)
-def _cost(xs, ys, vals, n, p):
-    cx, cy, c1, s1, c2, s2 = p[0], p[1], math.cos(p[2]), math.sin(p[2]), \
-        math.cos(p[3]), math.sin(p[3])
-    inv = 1.0 / (_SQRT2 * p[4])
-    acc = 0.0
-    for k in range(n):
-        dx = xs[k] - cx
-        dy = ys[k] - cy
-        e = math.erf((c1 * dx + s1 * dy) * inv) * math.erf((c2 * dx + s2 * dy) * inv)
-        r = vals[k] - (p[5] + p[6] * e + p[7] * dx + p[8] * dy)
-        acc += r * r
-    return acc
-
-
-@njit(cache=True, fastmath=False)
+@njit(cache=True)
 def _normal_equations(xs, ys, vals, n, p, JtJ, Jtr):
     JtJ[:, :] = 0.0
     Jtr[:] = 0.0
@@ -131,24 +116,29 @@ def _fit_one(img, x0, y0, th1, th2, s0, radius, lim, max_iter, tol_px, out):
     p[5:9] = lin
     JtJ = np.empty((N_PARAMS, N_PARAMS))
     Jtr = np.empty(N_PARAMS)
+    JtJ_q = np.empty((N_PARAMS, N_PARAMS))
+    Jtr_q = np.empty(N_PARAMS)
     lam = 1e-3
-    cost = _cost(xs, ys, vals, n, p)
+    # the normal equations are formed at every trial point together with its cost, so an
+    # accepted step (nearly all of them) costs one pass over the pixels
+    cost = _normal_equations(xs, ys, vals, n, p, JtJ, Jtr)
     it = 0
     converged = False
     while it < max_iter:
         it += 1
-        _normal_equations(xs, ys, vals, n, p, JtJ, Jtr)
         M = JtJ.copy()
         for i in range(N_PARAMS):
             M[i, i] += lam * JtJ[i, i] + 1e-12
         step = np.linalg.solve(M, Jtr)
         q = p + step
         q[4] = abs(q[4]) + 1e-6
-        c = _cost(xs, ys, vals, n, q)
+        c = _normal_equations(xs, ys, vals, n, q, JtJ_q, Jtr_q)
         if c < cost:
             moved = math.hypot(q[0] - p[0], q[1] - p[1])
             p[:] = q
             cost = c
+            JtJ[:, :] = JtJ_q
+            Jtr[:] = Jtr_q
             lam = max(lam * 0.3, 1e-9)
             if moved < tol_px:
                 converged = True

@@ -29,10 +29,13 @@ frame; the exposure is set so the marker moves ``motion_blur_mm`` during it (0.2
 thesis, opticnav's ``edge`` fit) x rig (``true``: the phantom's; ``calibrated``:
 opticnav's calibration) x colour mask (``none`` = the grey image; on a colour
 render also each colour space). The pose method is opticnav's default
-(``refine``). The inRange bounds of each colour space are chosen on frame 0 from
-the card's pixels (the ring between the white paper and the card's edge, located
-by the true marker corners), widened by ``threshold_margin`` (``hue_margin`` for
-hue) counts: the step the thesis did by hand, done the same way for every space.
+(``refine``). The inRange bounds of each colour space are chosen from the card's
+pixels (the ring between the white paper and the card's edge, located by the true
+marker corners) in ``threshold_frames`` frames spread evenly over the recording,
+widened by ``threshold_margin`` (``hue_margin`` for hue) counts: the step the thesis
+did by hand, done the same way for every space. (From frame 0 alone, RGB and HSV
+lost the card where the inclined circle turns it away from the light: 30 % darker,
+79-93 % detection.)
 
 **Measures** (``opticnav.markers.evaluate``): detection percentage, position error
 with no alignment, RMSE after the SVD (Kabsch) alignment, and on the square the
@@ -116,6 +119,7 @@ class ExperimentOptions:
     object_supersample: int = 4
     threshold_margin: int = 25         # inRange widening, counts (non-hue channels)
     hue_margin: int = 8                # inRange widening of hue, counts (OpenCV H in [0, 180))
+    threshold_frames: int = 4          # frames (spread over the recording) the bounds come from
     jobs: int = 2
 
     def __post_init__(self):
@@ -182,6 +186,7 @@ class ExperimentOptions:
         integer("object_supersample", 1, 16)
         integer("threshold_margin", 0, 255)
         integer("hue_margin", 0, 90)
+        integer("threshold_frames", 1, 10_000)
         integer("jobs", 1, 64)
         if not isinstance(self.calibrate, bool):
             bad("calibrate", "must be a bool")
@@ -398,6 +403,7 @@ def render_identity(spec: RenderSpec, options: ExperimentOptions, calib_views: i
     return {"seed": options.seed, "renderer": RENDERER_VERSION,
             "fields": phantom_fields(spec, options, calib_views=calib_views),
             "threshold_margin": options.threshold_margin, "hue_margin": options.hue_margin,
+            "threshold_frames": options.threshold_frames,
             "colour_spaces": list(COLOUR_SPACES) if spec.colour else []}
 
 
@@ -422,13 +428,17 @@ def _render_task(spec: RenderSpec, options: ExperimentOptions, out_dir: str,
     thresholds = {}
     if spec.colour:
         samples = []
-        for cam in p.rig.cameras:
-            img = cv2.imread(str(d / "capture" / "frames" / "000000" / f"{cam.name}.png"),
-                             cv2.IMREAD_COLOR)
-            corners = cam.project(p.world_from_marker[0].apply(p.card.corners_mm()))
-            samples.append(card_ring_pixels(img, corners, marker_mm=spec.marker_mm,
-                                            paper_half_mm=p.card.paper_half_mm,
-                                            card_half_mm=p.card.half_extent_mm[0]))
+        n = len(p.world_from_marker)
+        frames = sorted({int(i * n / options.threshold_frames)
+                         for i in range(min(options.threshold_frames, n))})
+        for f in frames:
+            for cam in p.rig.cameras:
+                img = cv2.imread(str(d / "capture" / "frames" / f"{f:06d}" / f"{cam.name}.png"),
+                                 cv2.IMREAD_COLOR)
+                corners = cam.project(p.world_from_marker[f].apply(p.card.corners_mm()))
+                samples.append(card_ring_pixels(img, corners, marker_mm=spec.marker_mm,
+                                                paper_half_mm=p.card.paper_half_mm,
+                                                card_half_mm=p.card.half_extent_mm[0]))
         samples = np.concatenate(samples)
         thresholds = {sp: colour_bounds(samples, sp, margin=options.threshold_margin,
                                         hue_margin=options.hue_margin)
