@@ -148,3 +148,31 @@ def test_accuracy_against_ray_cast_truth_and_cornersubpix(seed):
 def test_detect_chessboard_refine_is_validated():
     with pytest.raises(ValueError, match="refine"):
         detect_chessboard(np.zeros((60, 80), np.uint8), SPEC, refine="nope")
+
+
+def _sheared_junction(shape, centre, th1, th2, blur, ss=8):
+    """A sharp sheared X-junction, area-sampled (ss x ss) and blurred: not the model."""
+    h, w = shape
+    v, u = np.mgrid[0:h * ss, 0:w * ss].astype(float)
+    u = (u + 0.5) / ss - 0.5 - centre[0]
+    v = (v + 0.5) / ss - 0.5 - centre[1]
+    d1 = np.cos(th1) * u + np.sin(th1) * v
+    d2 = np.cos(th2) * u + np.sin(th2) * v
+    sharp = 120.0 + 90.0 * np.sign(d1) * np.sign(d2)
+    img = sharp.reshape(h, ss, w, ss).mean(axis=(1, 3))
+    return cv2.GaussianBlur(img, (0, 0), blur, borderType=cv2.BORDER_REFLECT)
+
+
+@pytest.mark.parametrize("x", [6.37, 60.37])
+def test_sheared_junction_unbiased_also_where_the_image_edge_cuts_the_window(x):
+    """Lines 65 degrees apart (the model's product of erfs is then not the blurred image):
+    the corner stays within 0.01 px of the truth, also 6 px from the image edge (measured
+    0.0014 px in the middle, 0.0048 px at the edge, 0.0070 px there without the
+    point-symmetric cut of the window)."""
+    centre = np.array([x, 50.21])
+    th1, th2 = 0.3, 0.3 + np.radians(65)
+    img = _sheared_junction((100, 120), centre, th1, th2, 0.8)
+    grid = _model_grid(centre + [0.4, -0.3], th1, th2, spacing=40.0)
+    fit = refine_xcorners(img, grid, (2, 2), options=XCornerOptions(max_radius_px=20))
+    assert fit.refined[0]
+    assert np.linalg.norm(fit.points[0] - centre) < 0.01

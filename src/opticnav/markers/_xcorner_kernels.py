@@ -5,8 +5,9 @@ One Levenberg-Marquardt fit per corner of the blurred X-junction model
     I(p) = a + b * erf(d1 / (sqrt(2) s)) * erf(d2 / (sqrt(2) s)) + gx * dx + gy * dy,
     d_k = n_k . (p - c),  n_k = (cos th_k, sin th_k),  (dx, dy) = p - c,
 
-over the pixels p (integer centres) within ``radius`` of the rounded start point
-and inside two half-planes ``n_k . (p - start) <= lim_k`` (the outward limits of a
+over the pixels p (integer centres) within ``radius`` of the rounded start point,
+inside the image together with their point reflection about it, and inside two
+half-planes ``n_k . (p - start) <= lim_k`` (the outward limits of a
 corner on the grid's border; ``lim = inf`` disables one).
 Parameters, in this order: cx, cy, th1, th2, s, a, b, gx, gy.
 """
@@ -77,10 +78,12 @@ def _fit_one(img, x0, y0, th1, th2, s0, radius, lim, max_iter, tol_px, out):
     vals = np.empty(m)
     n = 0
     for v in range(iy - r, iy + r + 1):
-        if v < 0 or v >= h:
+        # a pixel is used only with its point reflection about the start: a window cut
+        # by the image's edge stays point-symmetric
+        if v < 0 or v >= h or 2 * iy - v < 0 or 2 * iy - v >= h:
             continue
         for u in range(ix - r, ix + r + 1):
-            if u < 0 or u >= w:
+            if u < 0 or u >= w or 2 * ix - u < 0 or 2 * ix - u >= w:
                 continue
             if (u - ix) ** 2 + (v - iy) ** 2 > r * r:
                 continue

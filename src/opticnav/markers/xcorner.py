@@ -18,17 +18,22 @@ erfs is point-symmetric too, so the least-squares optimum sits on the corner eve
 where the model is not the exact blurred image (non-perpendicular lines). It uses
 every pixel near both edges, while ``cv2.cornerSubPix`` weighs gradients in a
 fixed window. On the markers phantom (1920 x 1080, blur 0.6 px, shot and read
-noise) the fit lands 0.006 px (median) from the true corners, ``cornerSubPix``
-0.034 px; a rig calibrated from 20 views then triangulates 600 mm points with
-0.011-0.028 mm mean error instead of 0.12-0.22 mm (``tests/test_xcorner.py``,
-``tests/test_markers_acceptance.py``).
+noise; ``python -m benchmarks.bench_calibration``, 4 seeds) the fit lands 0.007 px
+(median; RMS 0.013 px) from the true corners, ``cornerSubPix`` 0.038 px (RMS
+0.048 px), and a rig calibrated from 20 views then triangulates exact projections of
+points at 550-650 mm with 0.031-0.054 mm RMS error instead of 0.050-0.25 mm. On
+OpenCV's real stereo sample it lowers the calibration RMS from 0.181 to 0.157 px
+(left) and 0.249 to 0.229 px (right) (``tests/test_calibrate.py``). It costs ~35 ms
+per 1080p board image on 2 cores (numba).
 
 The disc's radius is ``radius_frac`` x the smallest height of the grid cells at
 that corner (the distance to the nearest edge that does not pass through it) less
 ``margin_px``, within [``min_radius_px``, ``max_radius_px``]. On the grid's border
 the disc is also cut at ``border_radius_frac`` x the outer cell's height (less
 ``margin_px``) off the grid, since a printed board's outer squares may be cut short
-by its edge (OpenCV's stereo sample) and what lies beyond is unknown. The grid must be
+by its edge (OpenCV's stereo sample) and what lies beyond is unknown. Pixels whose
+point reflection about the start lies outside the image are left out, so that a
+window cut by the image's edge stays point-symmetric. The grid must be
 complete and in row-major order (``grid_shape`` = (rows, cols)), as
 ``cv2.findChessboardCorners`` returns it. A fit is refused, and the start point
 kept, when it did not converge, moved the corner by more than ``max_shift_px``,
