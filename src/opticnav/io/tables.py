@@ -59,6 +59,42 @@ def read_table(path: str | Path, *, required: Sequence[str], numeric: Sequence[s
     return out
 
 
+def read_records(path: str | Path, *, required: Sequence[str], what: str = "file",
+                 ) -> tuple[dict[str, int], list[tuple[int, list[str]]]]:
+    """A CSV with a header, row by row: ({column: index}, [(line number, fields)]).
+
+    Blank lines are skipped. InputError naming the file for a missing file
+    (``"<what> not found"``), an unreadable or empty one, missing ``required``
+    columns, or a line with fewer fields than the header.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise InputError(f"{what} not found", path=path)
+    try:
+        with open(path, newline="", encoding="utf-8") as f:
+            lines = list(csv.reader(f))
+    except (OSError, UnicodeDecodeError, csv.Error) as e:
+        raise InputError(f"not a readable CSV file ({e})", path=path) from None
+    if not lines:
+        raise InputError("empty file (no header)", path=path)
+    header = [h.strip() for h in lines[0]]
+    missing = [c for c in required if c not in header]
+    if missing:
+        raise InputError(f"missing column(s) {', '.join(missing)}", path=path)
+    idx: dict[str, int] = {}
+    for j, c in enumerate(header):
+        idx.setdefault(c, j)
+    records = []
+    for line, rec in enumerate(lines[1:], start=2):
+        if not rec or all(not x.strip() for x in rec):
+            continue
+        if len(rec) < len(header):
+            raise InputError(f"line {line}: {len(rec)} fields, header has {len(header)}",
+                             path=path)
+        records.append((line, rec))
+    return idx, records
+
+
 def _is_float(x: str) -> bool:
     try:
         float(x)

@@ -29,7 +29,6 @@ cameras joined with ``|``, tip columns empty when no tip is known.
 
 from __future__ import annotations
 
-import csv
 import math
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
@@ -44,7 +43,7 @@ from opticnav.geometry.pose import Observation, refine_pose
 from opticnav.geometry.rig import Rig
 from opticnav.geometry.rigid import Rigid3
 from opticnav.io.atomic import write_csv
-from opticnav.io.tables import parse_number
+from opticnav.io.tables import parse_number, read_records
 from opticnav.markers.rigid_body import RigidBodyModel, fit_rigid_body, rigid_body_pnp
 
 BODY_COLUMNS = ("frame", "body", "x_mm", "y_mm", "z_mm", "rx", "ry", "rz", "residual_mm",
@@ -317,38 +316,25 @@ def _field(rec, idx, col, path, line, kind=float, *, finite=True):
 def read_bodies(path: str | Path) -> list[BodyRow]:
     """Read bodies.csv; InputError naming the line and column on bad content."""
     path = Path(path)
-    if not path.is_file():
-        raise InputError("bodies file not found", path=path)
-    with open(path, newline="", encoding="utf-8") as f:
-        reader = csv.reader(f)
-        header = [h.strip() for h in (next(reader, None) or [])]
-        missing = [c for c in BODY_COLUMNS[:8] if c not in header]
-        if missing:
-            raise InputError(f"missing column(s) {', '.join(missing)}", path=path)
-        idx = {c: header.index(c) for c in BODY_COLUMNS if c in header}
-        rows = []
-        for line, rec in enumerate(reader, start=2):
-            if not rec or all(not x.strip() for x in rec):
-                continue
-            if len(rec) < len(header):
-                raise InputError(f"line {line}: {len(rec)} fields, header has {len(header)}",
-                                 path=path)
-            frame = _field(rec, idx, "frame", path, line, int)
-            t = [_field(rec, idx, c, path, line) for c in ("x_mm", "y_mm", "z_mm")]
-            rv = [_field(rec, idx, c, path, line) for c in ("rx", "ry", "rz")]
-            res = (_field(rec, idx, "residual_mm", path, line, finite=False)
-                   if "residual_mm" in idx and rec[idx["residual_mm"]].strip() else float("nan"))
-            n = (_field(rec, idx, "n_tags", path, line, int)
-                 if "n_tags" in idx and rec[idx["n_tags"]].strip() else 0)
-            cams = tuple(c for c in rec[idx["cameras"]].strip().split("|") if c) \
-                if "cameras" in idx else ()
-            tip = None
-            tip_cols = ("tip_x_mm", "tip_y_mm", "tip_z_mm")
-            if all(c in idx for c in tip_cols) and all(rec[idx[c]].strip() for c in tip_cols):
-                tip = np.array([_field(rec, idx, c, path, line) for c in tip_cols])
-            rows.append(BodyRow(frame, rec[idx["body"]].strip(),
-                                Rigid3.from_rodrigues(np.array(rv), np.array(t)), res, n,
-                                cams, tip))
+    idx, records = read_records(path, required=BODY_COLUMNS[:8], what="bodies file")
+    rows = []
+    for line, rec in records:
+        frame = _field(rec, idx, "frame", path, line, int)
+        t = [_field(rec, idx, c, path, line) for c in ("x_mm", "y_mm", "z_mm")]
+        rv = [_field(rec, idx, c, path, line) for c in ("rx", "ry", "rz")]
+        res = (_field(rec, idx, "residual_mm", path, line, finite=False)
+               if "residual_mm" in idx and rec[idx["residual_mm"]].strip() else float("nan"))
+        n = (_field(rec, idx, "n_tags", path, line, int)
+             if "n_tags" in idx and rec[idx["n_tags"]].strip() else 0)
+        cams = tuple(c for c in rec[idx["cameras"]].strip().split("|") if c) \
+            if "cameras" in idx else ()
+        tip = None
+        tip_cols = ("tip_x_mm", "tip_y_mm", "tip_z_mm")
+        if all(c in idx for c in tip_cols) and all(rec[idx[c]].strip() for c in tip_cols):
+            tip = np.array([_field(rec, idx, c, path, line) for c in tip_cols])
+        rows.append(BodyRow(frame, rec[idx["body"]].strip(),
+                            Rigid3.from_rodrigues(np.array(rv), np.array(t)), res, n,
+                            cams, tip))
     return rows
 
 

@@ -10,17 +10,15 @@ after the listed ones are ignored.
 
 from __future__ import annotations
 
-import csv
 from collections.abc import Iterable
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
-from opticnav.errors import InputError
 from opticnav.geometry.rigid import Rigid3
 from opticnav.io.atomic import write_csv
-from opticnav.io.tables import parse_number
+from opticnav.io.tables import parse_number, read_records
 
 POSE_COLUMNS = ("frame", "marker_id", "x_mm", "y_mm", "z_mm", "rx", "ry", "rz",
                 "triangulation_error_mm", "cameras")
@@ -74,38 +72,22 @@ def _num(text: str, path: Path, line: int, col: str, *, integer: bool = False):
 def read_poses(path: str | Path) -> list[PoseRow]:
     """Read poses.csv (ours or a phantom's ground truth); InputError naming line and column."""
     path = Path(path)
-    if not path.is_file():
-        raise InputError("poses file not found", path=path)
-    with open(path, newline="", encoding="utf-8") as f:
-        reader = csv.reader(f)
-        header = next(reader, None)
-        if header is None:
-            raise InputError("empty file (no header)", path=path)
-        header = [h.strip() for h in header]
-        missing = [c for c in _REQUIRED if c not in header]
-        if missing:
-            raise InputError(f"missing column(s) {', '.join(missing)}", path=path)
-        idx = {c: header.index(c) for c in POSE_COLUMNS if c in header}
-        rows = []
-        for line, rec in enumerate(reader, start=2):
-            if not rec or all(not x.strip() for x in rec):
-                continue
-            if len(rec) < len(header):
-                raise InputError(f"line {line}: {len(rec)} fields, header has {len(header)}",
-                                 path=path)
-            frame = _num(rec[idx["frame"]], path, line, "frame", integer=True)
-            mid = _num(rec[idx["marker_id"]], path, line, "marker_id", integer=True)
-            t = [_num(rec[idx[c]], path, line, c) for c in ("x_mm", "y_mm", "z_mm")]
-            rv = [_num(rec[idx[c]], path, line, c) for c in ("rx", "ry", "rz")]
-            err = (_num(rec[idx["triangulation_error_mm"]], path, line,
-                        "triangulation_error_mm")
-                   if "triangulation_error_mm" in idx and rec[idx["triangulation_error_mm"]]
-                   else float("nan"))
-            cams = ()
-            if "cameras" in idx and rec[idx["cameras"]].strip():
-                cams = tuple(rec[idx["cameras"]].strip().split("|"))
-            rows.append(PoseRow(frame, mid, Rigid3.from_rodrigues(np.array(rv), np.array(t)),
-                                err, cams))
+    idx, records = read_records(path, required=_REQUIRED, what="poses file")
+    rows = []
+    for line, rec in records:
+        frame = _num(rec[idx["frame"]], path, line, "frame", integer=True)
+        mid = _num(rec[idx["marker_id"]], path, line, "marker_id", integer=True)
+        t = [_num(rec[idx[c]], path, line, c) for c in ("x_mm", "y_mm", "z_mm")]
+        rv = [_num(rec[idx[c]], path, line, c) for c in ("rx", "ry", "rz")]
+        err = (_num(rec[idx["triangulation_error_mm"]], path, line,
+                    "triangulation_error_mm")
+               if "triangulation_error_mm" in idx and rec[idx["triangulation_error_mm"]]
+               else float("nan"))
+        cams = ()
+        if "cameras" in idx and rec[idx["cameras"]].strip():
+            cams = tuple(rec[idx["cameras"]].strip().split("|"))
+        rows.append(PoseRow(frame, mid, Rigid3.from_rodrigues(np.array(rv), np.array(t)),
+                            err, cams))
     return rows
 
 
