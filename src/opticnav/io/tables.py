@@ -12,6 +12,17 @@ import numpy as np
 from opticnav.errors import InputError
 
 
+def _csv_lines(path: Path, what: str) -> list[list[str]]:
+    """Every line of a CSV file as its fields; InputError if missing or unreadable."""
+    if not path.is_file():
+        raise InputError(f"{what} not found", path=path)
+    try:
+        with open(path, newline="", encoding="utf-8") as f:
+            return list(csv.reader(f))
+    except (OSError, UnicodeDecodeError, csv.Error) as e:
+        raise InputError(f"not a readable CSV file ({e})", path=path) from None
+
+
 def read_table(path: str | Path, *, required: Sequence[str], numeric: Sequence[str] = (),
                ) -> dict[str, np.ndarray]:
     """Read a CSV with a header into {column: array}.
@@ -21,13 +32,7 @@ def read_table(path: str | Path, *, required: Sequence[str], numeric: Sequence[s
     come back as arrays of str.
     """
     path = Path(path)
-    if not path.is_file():
-        raise InputError("file not found", path=path)
-    try:
-        with open(path, newline="", encoding="utf-8") as f:
-            rows = list(csv.reader(f))
-    except (OSError, UnicodeDecodeError, csv.Error) as e:
-        raise InputError(f"not a readable CSV file ({e})", path=path) from None
+    rows = _csv_lines(path, "file")
     if not rows:
         raise InputError("empty file: no header", path=path)
     header = [h.strip() for h in rows[0]]
@@ -68,13 +73,7 @@ def read_records(path: str | Path, *, required: Sequence[str], what: str = "file
     columns, or a line with fewer fields than the header.
     """
     path = Path(path)
-    if not path.is_file():
-        raise InputError(f"{what} not found", path=path)
-    try:
-        with open(path, newline="", encoding="utf-8") as f:
-            lines = list(csv.reader(f))
-    except (OSError, UnicodeDecodeError, csv.Error) as e:
-        raise InputError(f"not a readable CSV file ({e})", path=path) from None
+    lines = _csv_lines(path, what)
     if not lines:
         raise InputError("empty file (no header)", path=path)
     header = [h.strip() for h in lines[0]]
