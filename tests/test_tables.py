@@ -48,3 +48,15 @@ def test_parse_number():
     with pytest.raises(InputError, match="line 7: not finite"):
         parse_number("nan", path="f", line=7, column="x")
     assert math.isnan(parse_number("nan", path="f", line=7, column="x", finite=False))
+
+
+def test_read_table_names_the_file_line_after_blank_lines(tmp_path):
+    from opticnav.io.tables import read_table
+
+    p = tmp_path / "t.csv"
+    p.write_text("a,b\n1,2\n\n\n3,x\n", encoding="utf-8")
+    with pytest.raises(InputError, match="line 5: not a number: 'x'"):
+        read_table(p, required=("a",), numeric=("a", "b"))
+    p.write_text("a,b\n\n1\n", encoding="utf-8")
+    with pytest.raises(InputError, match="line 3: 1 values for 2 columns"):
+        read_table(p, required=("a",))

@@ -40,10 +40,12 @@ def read_table(path: str | Path, *, required: Sequence[str], numeric: Sequence[s
     if missing:
         raise InputError(f"missing column(s) {missing}; has {header}", path=path,
                          field=missing[0])
-    body = [r for r in rows[1:] if r and any(x.strip() for x in r)]
-    for i, r in enumerate(body):
+    numbered = [(n, r) for n, r in enumerate(rows[1:], start=2)
+                if r and any(x.strip() for x in r)]  # file line numbers, blank lines skipped
+    body = [r for _, r in numbered]
+    for n, r in numbered:
         if len(r) < len(header):
-            raise InputError(f"line {i + 2}: {len(r)} values for {len(header)} columns",
+            raise InputError(f"line {n}: {len(r)} values for {len(header)} columns",
                              path=path)
     out: dict[str, np.ndarray] = {}
     for j, name in enumerate(header):
@@ -54,7 +56,8 @@ def read_table(path: str | Path, *, required: Sequence[str], numeric: Sequence[s
                                      dtype=np.float64)
             except ValueError:
                 bad = next(k for k, x in enumerate(col) if not _is_float(x))
-                raise InputError(f"line {bad + 2}: not a number: {col[bad]!r}", path=path,
+                raise InputError(f"line {numbered[bad][0]}: not a number: {col[bad]!r}",
+                                 path=path,
                                  field=name) from None
         else:
             out[name] = np.array(col, dtype=object)
