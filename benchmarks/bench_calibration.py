@@ -33,9 +33,9 @@ import numpy as np
 
 from opticnav.geometry.rig import load_rig
 from opticnav.geometry.rigid import Rigid3
-from opticnav.markers.boards import ChessboardSpec, detect_chessboard
-from opticnav.markers.calibrate import CalibrationOptions, calibrate_rig
-from opticnav.markers.evaluate import rig_triangulation_error
+from opticnav.calib.boards import ChessboardSpec, detect_chessboard
+from opticnav.calib.calibration import CalibrationOptions, calibrate_rig
+from opticnav.evaluation.poses import rig_triangulation_error
 from opticnav.phantom.markers import make_markers_phantom
 
 SPEC = ChessboardSpec(9, 6, 25.0)

@@ -16,9 +16,9 @@ charuco:5x7:40:20:DICT_6X6_250).
 Writes rig.yaml (world = first camera) and calibration_report.json beside it
 (or --report PATH); --sksurgery DIR also writes SciKit-Surgery's text files
 (stereo rigs). Blur (board edge width, px) and near-duplicate views are
-rejected before calibrating; see opticnav.markers.calibrate for the measures.
+rejected before calibrating; see opticnav.calib.calibration for the measures.
 Chessboard corners are refined by a fit of the blurred X-junction model
-(opticnav.markers.xcorner; --corner-refine opencv keeps cornerSubPix's).
+(opticnav.calib.xcorner; --corner-refine opencv keeps cornerSubPix's).
 """
 
 from __future__ import annotations
@@ -34,7 +34,7 @@ from opticnav.errors import InputError
 from opticnav.geometry.camera import NAME_RE
 from opticnav.geometry.rig import Rig, save_rig
 from opticnav.io.atomic import write_json
-from opticnav.markers.boards import (
+from opticnav.calib.boards import (
     CHESSBOARD_METHODS,
     CORNER_REFINEMENTS,
     BoardSpec,
@@ -43,7 +43,7 @@ from opticnav.markers.boards import (
     load_board_json,
     parse_board_spec,
 )
-from opticnav.markers.calibrate import CalibrationOptions, CalibrationReport, calibrate_rig
+from opticnav.calib.calibration import CalibrationOptions, CalibrationReport, calibrate_rig
 
 BOARD_FILE = "board.json"
 
@@ -196,13 +196,13 @@ def write_sksurgery_files(rig: Rig, out_dir: str | Path) -> list[Path]:
 
 def _sksurgery(rig: Rig, out_dir: str) -> str:
     try:
-        from opticnav.interop import sksurgery
+        from opticnav.live import sksurgery
     except ImportError:
         sksurgery = None
     fn = getattr(sksurgery, "write_stereo_calibration", None) if sksurgery else None
     if fn is not None and len(rig) == 2:
         fn(rig, out_dir)
-        return "opticnav.interop.sksurgery.write_stereo_calibration"
+        return "opticnav.live.sksurgery.write_stereo_calibration"
     write_sksurgery_files(rig, out_dir)
     return "numpy.savetxt (opticnav.cli.calibrate)"
 

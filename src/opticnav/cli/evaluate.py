@@ -30,8 +30,8 @@ def run(args) -> int:
 
     from opticnav.errors import InputError
     from opticnav.io.atomic import write_json
-    from opticnav.markers.evaluate import evaluate, read_poses
-    from opticnav.stats.descriptive import STAT_KEYS
+    from opticnav.evaluation.poses import evaluate, read_poses
+    from opticnav.evaluation.stats import STAT_KEYS
 
     tracked = read_poses(args.poses)
     truth = read_poses(args.truth)

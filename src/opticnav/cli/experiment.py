@@ -72,7 +72,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 def options_from_args(args):
     """``ExperimentOptions`` from the parsed arguments (``InputError`` on bad values)."""
-    from opticnav.markers.experiment import ExperimentOptions, default_jobs
+    from opticnav.evaluation.experiment.runner import ExperimentOptions, default_jobs
 
     fields: dict = {"seed": args.seed,
                     "jobs": default_jobs() if args.jobs is None else args.jobs,
@@ -101,7 +101,7 @@ def options_from_args(args):
 
 
 def run(args) -> int:
-    from opticnav.markers.experiment import progress_printer, run_experiment
+    from opticnav.evaluation.experiment.runner import progress_printer, run_experiment
 
     options = options_from_args(args)
     on_event = None

@@ -48,7 +48,7 @@ from opticnav.markers.tracking import (
     Tracker,
     TrackingOptions,
 )
-from opticnav.stats.descriptive import describe
+from opticnav.evaluation.stats import describe
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:

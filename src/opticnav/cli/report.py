@@ -32,7 +32,7 @@ from rich.table import Table
 
 from opticnav.errors import InputError
 from opticnav.io.atomic import write_json
-from opticnav.skin.tables import (
+from opticnav.evaluation.skin_tables import (
     STAT_KEYS,
     TableOptions,
     build_tables,
@@ -143,7 +143,7 @@ def _print_tables(tables: dict) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from opticnav.skin.report import build_report, write_report
+    from opticnav.evaluation.skin_report import build_report, write_report
 
     try:
         options = TableOptions(max_gate_mm=args.max_gate_mm)

@@ -78,7 +78,7 @@ def run(args) -> int:
     from opticnav.io.atomic import write_json
     from opticnav.skin.pipeline import SkinOptions, process_capture
     from opticnav.skin.results_io import write_features
-    from opticnav.skin.summary import summarize
+    from opticnav.evaluation.skin_summary import summarize
 
     capture_dir = Path(args.capture)
     out = Path(args.out)

@@ -36,7 +36,7 @@ import numpy as np
 from opticnav.cli._common import add_marker_arguments
 from opticnav.errors import InputError
 from opticnav.geometry.rig import Rig, load_rig
-from opticnav.interop.igtl import DEFAULT_PORT, IgtlSender, check_device_name, device_name
+from opticnav.live.igtl import DEFAULT_PORT, IgtlSender, check_device_name, device_name
 from opticnav.io.atomic import write_json
 from opticnav.markers.aruco import DetectorOptions, get_dictionary
 from opticnav.markers.bodies import (
@@ -45,7 +45,7 @@ from opticnav.markers.bodies import (
     rows_from_bodies,
     write_bodies,
 )
-from opticnav.markers.live import TIP_SUFFIX, LiveFrame, LiveTracker
+from opticnav.live.tracker import TIP_SUFFIX, LiveFrame, LiveTracker
 from opticnav.markers.poses_io import rows_from_results, write_poses
 from opticnav.markers.rigid_body import RigidBodyModel, load_sksurgery_tag_geometry
 from opticnav.markers.tracking import TrackingOptions

@@ -1,6 +1,6 @@
 """Chessboard of the calibration recording and its random views.
 
-Board frame (as ``opticnav.markers.boards``): origin at the first inner corner, x along a
+Board frame (as ``opticnav.calib.boards``): origin at the first inner corner, x along a
 row of inner corners, y along a column, z = x cross y (away from the viewer of the
 printed face); object point of inner corner (i, j) is ``(i * square_mm, j * square_mm, 0)``,
 row-major (i along a row). The squares are ``(cols + 1) x (rows + 1)``, the top-left

@@ -1,0 +1,719 @@
+"""Zhang calibration of one, two or N cameras from board detections.
+
+Input: per camera, one ``Detection`` (or None) per frame of a calibration
+recording (frame i of every camera taken at the same instant). Output: a
+``Rig`` whose world frame is the first camera's (R = I, t = 0) and a
+``CalibrationReport`` with every diagnostic, serializable to JSON.
+
+Steps, and the measures they use:
+
+1. **Blur rejection** (per camera view). The measure is the board's *edge
+   width* (``boards.edge_width_px`` = ``cv2.estimateChessboardSharpness``): the
+   mean number of pixels an edge takes to rise from 10 % to 90 % between a black
+   and a white cell. It is scale- and texture-independent, unlike the variance
+   of the Laplacian. Focused webcam views measure 1.5-3 px (OpenCV suggests
+   below ~3 px; OpenCV's own stereo sample measures 2.5-3.1 px); a Gaussian blur
+   of sigma 2 px gives ~6 px. Views with an edge width above
+   ``max_edge_width_px`` (default 4.0 px) are dropped. Partial ChArUco views
+   (not every corner seen) cannot be measured and are kept (NaN in the report).
+2. **Near-duplicate rejection** (per frame, greedy in frame order). A frame is a
+   near-duplicate of an already kept frame when every camera that sees the board
+   in it also saw it in the kept frame, at least half of its corner ids are
+   shared, and the median shift of the shared corners is below
+   ``duplicate_shift_frac`` x the image diagonal (default 1 %, 22 px at
+   1920x1080) in every such camera. Such a frame adds no constraint but weighs
+   its pose twice.
+3. **Intrinsics** per camera: ``cv2.calibrateCameraExtended``, 5 coefficients
+   (k1 k2 p1 p2 k3; k3 fixed at 0 with ``fix_k3``), with standard deviations of
+   fx fy cx cy k1 k2 p1 p2 k3, per-view RMS and the image *coverage*: the share
+   of the cells of a ``coverage_grid`` (default 8 x 6) grid over the image that
+   contain at least one used corner.
+4. **Hold-out error** per camera, k-fold over views (``holdout_folds``, default
+   5, fewer if there are fewer views): views are dealt into k folds (view i in
+   fold i mod k); for each fold the intrinsics are fitted on the other views,
+   each left-out view's board pose is fitted with ``solvePnP`` under those
+   intrinsics, and its corner residuals are kept. ``holdout_rms_px`` is the RMS
+   over all left-out corners. It runs only when every training set keeps at
+   least ``min_views`` views.
+5. **Extrinsics**. Every camera pair sharing at least ``min_views`` kept
+   frames: ``cv2.stereoCalibrateExtended`` with fixed intrinsics. The cameras
+   are chained to the first through a maximum spanning tree of the pairs
+   (weighted by shared views). Two cameras, ``joint_refinement``: a second
+   ``stereoCalibrateExtended`` refines intrinsics and extrinsics together
+   (``CALIB_USE_INTRINSIC_GUESS | CALIB_USE_EXTRINSIC_GUESS``). Three or more
+   cameras: a bundle adjustment (``scipy.optimize.least_squares``) over all
+   board poses and camera extrinsics, and the intrinsics too with
+   ``joint_refinement``.
+6. **Epipolar error** per pair with the final rig: corners seen by both cameras
+   are undistorted to ideal pixels and the symmetric distance (px) of each point
+   to the epipolar line of its partner is reported (RMS, median, max).
+
+RMS values are the root mean square of the Euclidean corner residual (px), as
+OpenCV's calibration functions return them.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from collections.abc import Mapping, Sequence
+from dataclasses import asdict, dataclass, field
+
+import cv2
+import numpy as np
+from scipy.optimize import least_squares
+
+from opticnav.errors import InputError
+from opticnav.geometry.camera import Camera
+from opticnav.geometry.rig import Rig
+from opticnav.geometry.rigid import Rigid3
+from opticnav.calib.boards import Detection
+
+INTRINSIC_NAMES = ("fx", "fy", "cx", "cy", "k1", "k2", "p1", "p2", "k3")
+
+
+@dataclass(frozen=True)
+class CalibrationOptions:
+    """Options of ``calibrate_rig`` (validated)."""
+
+    max_edge_width_px: float | None = 4.0   # blur rejection; None disables
+    duplicate_shift_frac: float | None = 0.01  # of the image diagonal; None disables
+    min_views: int = 3
+    coverage_grid: tuple[int, int] = (8, 6)  # cells across, cells down
+    holdout_folds: int = 5                   # 0 disables the hold-out error
+    joint_refinement: bool = True
+    fix_k3: bool = False
+    max_iterations: int = 100
+
+    def __post_init__(self):
+        if self.max_edge_width_px is not None and not self.max_edge_width_px > 0:
+            raise ValueError("CalibrationOptions.max_edge_width_px: must be > 0 or None")
+        if self.duplicate_shift_frac is not None and not 0 <= self.duplicate_shift_frac < 1:
+            raise ValueError("CalibrationOptions.duplicate_shift_frac: must be in [0, 1) or None")
+        if int(self.min_views) != self.min_views or self.min_views < 3:
+            raise ValueError("CalibrationOptions.min_views: must be an integer >= 3")
+        g = tuple(self.coverage_grid)
+        if len(g) != 2 or any(int(v) != v or v < 1 for v in g):
+            raise ValueError("CalibrationOptions.coverage_grid: two positive integers")
+        object.__setattr__(self, "coverage_grid", (int(g[0]), int(g[1])))
+        if int(self.holdout_folds) != self.holdout_folds or self.holdout_folds < 0 \
+                or self.holdout_folds == 1:
+            raise ValueError("CalibrationOptions.holdout_folds: 0 (off) or an integer >= 2")
+        if int(self.max_iterations) != self.max_iterations or self.max_iterations < 1:
+            raise ValueError("CalibrationOptions.max_iterations: must be a positive integer")
+
+
+# -- report -------------------------------------------------------------------
+
+@dataclass
+class CameraReport:
+    name: str
+    width: int
+    height: int
+    n_frames: int
+    n_detected: int
+    n_rejected_blur: int
+    n_rejected_duplicate: int
+    n_used: int
+    rms_px: float
+    holdout_rms_px: float | None
+    holdout_folds: int
+    coverage: float
+    K: list
+    dist: list
+    std: dict              # INTRINSIC_NAMES -> standard deviation
+    per_view_rms_px: dict  # frame id -> RMS
+    edge_width_px: dict    # frame id -> edge width of every detected view (NaN: not measured)
+    rejected_blur: list = field(default_factory=list)
+    rejected_duplicate: list = field(default_factory=list)
+    K_final: list | None = None      # after joint refinement (if any)
+    dist_final: list | None = None
+    # share of the used corners refined by the X-junction fit (None: the fit was not used)
+    xfit_share: float | None = None
+
+
+@dataclass
+class PairReport:
+    a: str
+    b: str
+    n_views: int
+    rms_fixed_px: float | None        # stereo RMS, fixed intrinsics (as cv2.stereoCalibrate)
+    rms_final_px: float | None        # with the final rig (joint refinement / bundle adjustment)
+    baseline_mm: float
+    rotation_deg: float
+    b_from_a_R: list
+    b_from_a_t_mm: list
+    epipolar_rms_px: float | None
+    epipolar_median_px: float | None
+    epipolar_max_px: float | None
+    n_epipolar_points: int
+
+
+@dataclass
+class CalibrationReport:
+    board: dict
+    options: dict
+    n_frames: int
+    n_frames_used: int
+    reference_camera: str
+    method: str
+    rms_px: float | None            # rig-wide final RMS (stereo / bundle adjustment)
+    cameras: list[CameraReport]
+    pairs: list[PairReport]
+    warnings: list[str] = field(default_factory=list)
+
+    def to_dict(self) -> dict:
+        return _plain(asdict(self))
+
+    def to_json(self) -> str:
+        return json.dumps(self.to_dict(), indent=2)
+
+    def camera(self, name: str) -> CameraReport:
+        for c in self.cameras:
+            if c.name == name:
+                return c
+        raise KeyError(name)
+
+    def pair(self, a: str, b: str) -> PairReport:
+        for p in self.pairs:
+            if (p.a, p.b) == (a, b):
+                return p
+        raise KeyError((a, b))
+
+
+def _plain(x):
+    if isinstance(x, dict):
+        return {str(k): _plain(v) for k, v in x.items()}
+    if isinstance(x, list | tuple):
+        return [_plain(v) for v in x]
+    if isinstance(x, np.ndarray):
+        return _plain(x.tolist())
+    if isinstance(x, np.generic):
+        return x.item()
+    if isinstance(x, float) and not math.isfinite(x):
+        return None
+    return x
+
+
+# -- small helpers ------------------------------------------------------------
+
+def _f32(a, d):
+    return np.ascontiguousarray(a, dtype=np.float32).reshape(-1, 1, d)
+
+
+def coverage_share(points_px: Sequence[np.ndarray], size: tuple[int, int],
+                   grid: tuple[int, int] = (8, 6)) -> float:
+    """Share of the ``grid`` (cells across, cells down) cells holding at least one point."""
+    w, h = size
+    gx, gy = grid
+    hit = np.zeros((gy, gx), dtype=bool)
+    for p in points_px:
+        p = np.asarray(p, dtype=np.float64).reshape(-1, 2)
+        ix = np.floor((p[:, 0] + 0.5) / w * gx).astype(int)
+        iy = np.floor((p[:, 1] + 0.5) / h * gy).astype(int)
+        ok = (ix >= 0) & (ix < gx) & (iy >= 0) & (iy < gy)
+        hit[iy[ok], ix[ok]] = True
+    return float(hit.mean())
+
+
+def _xfit_share(dets: Sequence[Detection]) -> float | None:
+    """Share of the corners of ``dets`` refined by the X-junction fit; None if never used."""
+    used = [(d.xfit_share, len(d)) for d in dets if np.isfinite(d.xfit_share)]
+    if not used:
+        return None
+    return float(sum(s * n for s, n in used) / sum(n for _, n in used))
+
+
+def _rms(res: np.ndarray) -> float:
+    """RMS of Euclidean residual lengths; res is (N, 2)."""
+    res = np.asarray(res).reshape(-1, 2)
+    return float(np.sqrt(np.mean(np.sum(res * res, axis=1)))) if len(res) else float("nan")
+
+
+def _project(obj, rvec, tvec, K, dist):
+    p, _ = cv2.projectPoints(np.ascontiguousarray(obj, dtype=np.float64).reshape(-1, 1, 3),
+                             np.asarray(rvec, dtype=np.float64).reshape(3, 1),
+                             np.asarray(tvec, dtype=np.float64).reshape(3, 1), K, dist)
+    return p.reshape(-1, 2)
+
+
+def _mono_flags(options: CalibrationOptions) -> int:
+    return cv2.CALIB_FIX_K3 if options.fix_k3 else 0
+
+
+def _criteria(options: CalibrationOptions):
+    return (cv2.TERM_CRITERIA_COUNT + cv2.TERM_CRITERIA_EPS, int(options.max_iterations), 1e-12)
+
+
+@dataclass
+class _Mono:
+    K: np.ndarray
+    dist: np.ndarray
+    rms: float
+    rvecs: list
+    tvecs: list
+    std: np.ndarray
+    per_view: np.ndarray
+
+
+def calibrate_intrinsics(dets: Sequence[Detection], size: tuple[int, int],
+                         options: CalibrationOptions = CalibrationOptions()) -> _Mono:
+    """``cv2.calibrateCameraExtended`` on the given views (k1 k2 p1 p2 k3)."""
+    obj = [_f32(d.object_points, 3) for d in dets]
+    img = [_f32(d.image_points, 2) for d in dets]
+    rms, K, dist, rv, tv, std_i, _std_e, pve = cv2.calibrateCameraExtended(
+        obj, img, tuple(size), None, None, flags=_mono_flags(options),
+        criteria=_criteria(options))
+    return _Mono(np.asarray(K, np.float64), np.asarray(dist, np.float64).ravel()[:5], float(rms),
+                 [np.asarray(r).ravel() for r in rv], [np.asarray(t).ravel() for t in tv],
+                 np.asarray(std_i).ravel()[:9], np.asarray(pve).ravel())
+
+
+def holdout_error(dets: Sequence[Detection], size: tuple[int, int],
+                  options: CalibrationOptions) -> tuple[float | None, int]:
+    """k-fold hold-out RMS (px) and the number of folds (0 if not run); see module doc."""
+    n = len(dets)
+    k = min(options.holdout_folds, n)
+    if k < 2 or n - math.ceil(n / k) < options.min_views:
+        return None, 0
+    res = []
+    for fold in range(k):
+        test = [d for i, d in enumerate(dets) if i % k == fold]
+        train = [d for i, d in enumerate(dets) if i % k != fold]
+        m = calibrate_intrinsics(train, size, options)
+        for d in test:
+            ok, rv, tv = cv2.solvePnP(_f32(d.object_points, 3), _f32(d.image_points, 2),
+                                      m.K, m.dist, flags=cv2.SOLVEPNP_ITERATIVE)
+            if not ok:
+                continue
+            res.append(_project(d.object_points, rv, tv, m.K, m.dist) - d.image_points)
+    if not res:
+        return None, 0
+    return _rms(np.concatenate(res)), k
+
+
+def _common(a: Detection, b: Detection):
+    ids, ia, ib = np.intersect1d(a.ids, b.ids, return_indices=True)
+    return ids, ia, ib
+
+
+def stereo_pair(da: Sequence[Detection], db: Sequence[Detection], ma: _Mono, mb: _Mono,
+                size: tuple[int, int], options: CalibrationOptions, *, joint: bool = False,
+                guess: tuple[np.ndarray, np.ndarray] | None = None):
+    """``cv2.stereoCalibrateExtended`` on views seen by both cameras (common corner ids).
+
+    Returns (rms, R, T, Ka, dista, Kb, distb) with ``x_b = R x_a + T``.
+    """
+    obj, ia_, ib_ = [], [], []
+    for a, b in zip(da, db):
+        _, ia, ib = _common(a, b)
+        obj.append(_f32(a.object_points[ia], 3))
+        ia_.append(_f32(a.image_points[ia], 2))
+        ib_.append(_f32(b.image_points[ib], 2))
+    if joint:
+        flags = cv2.CALIB_USE_INTRINSIC_GUESS | _mono_flags(options)
+    else:
+        flags = cv2.CALIB_FIX_INTRINSIC
+    R0 = T0 = None
+    if guess is not None:
+        flags |= cv2.CALIB_USE_EXTRINSIC_GUESS
+        R0, T0 = np.asarray(guess[0], np.float64), np.asarray(guess[1], np.float64).reshape(3, 1)
+    out = cv2.stereoCalibrateExtended(
+        obj, ia_, ib_, ma.K.copy(), ma.dist.copy(), mb.K.copy(), mb.dist.copy(), tuple(size),
+        R0, T0, flags=flags, criteria=_criteria(options))
+    rms, Ka, dista, Kb, distb, R, T = out[:7]
+    return (float(rms), np.asarray(R, np.float64), np.asarray(T, np.float64).ravel(),
+            np.asarray(Ka, np.float64), np.asarray(dista, np.float64).ravel()[:5],
+            np.asarray(Kb, np.float64), np.asarray(distb, np.float64).ravel()[:5])
+
+
+def epipolar_errors(ca: Camera, cb: Camera, da: Sequence[Detection],
+                    db: Sequence[Detection]) -> np.ndarray:
+    """Symmetric point-to-epipolar-line distances (px) on undistorted corners."""
+    T = cb.cam_from_world @ ca.cam_from_world.inverse()
+    t = T.t
+    tx = np.array([[0, -t[2], t[1]], [t[2], 0, -t[0]], [-t[1], t[0], 0]])
+    F = np.linalg.inv(cb.K).T @ tx @ T.R @ np.linalg.inv(ca.K)
+    pa, pb = [], []
+    for a, b in zip(da, db):
+        _, ia, ib = _common(a, b)
+        pa.append(a.image_points[ia])
+        pb.append(b.image_points[ib])
+    if not pa or not sum(len(p) for p in pa):
+        return np.zeros(0)
+    ha = np.concatenate([ca.undistort_points(np.concatenate(pa)), np.ones((sum(map(len, pa)), 1))],
+                        axis=1)
+    hb = np.concatenate([cb.undistort_points(np.concatenate(pb)), np.ones((len(ha), 1))], axis=1)
+    lb = ha @ F.T   # epipolar lines in b
+    la = hb @ F     # epipolar lines in a
+    db_ = np.abs(np.sum(lb * hb, axis=1)) / np.hypot(lb[:, 0], lb[:, 1])
+    da_ = np.abs(np.sum(la * ha, axis=1)) / np.hypot(la[:, 0], la[:, 1])
+    e = 0.5 * (da_ + db_)
+    return e[np.isfinite(e)]
+
+
+# -- rig-wide bundle adjustment -----------------------------------------------
+
+def _bundle_adjust(cams: list[Camera], frames: list[int], views, options: CalibrationOptions,
+                   *, refine_intrinsics: bool):
+    """Refine board poses (world_from_board per frame), extrinsics of cameras 1..N-1
+    and, optionally, intrinsics, minimizing the corner reprojection error (px)."""
+    n = len(cams)
+    # board pose per frame: world_from_board, from the first camera that sees it
+    poses = []
+    for f in frames:
+        for ci, c in enumerate(cams):
+            d = views[ci][f]
+            if d is not None:
+                ok, rv, tv = cv2.solvePnP(_f32(d.object_points, 3), _f32(d.image_points, 2),
+                                          c.K, c.dist)
+                cam_from_board = Rigid3.from_rodrigues(rv.ravel(), tv.ravel())
+                poses.append(c.cam_from_world.inverse() @ cam_from_board)
+                break
+    n_in = 0
+    if refine_intrinsics:
+        n_in = 8 if options.fix_k3 else 9
+    obs = [(ci, fi, views[ci][f]) for fi, f in enumerate(frames) for ci in range(n)
+           if views[ci][f] is not None]
+    n_ext = 6 * (n - 1)
+    n_pose = 6 * len(frames)
+
+    def pack():
+        x = [np.concatenate([c.cam_from_world.rvec, c.cam_from_world.t]) for c in cams[1:]]
+        x += [np.concatenate([p.rvec, p.t]) for p in poses]
+        for c in cams[:]:
+            if n_in:
+                v = [c.K[0, 0], c.K[1, 1], c.K[0, 2], c.K[1, 2], *c.dist]
+                x.append(np.asarray(v[:n_in]))
+        return np.concatenate(x)
+
+    def unpack(x):
+        ext = [np.zeros(6)] + [x[6 * i:6 * i + 6] for i in range(n - 1)]
+        ps = [x[n_ext + 6 * i:n_ext + 6 * i + 6] for i in range(len(frames))]
+        Ks, ds = [], []
+        for ci, c in enumerate(cams):
+            if n_in:
+                v = x[n_ext + n_pose + n_in * ci:n_ext + n_pose + n_in * (ci + 1)]
+                K = np.array([[v[0], 0, v[2]], [0, v[1], v[3]], [0, 0, 1.0]])
+                dist = np.zeros(5)
+                dist[:n_in - 4] = v[4:]
+                Ks.append(K)
+                ds.append(dist)
+            else:
+                Ks.append(c.K)
+                ds.append(c.dist)
+        return ext, ps, Ks, ds
+
+    def residuals(x):
+        ext, ps, Ks, ds = unpack(x)
+        out = []
+        for ci, fi, d in obs:
+            rv, tv = cv2.composeRT(ps[fi][:3], ps[fi][3:], ext[ci][:3], ext[ci][3:])[:2]
+            out.append((_project(d.object_points, rv, tv, Ks[ci], ds[ci])
+                        - d.image_points).ravel())
+        return np.concatenate(out)
+
+    n_par = n_ext + n_pose + n_in * n
+
+    def jacobian(x):
+        """Analytic: projectPoints' derivatives chained through composeRT's."""
+        ext, ps, Ks, ds = unpack(x)
+        rows = []
+        for ci, fi, d in obs:
+            c = cv2.composeRT(ps[fi][:3], ps[fi][3:], ext[ci][:3], ext[ci][3:])
+            rv, tv, dr3dr1, dr3dt1, dr3dr2, dr3dt2, dt3dr1, dt3dt1, dt3dr2, dt3dt2 = c
+            _, J = cv2.projectPoints(d.object_points.reshape(-1, 1, 3), rv, tv, Ks[ci], ds[ci])
+            Jr, Jt = J[:, 0:3], J[:, 3:6]
+            block = np.zeros((J.shape[0], n_par))
+            o = n_ext + 6 * fi
+            block[:, o:o + 3] = Jr @ dr3dr1 + Jt @ dt3dr1
+            block[:, o + 3:o + 6] = Jr @ dr3dt1 + Jt @ dt3dt1
+            if ci > 0:
+                o = 6 * (ci - 1)
+                block[:, o:o + 3] = Jr @ dr3dr2 + Jt @ dt3dr2
+                block[:, o + 3:o + 6] = Jr @ dr3dt2 + Jt @ dt3dt2
+            if n_in:
+                o = n_ext + n_pose + n_in * ci
+                block[:, o:o + 2] = J[:, 6:8]      # fx, fy
+                block[:, o + 2:o + 4] = J[:, 8:10]  # cx, cy
+                block[:, o + 4:o + n_in] = J[:, 10:10 + n_in - 4]
+            rows.append(block)
+        return np.concatenate(rows)
+
+    sol = least_squares(residuals, pack(), jac=jacobian, method="lm", x_scale="jac",
+                        max_nfev=options.max_iterations, xtol=1e-10, ftol=1e-12)
+    ext, _ps, Ks, ds = unpack(sol.x)
+    out = []
+    for ci, c in enumerate(cams):
+        pose = c.cam_from_world if ci == 0 else Rigid3.from_rodrigues(ext[ci][:3], ext[ci][3:])
+        out.append(Camera(c.name, c.width, c.height, Ks[ci], ds[ci], pose))
+    return out, _rms(sol.fun.reshape(-1, 2))
+
+
+# -- the pipeline -------------------------------------------------------------
+
+def _reject_duplicates(kept_views: list[list[Detection | None]], sizes, frac: float | None):
+    """Frame indices that are near-duplicates of an earlier kept frame."""
+    n_frames = len(kept_views[0])
+    dup = set()
+    if frac is None:
+        return dup
+    diag = [math.hypot(*s) for s in sizes]
+    kept: list[int] = []
+    for f in range(n_frames):
+        cams_f = [c for c in range(len(kept_views)) if kept_views[c][f] is not None]
+        if not cams_f:
+            continue
+        for g in kept:
+            if not all(kept_views[c][g] is not None for c in cams_f):
+                continue
+            same = True
+            for c in cams_f:
+                a, b = kept_views[c][f], kept_views[c][g]
+                _, ia, ib = _common(a, b)
+                if len(ia) < 0.5 * len(a):
+                    same = False
+                    break
+                shift = np.median(np.linalg.norm(a.image_points[ia] - b.image_points[ib],
+                                                 axis=1))
+                if shift >= frac * diag[c]:
+                    same = False
+                    break
+            if same:
+                dup.add(f)
+                break
+        else:
+            kept.append(f)
+    return dup
+
+
+def harmonize_order(raw: list[list[Detection | None]]) -> int:
+    """Make chessboard corner orders agree across the cameras of each frame (in place).
+
+    A chessboard's grid maps onto itself under a 180-degree turn, so the detector
+    may number the corners from opposite ends in two cameras. Cameras of a rig
+    have similar roll, so the first-to-last corner direction should agree with the
+    first camera that sees the board; a view whose direction points the other way
+    (negative dot product) is reversed. Returns the number of views reversed.
+    """
+    n = 0
+    for f in range(len(raw[0])):
+        ref = None
+        for c in range(len(raw)):
+            d = raw[c][f]
+            if d is None or not d.symmetric:
+                continue
+            v = d.image_points[-1] - d.image_points[0]
+            if ref is None:
+                ref = v
+            elif float(v @ ref) < 0:
+                raw[c][f] = d.reversed()
+                n += 1
+    return n
+
+
+def _rot_deg(R) -> float:
+    return float(np.degrees(np.arccos(np.clip((np.trace(R) - 1) / 2, -1, 1))))
+
+
+def calibrate_rig(views: Mapping[str, Sequence[Detection | None]], *,
+                  board: dict | None = None,
+                  frame_ids: Sequence | None = None,
+                  options: CalibrationOptions = CalibrationOptions()
+                  ) -> tuple[Rig, CalibrationReport]:
+    """Calibrate the cameras of ``views`` (name -> one Detection or None per frame).
+
+    The first camera is the world frame. ``InputError`` (naming the camera) when a
+    camera never sees the board, has fewer than ``min_views`` usable views, or
+    shares too few views with the others to be placed in the rig.
+    """
+    names = list(views)
+    if not names:
+        raise InputError("no cameras given")
+    n_frames = {len(views[c]) for c in names}
+    if len(n_frames) != 1:
+        counts = ", ".join(f"{c}: {len(views[c])}" for c in names)
+        raise InputError(f"cameras have different numbers of frames ({counts})")
+    F = n_frames.pop()
+    fid = list(range(F)) if frame_ids is None else list(frame_ids)
+    if len(fid) != F:
+        raise ValueError("frame_ids: one id per frame expected")
+    raw = [list(views[c]) for c in names]
+    harmonize_order(raw)
+
+    # image sizes and blur
+    sizes, blur = [], []
+    kept = []
+    for ci, c in enumerate(names):
+        ds = [d for d in raw[ci] if d is not None]
+        if not ds:
+            raise InputError(f"board not found in any of the {F} images of camera '{c}'",
+                             field=c)
+        s = {d.image_size for d in ds}
+        if len(s) != 1:
+            raise InputError(f"camera '{c}': images of different sizes {sorted(s)}", field=c)
+        sizes.append(s.pop())
+        lim = options.max_edge_width_px
+        b = {f for f, d in enumerate(raw[ci])
+             if d is not None and lim is not None and d.sharpness_px > lim}
+        blur.append(b)
+        kept.append([None if f in b else d for f, d in enumerate(raw[ci])])
+    dup = _reject_duplicates(kept, sizes, options.duplicate_shift_frac)
+    for ci in range(len(names)):
+        kept[ci] = [None if f in dup else d for f, d in enumerate(kept[ci])]
+
+    # intrinsics
+    monos, creports = [], []
+    for ci, c in enumerate(names):
+        idx = [f for f in range(F) if kept[ci][f] is not None]
+        n_det = sum(d is not None for d in raw[ci])
+        n_dup = sum(raw[ci][f] is not None and f not in blur[ci] for f in dup)
+        if len(idx) < options.min_views:
+            raise InputError(
+                f"camera '{c}': only {len(idx)} usable views, at least {options.min_views} "
+                f"needed (board found in {n_det} of {F} images; rejected {len(blur[ci])} as "
+                f"blurred (edge width > {options.max_edge_width_px} px) and {n_dup} as "
+                f"near-duplicates)", field=c)
+        dets = [kept[ci][f] for f in idx]
+        m = calibrate_intrinsics(dets, sizes[ci], options)
+        ho, k = holdout_error(dets, sizes[ci], options) if options.holdout_folds else (None, 0)
+        monos.append(m)
+        creports.append(CameraReport(
+            name=c, width=sizes[ci][0], height=sizes[ci][1], n_frames=F, n_detected=n_det,
+            n_rejected_blur=len(blur[ci]), n_rejected_duplicate=n_dup, n_used=len(idx),
+            rms_px=m.rms, holdout_rms_px=ho, holdout_folds=k,
+            coverage=coverage_share([d.image_points for d in dets], sizes[ci],
+                                    options.coverage_grid),
+            K=m.K.tolist(), dist=m.dist.tolist(),
+            std=dict(zip(INTRINSIC_NAMES, m.std.tolist())),
+            per_view_rms_px={str(fid[f]): float(e) for f, e in zip(idx, m.per_view)},
+            edge_width_px={str(fid[f]): float(d.sharpness_px)
+                           for f, d in enumerate(raw[ci]) if d is not None},
+            rejected_blur=[fid[f] for f in sorted(blur[ci])],
+            rejected_duplicate=[fid[f] for f in sorted(dup) if raw[ci][f] is not None
+                                and f not in blur[ci]],
+            xfit_share=_xfit_share(dets)))
+
+    cams = [Camera(c, *sizes[ci], monos[ci].K, monos[ci].dist) for ci, c in enumerate(names)]
+    warnings = []
+    for r in creports:
+        if r.coverage < 0.5:
+            warnings.append(f"camera '{r.name}': corners cover only {100 * r.coverage:.0f} % of "
+                            f"the image ({options.coverage_grid[0]}x{options.coverage_grid[1]} "
+                            "grid); distortion is poorly constrained near the edges")
+        if r.xfit_share is not None and r.xfit_share < 0.9:
+            warnings.append(f"camera '{r.name}': the X-junction fit was refused for "
+                            f"{100 * (1 - r.xfit_share):.0f} % of the corners (their detector "
+                            "corners were kept): blurred, low-contrast or saturated board?")
+        if r.holdout_rms_px is not None and r.holdout_rms_px > 2 * r.rms_px + 0.1:
+            warnings.append(f"camera '{r.name}': hold-out RMS {r.holdout_rms_px:.3f} px is much "
+                            f"larger than the fit RMS {r.rms_px:.3f} px (over-fitting: add views)")
+
+    N = len(names)
+    pairs_fixed = {}
+    method = "calibrateCameraExtended"
+    rms_rig = creports[0].rms_px if N == 1 else None
+    if N >= 2:
+        for i in range(N):
+            for j in range(i + 1, N):
+                fr = [f for f in range(F) if kept[i][f] is not None and kept[j][f] is not None
+                      and len(_common(kept[i][f], kept[j][f])[0]) >= 4]
+                if len(fr) < options.min_views:
+                    pairs_fixed[(i, j)] = (fr, None)
+                    continue
+                size = sizes[i]
+                r = stereo_pair([kept[i][f] for f in fr], [kept[j][f] for f in fr],
+                                monos[i], monos[j], size, options)
+                pairs_fixed[(i, j)] = (fr, r)
+        # maximum spanning tree from camera 0
+        placed = {0: Rigid3.identity()}
+        while len(placed) < N:
+            best = None
+            for (i, j), (fr, r) in pairs_fixed.items():
+                if r is None or (i in placed) == (j in placed):
+                    continue
+                if best is None or len(fr) > best[0]:
+                    best = (len(fr), i, j, r)
+            if best is None:
+                missing = [names[k] for k in range(N) if k not in placed]
+                counts = ", ".join(f"{names[i]}-{names[j]}: {len(fr)}"
+                                   for (i, j), (fr, _) in pairs_fixed.items())
+                raise InputError(
+                    f"camera(s) {missing} share fewer than {options.min_views} usable views "
+                    f"with the placed cameras, cannot chain them into the rig (shared views: "
+                    f"{counts})", field=missing[0])
+            _, i, j, r = best
+            j_from_i = Rigid3(r[1], r[2])
+            if i in placed:
+                placed[j] = j_from_i @ placed[i]
+            else:
+                placed[i] = j_from_i.inverse() @ placed[j]
+        cams = [c.with_pose(placed[k]) for k, c in enumerate(cams)]
+        if N == 2:
+            fr, r = pairs_fixed[(0, 1)]
+            method = "stereoCalibrateExtended (fixed intrinsics)"
+            rms_rig = r[0]
+            if options.joint_refinement:
+                rj = stereo_pair([kept[0][f] for f in fr], [kept[1][f] for f in fr],
+                                 monos[0], monos[1], sizes[0], options, joint=True,
+                                 guess=(r[1], r[2]))
+                rms_rig = rj[0]
+                cams = [Camera(names[0], *sizes[0], rj[3], rj[4]),
+                        Camera(names[1], *sizes[1], rj[5], rj[6], Rigid3(rj[1], rj[2]))]
+                method += " + joint refinement of intrinsics and extrinsics"
+        else:
+            frames = [f for f in range(F) if sum(kept[c][f] is not None for c in range(N)) >= 1]
+            cams, rms_rig = _bundle_adjust(cams, frames, kept, options,
+                                           refine_intrinsics=options.joint_refinement)
+            method = ("pairwise stereoCalibrateExtended (fixed intrinsics), chained; bundle "
+                      "adjustment of board poses, extrinsics"
+                      + (" and intrinsics" if options.joint_refinement else ""))
+        for k, c in enumerate(cams):
+            creports[k].K_final = c.K.tolist()
+            creports[k].dist_final = c.dist.tolist()
+
+    rig = Rig(tuple(cams))
+    preports = []
+    for (i, j), (fr, r) in pairs_fixed.items():
+        a, b = cams[i], cams[j]
+        T = rig.b_from_a(a.name, b.name)
+        da = [kept[i][f] for f in fr]
+        db = [kept[j][f] for f in fr]
+        e = epipolar_errors(a, b, da, db) if fr else np.zeros(0)
+        rms_final = None
+        if r is not None and fr:
+            rms_final = _pair_rms(a, b, da, db)
+        preports.append(PairReport(
+            a=a.name, b=b.name, n_views=len(fr), rms_fixed_px=None if r is None else r[0],
+            rms_final_px=rms_final, baseline_mm=rig.baseline_mm(a.name, b.name),
+            rotation_deg=_rot_deg(T.R), b_from_a_R=T.R.tolist(), b_from_a_t_mm=T.t.tolist(),
+            epipolar_rms_px=float(np.sqrt(np.mean(e * e))) if len(e) else None,
+            epipolar_median_px=float(np.median(e)) if len(e) else None,
+            epipolar_max_px=float(e.max()) if len(e) else None, n_epipolar_points=len(e)))
+    used = sum(any(kept[c][f] is not None for c in range(N)) for f in range(F))
+    report = CalibrationReport(
+        board=board or {}, options=_plain(asdict(options)), n_frames=F, n_frames_used=used,
+        reference_camera=names[0], method=method, rms_px=rms_rig, cameras=creports,
+        pairs=preports, warnings=warnings)
+    return rig, report
+
+
+def _pair_rms(a: Camera, b: Camera, da, db) -> float:
+    """Stereo RMS of the final rig on a pair's shared views: each board pose is fitted
+    to both cameras at once (rigid rig), intrinsics and extrinsics held fixed."""
+    b_from_a = b.cam_from_world @ a.cam_from_world.inverse()
+    res = []
+    for x, y in zip(da, db):
+        _, ia, ib = _common(x, y)
+        obj = x.object_points[ia]
+        ok, rv, tv = cv2.solvePnP(_f32(obj, 3), _f32(x.image_points[ia], 2), a.K, a.dist)
+
+        def fun(p, obj=obj, x=x, y=y, ia=ia, ib=ib):
+            ra = _project(obj, p[:3], p[3:], a.K, a.dist) - x.image_points[ia]
+            rvb, tvb = cv2.composeRT(p[:3], p[3:], b_from_a.rvec, b_from_a.t)[:2]
+            rb = _project(obj, rvb, tvb, b.K, b.dist) - y.image_points[ib]
+            return np.concatenate([ra.ravel(), rb.ravel()])
+
+        sol = least_squares(fun, np.concatenate([rv.ravel(), tv.ravel()]), method="lm")
+        res.append(sol.fun.reshape(-1, 2))
+    return _rms(np.concatenate(res))

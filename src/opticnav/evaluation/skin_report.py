@@ -1,0 +1,334 @@
+"""One self-contained HTML report over skin-feature results folders.
+
+``build_report(folders, ...)`` returns the HTML text: the statistics tables
+(``skin.tables.build_tables``) and figures rendered with matplotlib's Agg backend and
+embedded as base64 PNG (no external files, no scripts):
+
+* detections and matches drawn on the images of one pair (needs the capture: the
+  ``capture`` path stored in summary.json, or one given);
+* the triangulation-error histogram of the inliers, per detector;
+* box plots of the inliers' triangulation errors per capture and detector (and of the
+  distances to the ground truth when given);
+* the 3-D point cloud of the first capture, inliers blue and outliers red;
+* the time per stage (bar chart, mean seconds per frame).
+
+``write_report(path, html)`` writes it atomically.
+"""
+
+from __future__ import annotations
+
+import base64
+import html
+import io
+import math
+from collections.abc import Sequence
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+from opticnav.io.atomic import write_text  # noqa: E402
+from opticnav.evaluation.skin_tables import STAT_KEYS, ResultsFolder  # noqa: E402
+
+__all__ = ["build_report", "write_report", "figure_png", "FIGURES"]
+
+FIGURES = ("matches", "histogram", "boxplots", "cloud", "timings")
+DET_COLOURS = {"mser": "#1f77b4", "surf": "#ff7f0e"}
+INLIER_COLOUR = "#1f4fd8"
+OUTLIER_COLOUR = "#d62728"
+
+
+def _colour(det: str, i: int) -> str:
+    return DET_COLOURS.get(det, f"C{i + 2}")
+
+
+def figure_png(fig, *, dpi: int = 100) -> bytes:
+    """PNG bytes of a matplotlib figure (closed afterwards)."""
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=dpi, bbox_inches="tight")
+    plt.close(fig)
+    return buf.getvalue()
+
+
+# -- figures ----------------------------------------------------------------------------------
+
+def fig_histogram(folders: Sequence[ResultsFolder]):
+    fig, ax = plt.subplots(figsize=(7, 4))
+    dets = list(dict.fromkeys(d for f in folders for d in f.features.detector))
+    errs = {d: np.concatenate([f.features.triangulation_error_mm[(f.features.detector == d)
+                                                                 & f.features.inlier]
+                               for f in folders]) for d in dets}
+    allv = np.concatenate(list(errs.values())) if errs else np.zeros(0)
+    allv = allv[np.isfinite(allv)]
+    hi = float(np.percentile(allv, 99)) if allv.size else 1.0
+    bins = np.linspace(0, hi if hi > 0 else 1.0, 41)
+    for i, d in enumerate(dets):
+        v = errs[d][np.isfinite(errs[d])]
+        ax.hist(np.clip(v, 0, bins[-1]), bins=bins, alpha=0.55, color=_colour(d, i),
+                label=f"{d} (n={v.size}, mean {np.mean(v) if v.size else float('nan'):.3f} mm)")
+    ax.set_xlabel("triangulation error of the inliers (mm), last bin: >= 99th percentile")
+    ax.set_ylabel("matches")
+    ax.set_title("Triangulation error per detector")
+    if dets:
+        ax.legend()
+    ax.grid(alpha=0.3)
+    return fig
+
+
+def fig_boxplots(folders: Sequence[ResultsFolder], distances=None):
+    n_rows = 2 if distances is not None else 1
+    fig, axes = plt.subplots(n_rows, 1, figsize=(max(6, 1.6 * len(folders) + 3), 3.6 * n_rows),
+                             squeeze=False)
+    dets = list(dict.fromkeys(d for f in folders for d in f.features.detector))
+    quantities = [("triangulation error (mm)", None)]
+    if distances is not None:
+        quantities.append(("distance to ground truth (mm)", distances))
+    for ax, (label, dist) in zip(axes[:, 0], quantities):
+        data, pos, cols = [], [], []
+        for ci, f in enumerate(folders):
+            for di, d in enumerate(dets):
+                sel = (f.features.detector == d) & f.features.inlier
+                v = f.features.triangulation_error_mm[sel] if dist is None else dist[ci][sel]
+                v = v[np.isfinite(v)]
+                data.append(v if v.size else np.array([np.nan]))
+                pos.append(ci * (len(dets) + 1) + di)
+                cols.append(_colour(d, di))
+        bp = ax.boxplot(data, positions=pos, widths=0.7, showfliers=False, patch_artist=True)
+        for patch, c in zip(bp["boxes"], cols):
+            patch.set_facecolor(c)
+            patch.set_alpha(0.6)
+        ax.set_xticks([ci * (len(dets) + 1) + (len(dets) - 1) / 2 for ci in range(len(folders))])
+        ax.set_xticklabels([f.name for f in folders], rotation=15)
+        ax.set_ylabel(label)
+        ax.grid(alpha=0.3, axis="y")
+        handles = [plt.Rectangle((0, 0), 1, 1, color=_colour(d, i), alpha=0.6)
+                   for i, d in enumerate(dets)]
+        ax.legend(handles, dets, loc="upper right")
+    axes[0, 0].set_title("Inliers per capture and detector (boxes: quartiles, whiskers: 1.5 IQR)")
+    fig.tight_layout()
+    return fig
+
+
+def fig_cloud(folder: ResultsFolder):
+    """3-D scatter of the triangulated points: inliers blue, outliers red (points far
+    outside the inliers' extent are left out of the view and counted in the legend)."""
+    ft = folder.features
+    fig = plt.figure(figsize=(8, 6.5))
+    ax = fig.add_subplot(projection="3d", computed_zorder=False)
+    lo = hi = None
+    if len(ft):
+        inl = ft.xyz_mm[ft.inlier] if ft.inlier.any() else ft.xyz_mm
+        lo, hi = np.percentile(inl, 0.5, axis=0), np.percentile(inl, 99.5, axis=0)
+        pad = 0.15 * (hi - lo) + 1.0
+        lo, hi = lo - pad, hi + pad
+    for sel, c, lab, size in ((~ft.inlier, OUTLIER_COLOUR, "outlier", 6),
+                              (ft.inlier, INLIER_COLOUR, "inlier", 3)):
+        p = ft.xyz_mm[sel]
+        shown = p if lo is None else p[np.all((p >= lo) & (p <= hi), axis=1)]
+        hidden = len(p) - len(shown)
+        label = f"{lab} ({len(p)}" + (f", {hidden} outside the view)" if hidden else ")")
+        ax.scatter(shown[:, 0], shown[:, 1], shown[:, 2], s=size, c=c, label=label,
+                   depthshade=False, alpha=0.8)
+    ax.set_xlabel("x (mm)")
+    ax.set_ylabel("y (mm)")
+    ax.set_zlabel("z (mm)")
+    if lo is not None:
+        ax.set_xlim(lo[0], hi[0])
+        ax.set_ylim(lo[1], hi[1])
+        ax.set_zlim(hi[2], lo[2])  # z (depth) grows away from the cameras: camera side up
+        ax.set_box_aspect((hi[0] - lo[0], hi[1] - lo[1], max(hi[2] - lo[2], 0.3 * (hi[0] - lo[0]))))
+    ax.view_init(elev=25, azim=-60)
+    ax.set_title(f"{folder.name}: triangulated skin features (all frames, pairs, detectors)",
+                 pad=12)
+    ax.legend(loc="upper left")
+    return fig
+
+
+def fig_timings(timings: Sequence[dict]):
+    stages = list(dict.fromkeys(k for t in timings for k in t["stages_s"]))
+    fig, ax = plt.subplots(figsize=(max(6, 0.9 * len(stages) + 3), 4))
+    w = 0.8 / max(1, len(timings))
+    x = np.arange(len(stages))
+    for i, t in enumerate(timings):
+        v = [t["stages_s"].get(s, np.nan) for s in stages]
+        bars = ax.bar(x + (i - (len(timings) - 1) / 2) * w, v, width=w,
+                      label=f"{t['capture']} ({t['per_frame_s']:.2f} s/frame)")
+        ax.bar_label(bars, fmt="%.2f", fontsize=7)
+    ax.set_xticks(x)
+    ax.set_xticklabels(stages, rotation=20)
+    ax.set_ylabel("mean time per frame (s)")
+    ax.set_title("Time per stage")
+    ax.legend()
+    ax.grid(alpha=0.3, axis="y")
+    return fig
+
+
+def fig_matches(folder: ResultsFolder, images: dict, pair: str, frame: int, *,
+                max_lines: int = 150, rng_seed: int = 0):
+    """The pair's raw images side by side with the frame's features and match lines."""
+    a, b = pair.split("|")
+    ia, ib = images[a], images[b]
+    h = max(ia.shape[0], ib.shape[0])
+    canvas = np.zeros((h, ia.shape[1] + ib.shape[1]), np.uint8)
+    canvas[:ia.shape[0], :ia.shape[1]] = ia
+    canvas[:ib.shape[0], ia.shape[1]:] = ib
+    ft = folder.features
+    sel = (ft.frame == frame) & (ft.pair == pair)
+    fig, ax = plt.subplots(figsize=(12, 12 * h / canvas.shape[1] + 0.6))
+    ax.imshow(canvas, cmap="gray", vmin=0, vmax=255, interpolation="antialiased")
+    off = ia.shape[1]
+    dets = list(dict.fromkeys(ft.detector[sel]))
+    rng = np.random.default_rng(rng_seed)
+    for i, d in enumerate(dets):
+        s = np.flatnonzero(sel & (ft.detector == d))
+        c = _colour(d, i)
+        ax.scatter(ft.px_a[s, 0], ft.px_a[s, 1], s=10, facecolors="none", edgecolors=c,
+                   linewidths=0.8, label=f"{d}: {len(s)} matches")
+        ax.scatter(ft.px_b[s, 0] + off, ft.px_b[s, 1], s=10, facecolors="none", edgecolors=c,
+                   linewidths=0.8)
+        show = rng.permutation(s)[:max_lines // max(1, len(dets))]
+        for k in show:
+            col = c if ft.inlier[k] else OUTLIER_COLOUR
+            ax.plot([ft.px_a[k, 0], ft.px_b[k, 0] + off], [ft.px_a[k, 1], ft.px_b[k, 1]],
+                    color=col, lw=0.5, alpha=0.7)
+    ax.set_axis_off()
+    ax.set_title(f"{folder.name}, frame {frame}, pair {pair} (left {a}, right {b}): matched "
+                 f"features; lines: a sample of matches (red: outliers)")
+    if dets:
+        ax.legend(loc="lower right", fontsize=9)
+    return fig
+
+
+# -- HTML ---------------------------------------------------------------------------------------
+
+_CSS = """
+body{font-family:system-ui,Segoe UI,Helvetica,Arial,sans-serif;margin:24px;color:#222}
+h1{font-size:22px}h2{font-size:18px;margin-top:28px;border-bottom:1px solid #ccc}
+table{border-collapse:collapse;font-size:12px;margin:8px 0}
+th,td{border:1px solid #ccc;padding:3px 6px;text-align:right}
+th{background:#f0f0f0}td.l,th.l{text-align:left}
+img{max-width:100%;border:1px solid #ddd;margin:6px 0}
+.note{color:#666;font-size:12px}
+"""
+
+
+def _f(v, digits: int = 4) -> str:
+    if isinstance(v, bool):
+        return str(v)
+    if isinstance(v, int):
+        return str(v)
+    try:
+        x = float(v)
+    except (TypeError, ValueError):
+        return html.escape(str(v))
+    return "&ndash;" if not math.isfinite(x) else f"{x:.{digits}f}"
+
+
+def _stats_table(rows: Sequence[dict], quantity: str, title: str) -> str:
+    head = ["capture", "region", "detector", *STAT_KEYS, "matches", "inliers", "discarded",
+            "area cm²", "features/cm²"]
+    out = [f"<h3>{html.escape(title)}</h3><table><tr>"]
+    out += [f"<th class='l'>{h}</th>" if i < 3 else f"<th>{h}</th>" for i, h in enumerate(head)]
+    out.append("</tr>")
+    for r in rows:
+        s = r.get(quantity)
+        if s is None:
+            continue
+        cells = [f"<td class='l'>{html.escape(str(r[k]))}</td>"
+                 for k in ("capture", "region", "detector")]
+        cells += [f"<td>{_f(s[k])}</td>" for k in STAT_KEYS]
+        cells += [f"<td>{r['n_matches']}</td>", f"<td>{r['n_inliers']}</td>",
+                  f"<td>{_f(r['discarded_ratio'], 3)}</td>", f"<td>{_f(r['area_cm2'], 1)}</td>",
+                  f"<td>{_f(r['features_per_cm2'], 3)}</td>"]
+        out.append("<tr>" + "".join(cells) + "</tr>")
+    out.append("</table>")
+    return "".join(out)
+
+
+def _tests_table(tests: Sequence[dict]) -> str:
+    if not tests:
+        return "<p class='note'>No MSER vs SURF test (needs both detectors).</p>"
+    out = ["<table><tr><th class='l'>capture</th><th class='l'>quantity</th><th>Welch t</th>"
+           "<th>df</th><th>p</th><th>F</th><th>df</th><th>p</th><th class='l'>significant "
+           "(means / variances)</th></tr>"]
+    for t in tests:
+        if "error" in t:
+            out.append(f"<tr><td class='l'>{html.escape(t['capture'])}</td><td class='l'>"
+                       f"{html.escape(t['quantity'])}</td><td colspan='7' class='l'>"
+                       f"{html.escape(t['error'])}</td></tr>")
+            continue
+        w, f = t["welch_t"], t["f_test"]
+        out.append(f"<tr><td class='l'>{html.escape(t['capture'])}</td><td class='l'>"
+                   f"{html.escape(t['quantity'])}</td><td>{_f(w['statistic'], 3)}</td>"
+                   f"<td>{_f(w['df'][0], 1)}</td><td>{_f(w['p_value'], 4)}</td>"
+                   f"<td>{_f(f['statistic'], 3)}</td><td>{int(f['df'][0])}, {int(f['df'][1])}"
+                   f"</td><td>{_f(f['p_value'], 4)}</td><td class='l'>{w['significant']} / "
+                   f"{f['significant']}</td></tr>")
+    out.append("</table>")
+    return "".join(out)
+
+
+def _timings_table(timings: Sequence[dict]) -> str:
+    stages = list(dict.fromkeys(k for t in timings for k in t["stages_s"]))
+    out = ["<table><tr><th class='l'>capture</th><th>frames</th>"]
+    out += [f"<th>{html.escape(s)}</th>" for s in stages]
+    out.append("<th>per frame</th></tr>")
+    for t in timings:
+        out.append(f"<tr><td class='l'>{html.escape(t['capture'])}</td><td>{t['n_frames']}</td>"
+                   + "".join(f"<td>{_f(t['stages_s'].get(s), 3)}</td>" for s in stages)
+                   + f"<td>{_f(t['per_frame_s'], 3)}</td></tr>")
+    out.append("</table>")
+    return "".join(out)
+
+
+def _img(png: bytes, alt: str) -> str:
+    return (f"<img alt='{html.escape(alt)}' src='data:image/png;base64,"
+            f"{base64.b64encode(png).decode('ascii')}'>")
+
+
+def build_report(folders: Sequence[ResultsFolder], tables: dict, *, images=None,
+                 pair: str | None = None, frame: int | None = None, distances=None,
+                 title: str = "opticnav skin-feature report", notes: Sequence[str] = ()) -> str:
+    """The report's HTML text. ``images``: {camera: raw grey image} of ``frame`` for the
+    detections figure (None: left out, with a note); ``distances``: per folder, the (N,)
+    distances to the ground truth (for the box plots)."""
+    parts = [f"<!DOCTYPE html><html><head><meta charset='utf-8'><title>{html.escape(title)}"
+             f"</title><style>{_CSS}</style></head><body><h1>{html.escape(title)}</h1>"]
+    parts.append("<p class='note'>Results: " + ", ".join(
+        f"{html.escape(f.name)} ({html.escape(str(f.path))})" for f in folders) + "</p>")
+    for n in notes:
+        parts.append(f"<p class='note'>{html.escape(n)}</p>")
+    parts.append("<h2>Statistics</h2>")
+    parts.append(_stats_table([*tables["rows"], *tables["totals"]], "triangulation_error_mm",
+                              "Triangulation error of the inliers (mm)"))
+    if tables.get("has_gt"):
+        parts.append(_stats_table([*tables["rows"], *tables["totals"]], "distance_to_gt_mm",
+                                  f"Distance of the inliers to the ground truth (mm, gate "
+                                  f"{tables['max_gate_mm']:g} mm)"))
+    parts.append(f"<h3>MSER vs SURF (alpha {tables['alpha']:g})</h3>")
+    parts.append(_tests_table(tables["tests"]))
+    parts.append("<h3>Time per stage (mean s per frame)</h3>")
+    parts.append(_timings_table(tables["timings"]))
+    parts.append("<h2>Figures</h2>")
+    if images is not None and pair is not None and frame is not None:
+        parts.append(_img(figure_png(fig_matches(folders[0], images, pair, frame)),
+                          "detections and matches"))
+    else:
+        parts.append("<p class='note'>Detections on the images: the capture was not found "
+                     "(pass --capture).</p>")
+    parts.append(_img(figure_png(fig_histogram(folders)), "triangulation error histogram"))
+    parts.append(_img(figure_png(fig_boxplots(folders, distances)), "box plots per capture"))
+    parts.append(_img(figure_png(fig_cloud(folders[0])), "3-D point cloud"))
+    if any(t["stages_s"] for t in tables["timings"]):
+        parts.append(_img(figure_png(fig_timings(tables["timings"])), "time per stage"))
+    parts.append("</body></html>\n")
+    return "".join(parts)
+
+
+def write_report(path: str | Path, text: str) -> None:
+    """Write the HTML atomically."""
+    write_text(path, text)

@@ -1,0 +1,101 @@
+"""Acceptance of the stereo-webcam method end to end, on a full-size phantom.
+
+One 1920x1080 stereo phantom (seed 515, never used for tuning): 20 checkerboard views,
+then the 30 mm marker at 600 mm on the XY-platform square with its diagonals (20 mm/s,
+10 ms exposure: 0.2 mm of motion blur), sampled at 1 fps so that frames fall on the four
+corners. opticnav calibrates the rig from the checkerboard views, tracks the marker with
+that calibration, and the poses are compared with the truth with no alignment.
+Criteria: focal error <= 0.2 %, principal point <= 1 px, baseline <= 0.2 mm; position
+RMSE <= 0.15 mm; rotation error median <= 0.3 deg; the marker found in >= 99 % of frames.
+
+The calibration alone is also checked on two more seeds (4242, 9001, never used for
+tuning): the calibrated rig must triangulate exact projections of points over
+160 x 120 mm at 550-650 mm within 0.10 mm RMS (``rig_triangulation_error``), which
+leaves the tracker its share of the 0.15 mm.
+"""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from opticnav.cli.main import main
+from opticnav.geometry.rig import load_rig
+from opticnav.evaluation.poses import evaluate, read_poses, rig_triangulation_error
+
+pytestmark = pytest.mark.slow
+
+
+@pytest.fixture(scope="module")
+def run(tmp_path_factory):
+    root = tmp_path_factory.mktemp("markers_acceptance")
+    ph, res = root / "ph", root / "res"
+    assert main(["phantom", "markers", str(ph), "--seed", "515", "--marker-mm", "30",
+                 "--distance-mm", "600", "--trajectory", "square", "--fps", "1",
+                 "--frames", "36", "--exposure-ms", "10", "--calib-views", "20",
+                 "--workers", "2"]) == 0
+    assert main(["calibrate", "--board", "chessboard:9x6:25", str(ph / "calib"),
+                 "--out", str(res / "rig.yaml"), "--quiet"]) == 0
+    assert main(["markers", str(ph / "capture"), "--rig", str(res / "rig.yaml"),
+                 "--dictionary", "DICT_4X4_50", "--marker-length-mm", "30",
+                 "--out", str(res), "--no-progress"]) == 0
+    return ph, res
+
+
+def test_calibration_meets_the_criteria(run):
+    ph, res = run
+    est, true = load_rig(res / "rig.yaml"), load_rig(ph / "gt" / "rig_true.yaml")
+    for c in true.cameras:
+        e = est[c.name]
+        assert np.abs(e.K[[0, 1], [0, 1]] / c.K[[0, 1], [0, 1]] - 1).max() <= 0.002, c.name
+        assert np.abs(e.K[:2, 2] - c.K[:2, 2]).max() <= 1.0, c.name
+    assert abs(est.baseline_mm("left", "right") - true.baseline_mm("left", "right")) <= 0.2
+    report = json.loads((res / "calibration_report.json").read_text())
+    assert report  # the diagnostics were written beside the rig
+
+
+def test_tracking_with_opticnav_calibration_meets_the_criteria(run):
+    ph, res = run
+    [r] = evaluate(read_poses(res / "poses.csv"), read_poses(ph / "gt" / "poses.csv"),
+                   xy_platform=True)
+    assert r.detection_rate >= 0.99
+    assert r.error_mm["rms"] <= 0.15, r.error_mm  # no alignment
+    assert r.rotation_error_deg["median"] <= 0.3, r.rotation_error_deg
+    # the thesis' XY-platform method on the same poses
+    assert r.homography_error_mm["rms"] <= 0.15, r.homography_error_mm
+
+
+def _points_600():
+    x, y, z = np.meshgrid(np.linspace(-80, 80, 9), np.linspace(-60, 60, 7), [550, 600, 650])
+    return np.column_stack([x.ravel(), y.ravel(), z.ravel()])
+
+
+def _assert_rig_triangulates(est, true):
+    e = rig_triangulation_error(est, true, _points_600(), a="left", b="right")
+    assert np.isfinite(e).all()
+    assert np.sqrt(np.mean(e ** 2)) <= 0.10, (np.sqrt(np.mean(e ** 2)), e.max())
+
+
+def test_calibrated_rig_triangulates_within_target(run):
+    ph, res = run
+    _assert_rig_triangulates(load_rig(res / "rig.yaml"), load_rig(ph / "gt" / "rig_true.yaml"))
+
+
+@pytest.mark.parametrize("seed", [4242, 9001])
+def test_calibration_on_more_seeds(tmp_path, seed):
+    ph, out = tmp_path / "ph", tmp_path / "rig.yaml"
+    assert main(["phantom", "markers", str(ph), "--seed", str(seed), "--frames", "1",
+                 "--calib-views", "20", "--workers", "2"]) == 0
+    assert main(["calibrate", "--board", "chessboard:9x6:25", str(ph / "calib"),
+                 "--out", str(out), "--quiet"]) == 0
+    est, true = load_rig(out), load_rig(ph / "gt" / "rig_true.yaml")
+    for c in true.cameras:
+        e = est[c.name]
+        assert np.abs(e.K[[0, 1], [0, 1]] / c.K[[0, 1], [0, 1]] - 1).max() <= 0.002, c.name
+        assert np.abs(e.K[:2, 2] - c.K[:2, 2]).max() <= 1.0, c.name
+    assert abs(est.baseline_mm("left", "right") - true.baseline_mm("left", "right")) <= 0.2
+    report = json.loads(out.with_name("calibration_report.json").read_text())
+    assert all(c["xfit_share"] == 1.0 for c in report["cameras"])
+    _assert_rig_triangulates(est, true)
