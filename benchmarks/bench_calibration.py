@@ -31,11 +31,12 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from opticnav.calib.boards import ChessboardSpec
+from opticnav.calib.calibration import CalibrationOptions, calibrate_rig
+from opticnav.calib.detection import detect_chessboard
+from opticnav.evaluation.poses import rig_triangulation_error
 from opticnav.geometry.rig import load_rig
 from opticnav.geometry.rigid import Rigid3
-from opticnav.calib.boards import ChessboardSpec, detect_chessboard
-from opticnav.calib.calibration import CalibrationOptions, calibrate_rig
-from opticnav.evaluation.poses import rig_triangulation_error
 from opticnav.phantom.markers import make_markers_phantom
 
 SPEC = ChessboardSpec(9, 6, 25.0)

@@ -9,15 +9,15 @@ import numpy as np
 import pytest
 
 from _data import SHARED_DATA
-from opticnav.errors import InputError
 from opticnav.calib.boards import (
     CharucoSpec,
     ChessboardSpec,
     board_from_json,
-    detect_board,
     load_board_json,
     parse_board_spec,
 )
+from opticnav.calib.detection import detect_board
+from opticnav.errors import InputError
 
 DATA = SHARED_DATA
 CHARUCO = DATA / "opencv_aruco_charuco_tutorial"

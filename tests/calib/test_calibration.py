@@ -11,18 +11,19 @@ import numpy as np
 import pytest
 
 from _data import SHARED_DATA
+from opticnav.calib.boards import ChessboardSpec, parse_board_spec
+from opticnav.calib.calibration import (
+    CalibrationOptions,
+    calibrate_rig,
+    coverage_share,
+)
+from opticnav.calib.detection import Detection, detect_board
 from opticnav.cli.main import build_parser, main
 from opticnav.errors import InputError
 from opticnav.geometry.camera import Camera
 from opticnav.geometry.rig import Rig, load_rig
 from opticnav.geometry.rigid import Rigid3
 from opticnav.geometry.rotation import matrix_from_rodrigues
-from opticnav.calib.boards import ChessboardSpec, Detection, detect_board, parse_board_spec
-from opticnav.calib.calibration import (
-    CalibrationOptions,
-    calibrate_rig,
-    coverage_share,
-)
 
 DATA = SHARED_DATA
 STEREO = DATA / "opencv_stereo_chessboard_9x6"

@@ -9,10 +9,11 @@ import numpy as np
 import pytest
 from scipy.special import erf
 
+from opticnav.calib.boards import ChessboardSpec
+from opticnav.calib.detection import detect_chessboard
+from opticnav.calib.xcorner import XCornerFit, XCornerOptions, refine_xcorners
 from opticnav.geometry.camera import Camera
 from opticnav.geometry.rigid import Rigid3
-from opticnav.calib.boards import ChessboardSpec, detect_chessboard
-from opticnav.calib.xcorner import XCornerFit, XCornerOptions, refine_xcorners
 from opticnav.phantom.checkerboard import Chessboard
 from opticnav.phantom.render import SensorOptions, render_radiance, sensor
 

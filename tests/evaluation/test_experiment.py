@@ -15,15 +15,15 @@ import numpy as np
 import pytest
 
 from opticnav.cli.main import main
-from opticnav.evaluation.poses import evaluate, read_poses
-from opticnav.evaluation.experiment.runner import (
+from opticnav.evaluation.experiment.colour import colour_bounds
+from opticnav.evaluation.experiment.spec import (
     NA,
     THESIS,
     ExperimentOptions,
-    colour_bounds,
     plan_renders,
     plan_tracks,
 )
+from opticnav.evaluation.poses import evaluate, read_poses
 
 TINY = ["--quick", "--sizes", "30", "--distances", "600", "--trajectories", "square",
         "--colour-spaces", "rgb", "--refinements", "subpix", "--render-scale", "0.25",

@@ -7,8 +7,13 @@ import json
 import numpy as np
 import pytest
 
-from opticnav.evaluation.fiducial_compare import CompareOptions, compare, read_estimates, read_ground_truth
 from opticnav.cli.main import main
+from opticnav.evaluation.fiducial_compare import (
+    CompareOptions,
+    compare,
+    read_estimates,
+    read_ground_truth,
+)
 from opticnav.io.atomic import write_csv, write_text
 
 EST_HEADER = ("frame", "pair", "marker", "x_mm", "y_mm", "z_mm", "triangulation_error_mm")

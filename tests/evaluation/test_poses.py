@@ -3,11 +3,6 @@ import pytest
 
 from opticnav.cli.main import main
 from opticnav.errors import InputError
-from opticnav.geometry.camera import Camera
-from opticnav.geometry.rig import Rig
-from opticnav.geometry.rigid import Rigid3
-from opticnav.geometry.rotation import matrix_from_rodrigues, rodrigues_from_matrix
-from opticnav.io.atomic import write_csv
 from opticnav.evaluation.poses import (
     PoseTrack,
     evaluate_marker,
@@ -16,6 +11,11 @@ from opticnav.evaluation.poses import (
     rig_triangulation_error,
     square_corner_frames,
 )
+from opticnav.geometry.camera import Camera
+from opticnav.geometry.rig import Rig
+from opticnav.geometry.rigid import Rigid3
+from opticnav.geometry.rotation import matrix_from_rodrigues, rodrigues_from_matrix
+from opticnav.io.atomic import write_csv
 
 HEADER = ["frame", "marker_id", "x_mm", "y_mm", "z_mm", "rx", "ry", "rz",
           "triangulation_error_mm", "cameras"]

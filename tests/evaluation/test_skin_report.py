@@ -10,13 +10,18 @@ import numpy as np
 import pytest
 
 from opticnav.cli.main import main
+from opticnav.evaluation.skin_report import fig_cloud, figure_png
+from opticnav.evaluation.skin_tables import (
+    TableOptions,
+    build_tables,
+    load_results,
+    read_gt_features,
+)
 from opticnav.geometry.camera import Camera
 from opticnav.geometry.rig import Rig, save_rig
 from opticnav.geometry.rigid import Rigid3
 from opticnav.io.atomic import write_csv, write_image, write_json
-from opticnav.evaluation.skin_report import fig_cloud, figure_png
 from opticnav.skin.results_io import FEATURES_COLUMNS
-from opticnav.evaluation.skin_tables import TableOptions, build_tables, load_results, read_gt_features
 
 
 def _features(rng, n_per=(60, 40), region=False, frame=0):

@@ -16,8 +16,8 @@ from opticnav.cli.main import main
 from opticnav.geometry.camera import Camera
 from opticnav.geometry.rig import Rig, save_rig
 from opticnav.geometry.rigid import Rigid3
-from opticnav.markers.aruco import render_marker_image
 from opticnav.live.tracker import LiveTracker
+from opticnav.markers.aruco import render_marker_image
 from opticnav.markers.rigid_body import load_sksurgery_tag_geometry
 from opticnav.markers.tracking import TrackingOptions, marker_model_mm
 

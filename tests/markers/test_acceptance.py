@@ -22,8 +22,8 @@ import numpy as np
 import pytest
 
 from opticnav.cli.main import main
-from opticnav.geometry.rig import load_rig
 from opticnav.evaluation.poses import evaluate, read_poses, rig_triangulation_error
+from opticnav.geometry.rig import load_rig
 
 pytestmark = pytest.mark.slow
 

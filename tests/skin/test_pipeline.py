@@ -8,11 +8,11 @@ import numpy as np
 import pytest
 
 from opticnav.errors import InputError
+from opticnav.evaluation.skin_summary import summarize
 from opticnav.geometry.robust import Plane
 from opticnav.phantom.skin import SkinPhantomOptions, make_rig
 from opticnav.skin.pipeline import SkinOptions, facing_pairs, process_frame, skin_area
 from opticnav.skin.results_io import FEATURES_COLUMNS, read_features, write_features
-from opticnav.evaluation.skin_summary import summarize
 
 
 @pytest.fixture(scope="module")

@@ -54,20 +54,20 @@ OpenCV's calibration functions return them.
 
 from __future__ import annotations
 
-import json
 import math
 from collections.abc import Mapping, Sequence
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass
 
 import cv2
 import numpy as np
 from scipy.optimize import least_squares
 
+from opticnav.calib.detection import Detection
+from opticnav.calib.report import CalibrationReport, CameraReport, PairReport, plain_json
 from opticnav.errors import InputError
 from opticnav.geometry.camera import Camera
 from opticnav.geometry.rig import Rig
 from opticnav.geometry.rigid import Rigid3
-from opticnav.calib.boards import Detection
 
 INTRINSIC_NAMES = ("fx", "fy", "cx", "cy", "k1", "k2", "p1", "p2", "k3")
 
@@ -101,98 +101,6 @@ class CalibrationOptions:
             raise ValueError("CalibrationOptions.holdout_folds: 0 (off) or an integer >= 2")
         if int(self.max_iterations) != self.max_iterations or self.max_iterations < 1:
             raise ValueError("CalibrationOptions.max_iterations: must be a positive integer")
-
-
-# -- report -------------------------------------------------------------------
-
-@dataclass
-class CameraReport:
-    name: str
-    width: int
-    height: int
-    n_frames: int
-    n_detected: int
-    n_rejected_blur: int
-    n_rejected_duplicate: int
-    n_used: int
-    rms_px: float
-    holdout_rms_px: float | None
-    holdout_folds: int
-    coverage: float
-    K: list
-    dist: list
-    std: dict              # INTRINSIC_NAMES -> standard deviation
-    per_view_rms_px: dict  # frame id -> RMS
-    edge_width_px: dict    # frame id -> edge width of every detected view (NaN: not measured)
-    rejected_blur: list = field(default_factory=list)
-    rejected_duplicate: list = field(default_factory=list)
-    K_final: list | None = None      # after joint refinement (if any)
-    dist_final: list | None = None
-    # share of the used corners refined by the X-junction fit (None: the fit was not used)
-    xfit_share: float | None = None
-
-
-@dataclass
-class PairReport:
-    a: str
-    b: str
-    n_views: int
-    rms_fixed_px: float | None        # stereo RMS, fixed intrinsics (as cv2.stereoCalibrate)
-    rms_final_px: float | None        # with the final rig (joint refinement / bundle adjustment)
-    baseline_mm: float
-    rotation_deg: float
-    b_from_a_R: list
-    b_from_a_t_mm: list
-    epipolar_rms_px: float | None
-    epipolar_median_px: float | None
-    epipolar_max_px: float | None
-    n_epipolar_points: int
-
-
-@dataclass
-class CalibrationReport:
-    board: dict
-    options: dict
-    n_frames: int
-    n_frames_used: int
-    reference_camera: str
-    method: str
-    rms_px: float | None            # rig-wide final RMS (stereo / bundle adjustment)
-    cameras: list[CameraReport]
-    pairs: list[PairReport]
-    warnings: list[str] = field(default_factory=list)
-
-    def to_dict(self) -> dict:
-        return _plain(asdict(self))
-
-    def to_json(self) -> str:
-        return json.dumps(self.to_dict(), indent=2)
-
-    def camera(self, name: str) -> CameraReport:
-        for c in self.cameras:
-            if c.name == name:
-                return c
-        raise KeyError(name)
-
-    def pair(self, a: str, b: str) -> PairReport:
-        for p in self.pairs:
-            if (p.a, p.b) == (a, b):
-                return p
-        raise KeyError((a, b))
-
-
-def _plain(x):
-    if isinstance(x, dict):
-        return {str(k): _plain(v) for k, v in x.items()}
-    if isinstance(x, list | tuple):
-        return [_plain(v) for v in x]
-    if isinstance(x, np.ndarray):
-        return _plain(x.tolist())
-    if isinstance(x, np.generic):
-        return x.item()
-    if isinstance(x, float) and not math.isfinite(x):
-        return None
-    return x
 
 
 # -- small helpers ------------------------------------------------------------
@@ -692,7 +600,7 @@ def calibrate_rig(views: Mapping[str, Sequence[Detection | None]], *,
             epipolar_max_px=float(e.max()) if len(e) else None, n_epipolar_points=len(e)))
     used = sum(any(kept[c][f] is not None for c in range(N)) for f in range(F))
     report = CalibrationReport(
-        board=board or {}, options=_plain(asdict(options)), n_frames=F, n_frames_used=used,
+        board=board or {}, options=plain_json(asdict(options)), n_frames=F, n_frames_used=used,
         reference_camera=names[0], method=method, rms_px=rms_rig, cameras=creports,
         pairs=preports, warnings=warnings)
     return rig, report

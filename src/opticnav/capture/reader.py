@@ -607,6 +607,26 @@ class SourceSet:
                 cap.release()
 
 
+def check_video_counts(sources: Mapping[str, str]) -> None:
+    """Video files of different frame counts are an error (live cameras are not checked)."""
+    counts = {}
+    for name, src in sources.items():
+        if src.strip().isdigit() or "://" in src:
+            continue
+        cap = cv2.VideoCapture(src)
+        try:
+            if not cap.isOpened():
+                raise InputError(f"cannot open video for camera {name!r}", path=src)
+            n = int(cap.get(cv2.CAP_PROP_FRAME_COUNT))
+            counts[name] = n if n > 0 else _count_by_grabbing(cap)
+        finally:
+            cap.release()
+    if len(set(counts.values())) > 1:
+        desc = ", ".join(f"{k} has {v}" for k, v in counts.items())
+        raise InputError(f"frame count mismatch between the cameras' videos: {desc} frames",
+                         field="camera")
+
+
 def open_sources(specs: Mapping[str, int | str | Path], **kwargs) -> SourceSet:
     """``{"left": "0", "right": "video.mp4"}`` -> a ``SourceSet`` (nothing opened yet).
 
@@ -618,3 +638,30 @@ def open_sources(specs: Mapping[str, int | str | Path], **kwargs) -> SourceSet:
 def iter_camera_sources(specs: Mapping[str, int | str | Path], **kwargs) -> Iterator[SourceFrame]:
     """Generator over ``open_sources(specs, **kwargs)``."""
     yield from open_sources(specs, **kwargs)
+
+
+def open_frame_stream(*, rig: Rig, capture: str | Path | None = None,
+                      sources: Mapping[str, str] | None = None, colour: bool = False,
+                      max_frames: int | None = None,
+                      ) -> tuple[int | None, Iterator[tuple[int, dict[str, np.ndarray]]]]:
+    """(frame count or None for live sources, iterator of (index, images)) from a capture
+    folder or from one source per rig camera (``{name: camera index, URL or video}``)."""
+    if sources is not None:
+        missing = [n for n in rig.names if n not in sources]
+        if missing:
+            raise InputError(f"no --camera for rig camera(s) {', '.join(missing)}",
+                             field="camera")
+        check_video_counts(sources)
+        sset = open_sources(sources, colour=colour, max_frames=max_frames, rig=rig)
+        return max_frames, ((sf.index, sf.images) for sf in sset)
+    if capture is None:
+        raise InputError("give a CAPTURE folder or --camera NAME=SOURCE for every rig camera")
+    cap = open_capture(capture, rig=rig)
+    n = len(cap) if max_frames is None else min(len(cap), max_frames)
+
+    def gen():
+        for i, fr in enumerate(cap.frames(colour=colour)):
+            if i >= n:
+                return
+            yield fr.index, fr.images
+    return n, gen()

@@ -24,28 +24,14 @@ Chessboard corners are refined by a fit of the blurred X-junction model
 from __future__ import annotations
 
 import glob
-import sys
 from pathlib import Path
 
-import cv2
-import numpy as np
-
+from opticnav.calib.boards import load_board_json, parse_board_spec
+from opticnav.calib.detection import CHESSBOARD_METHODS, CORNER_REFINEMENTS
 from opticnav.errors import InputError
 from opticnav.geometry.camera import NAME_RE
-from opticnav.geometry.rig import Rig, save_rig
-from opticnav.io.atomic import write_json
-from opticnav.calib.boards import (
-    CHESSBOARD_METHODS,
-    CORNER_REFINEMENTS,
-    BoardSpec,
-    Detection,
-    detect_board,
-    load_board_json,
-    parse_board_spec,
-)
-from opticnav.calib.calibration import CalibrationOptions, CalibrationReport, calibrate_rig
 
-BOARD_FILE = "board.json"
+BOARD_FILE = "board.json"  # beside a calibration recording, as the phantom writes it
 
 
 def add_arguments(p) -> None:
@@ -83,29 +69,6 @@ def add_arguments(p) -> None:
 
 # -- loading ------------------------------------------------------------------
 
-def _read_image(path: Path) -> np.ndarray:
-    img = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
-    if img is None:
-        raise InputError("unreadable image (not an image file or corrupt)", path=path)
-    return img
-
-
-class _Sizes:
-    """Checks that every image of a camera has the size of its first one."""
-
-    def __init__(self):
-        self.first: dict[str, tuple[tuple[int, int], Path | str]] = {}
-
-    def check(self, camera: str, img: np.ndarray, where: Path | str) -> None:
-        size = (img.shape[1], img.shape[0])
-        if camera not in self.first:
-            self.first[camera] = (size, where)
-        elif self.first[camera][0] != size:
-            s0, w0 = self.first[camera]
-            raise InputError(f"camera '{camera}': image is {size[0]}x{size[1]}, but "
-                             f"{w0} is {s0[0]}x{s0[1]}", path=where)
-
-
 def parse_camera_args(items: list[str]) -> dict[str, list[Path]]:
     """``NAME=GLOB`` items -> camera name -> sorted files; ``InputError`` if malformed."""
     out: dict[str, list[Path]] = {}
@@ -132,126 +95,13 @@ def parse_camera_args(items: list[str]) -> dict[str, list[Path]]:
     return out
 
 
-def detect_globs(files: dict[str, list[Path]], spec: BoardSpec, method: str,
-                 refine: str = "xfit"):
-    sizes = _Sizes()
-    views = {}
-    for cam, paths in files.items():
-        dets = []
-        for p in paths:
-            img = _read_image(p)
-            sizes.check(cam, img, p)
-            dets.append(detect_board(img, spec, method=method, refine=refine))
-        views[cam] = dets
-    n = len(next(iter(files.values())))
-    return views, list(range(n))
-
-
-def detect_recording(root: Path, spec: BoardSpec, method: str, refine: str = "xfit"):
-    from opticnav.capture.reader import open_capture
-
-    cap = open_capture(root, require_rig=False)
-    sizes = _Sizes()
-    views: dict[str, list[Detection | None]] = {c: [] for c in cap.cameras}
-    ids = []
-    for fr in cap.frames():
-        ids.append(fr.index)
-        for c in cap.cameras:
-            img = fr.images.get(c)
-            if img is None:
-                views[c].append(None)
-                continue
-            where = (cap.image_path(fr.index, c) if cap.layout == "frames"
-                     else f"{cap.videos[c]} frame {fr.index}")
-            sizes.check(c, img, where)
-            views[c].append(detect_board(img, spec, method=method, refine=refine))
-    if not ids:
-        raise InputError("no frames in the calibration recording", path=root)
-    return views, ids
-
-
-# -- SciKit-Surgery -----------------------------------------------------------
-
-def write_sksurgery_files(rig: Rig, out_dir: str | Path) -> list[Path]:
-    """calib.{left,right}.{intrinsics,distortion}.txt and calib.l2r.txt (4x4 right_from_left)
-    with numpy.savetxt, for a two-camera rig (left = first camera)."""
-    if len(rig) != 2:
-        raise InputError(f"SciKit-Surgery files hold a stereo pair, the rig has {len(rig)} "
-                         "cameras", field="--sksurgery")
-    from opticnav.io.atomic import atomic_path
-
-    out = Path(out_dir)
-    left, right = rig.cameras
-    items = {"calib.left.intrinsics.txt": left.K, "calib.left.distortion.txt": left.dist[None],
-             "calib.right.intrinsics.txt": right.K,
-             "calib.right.distortion.txt": right.dist[None],
-             "calib.l2r.txt": rig.b_from_a(left.name, right.name).as_matrix()}
-    written = []
-    for name, m in items.items():
-        with atomic_path(out / name) as tmp:
-            np.savetxt(tmp, m, fmt="%.10g")
-        written.append(out / name)
-    return written
-
-
-def _sksurgery(rig: Rig, out_dir: str) -> str:
-    try:
-        from opticnav.live import sksurgery
-    except ImportError:
-        sksurgery = None
-    fn = getattr(sksurgery, "write_stereo_calibration", None) if sksurgery else None
-    if fn is not None and len(rig) == 2:
-        fn(rig, out_dir)
-        return "opticnav.live.sksurgery.write_stereo_calibration"
-    write_sksurgery_files(rig, out_dir)
-    return "numpy.savetxt (opticnav.cli.calibrate)"
-
-
-# -- printing -----------------------------------------------------------------
-
-def _fmt(v, nd=3):
-    return "-" if v is None or (isinstance(v, float) and not np.isfinite(v)) else f"{v:.{nd}f}"
-
-
-def print_report(report: CalibrationReport, file=None) -> None:
-    from rich.console import Console
-    from rich.table import Table
-
-    con = Console(file=file or sys.stdout, width=170)
-    t = Table(title="Cameras (intrinsics after any joint refinement; σ: mono fit)")
-    for h in ("camera", "size", "found", "blur", "dup", "used", "RMS px", "hold-out px",
-              "coverage", "X-fit", "fx ± σ", "fy ± σ", "cx ± σ", "cy ± σ"):
-        t.add_column(h, justify="right" if h != "camera" else "left")
-    for c in report.cameras:
-        K = np.asarray(c.K_final or c.K)
-        s = c.std
-        t.add_row(c.name, f"{c.width}x{c.height}", f"{c.n_detected}/{c.n_frames}",
-                  str(c.n_rejected_blur), str(c.n_rejected_duplicate), str(c.n_used),
-                  _fmt(c.rms_px), _fmt(c.holdout_rms_px), f"{100 * c.coverage:.0f} %",
-                  "-" if c.xfit_share is None else f"{100 * c.xfit_share:.0f} %",
-                  f"{K[0, 0]:.2f}±{s['fx']:.2f}", f"{K[1, 1]:.2f}±{s['fy']:.2f}",
-                  f"{K[0, 2]:.2f}±{s['cx']:.2f}", f"{K[1, 2]:.2f}±{s['cy']:.2f}")
-    con.print(t)
-    if report.pairs:
-        t = Table(title="Camera pairs")
-        for h in ("pair", "views", "RMS fixed px", "RMS final px", "baseline mm",
-                  "rotation °", "epipolar RMS px", "epipolar max px"):
-            t.add_column(h, justify="right" if h != "pair" else "left")
-        for p in report.pairs:
-            t.add_row(f"{p.a}-{p.b}", str(p.n_views), _fmt(p.rms_fixed_px), _fmt(p.rms_final_px),
-                      _fmt(p.baseline_mm, 2), _fmt(p.rotation_deg, 2), _fmt(p.epipolar_rms_px),
-                      _fmt(p.epipolar_max_px))
-        con.print(t)
-    con.print(f"method: {report.method}")
-    con.print(f"rig RMS: {_fmt(report.rms_px)} px over {report.n_frames_used} of "
-              f"{report.n_frames} frames")
-    for w in report.warnings:
-        con.print(f"[yellow]warning:[/yellow] {w}")
-
-
 # -- run ------------------------------------------------------------------------
 
 def run(args) -> int:
+    from opticnav.calib.calibration import CalibrationOptions
+    from opticnav.calib.report import print_report
+    from opticnav.calib.workflow import run_calibration
+
     if bool(args.calib_dir) == bool(args.camera):
         raise InputError("give either CALIB_DIR or --camera NAME=GLOB (one per camera)",
                          field="CALIB_DIR")
@@ -270,22 +120,15 @@ def run(args) -> int:
             fix_k3=args.fix_k3)
     except ValueError as e:
         raise InputError(str(e), field="options") from None
-    if args.camera:
-        views, ids = detect_globs(parse_camera_args(args.camera), spec, args.detector,
-                                  args.corner_refine)
-    else:
-        views, ids = detect_recording(Path(args.calib_dir), spec, args.detector,
-                                      args.corner_refine)
-    rig, report = calibrate_rig(views, board=spec.to_json(), frame_ids=ids, options=options)
-    out = Path(args.out)
-    save_rig(rig, out)
-    report_path = Path(args.report) if args.report else out.parent / "calibration_report.json"
-    write_json(report_path, report.to_dict())
+    result = run_calibration(
+        spec, args.out, recording=Path(args.calib_dir) if args.calib_dir else None,
+        images=parse_camera_args(args.camera) if args.camera else None, options=options,
+        method=args.detector, refine=args.corner_refine, report_path=args.report,
+        sksurgery_dir=args.sksurgery)
     if not args.quiet:
-        print_report(report)
-        print(f"wrote {out} and {report_path}")
-    if args.sksurgery:
-        how = _sksurgery(rig, args.sksurgery)
-        if not args.quiet:
-            print(f"wrote SciKit-Surgery files to {args.sksurgery} ({how})")
+        print_report(result.report)
+        print(f"wrote {result.rig_path} and {result.report_path}")
+        if args.sksurgery:
+            print(f"wrote SciKit-Surgery files to {args.sksurgery} "
+                  "(opticnav.calib.export.write_stereo_calibration)")
     return 0

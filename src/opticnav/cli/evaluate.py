@@ -29,9 +29,9 @@ def run(args) -> int:
     from rich.table import Table
 
     from opticnav.errors import InputError
-    from opticnav.io.atomic import write_json
     from opticnav.evaluation.poses import evaluate, read_poses
     from opticnav.evaluation.stats import STAT_KEYS
+    from opticnav.io.atomic import write_json
 
     tracked = read_poses(args.poses)
     truth = read_poses(args.truth)

@@ -72,7 +72,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 def options_from_args(args):
     """``ExperimentOptions`` from the parsed arguments (``InputError`` on bad values)."""
-    from opticnav.evaluation.experiment.runner import ExperimentOptions, default_jobs
+    from opticnav.evaluation.experiment.runner import default_jobs
+    from opticnav.evaluation.experiment.spec import ExperimentOptions
 
     fields: dict = {"seed": args.seed,
                     "jobs": default_jobs() if args.jobs is None else args.jobs,

@@ -23,20 +23,10 @@ from __future__ import annotations
 
 import argparse
 import sys
-import time
 from pathlib import Path
 
-from opticnav.capture.reader import open_capture
 from opticnav.errors import InputError
-from opticnav.io.atomic import write_csv, write_json
-from opticnav.skin.fiducials import (
-    FIDUCIAL_COLUMNS,
-    METHODS,
-    FiducialOptions,
-    estimate_rows,
-    locate_capture,
-    primary_estimates,
-)
+from opticnav.skin.fiducials import METHODS, FiducialOptions, primary_estimates
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -70,13 +60,9 @@ def options_from_args(args: argparse.Namespace) -> FiducialOptions:
 
 
 def run(args: argparse.Namespace) -> int:
+    from opticnav.skin.fiducial_results import locate_to_files
+
     options = options_from_args(args)
-    out = Path(args.out)
-    cap = open_capture(args.capture)
-    if out.resolve() == Path(args.capture).resolve() or \
-            Path(args.capture).resolve() in out.resolve().parents:
-        raise InputError("--out must not be inside the capture", path=out)
-    t0 = time.perf_counter()
 
     def progress(fr):
         if not args.quiet:
@@ -84,31 +70,11 @@ def run(args: argparse.Namespace) -> int:
                   + ", ".join(f"{c}={len(d)}" for c, d in fr.detections.items()),
                   file=sys.stderr)
 
-    results = locate_capture(cap, options, frames=args.frames, progress=progress)
-    if args.frames is not None:
-        missing = sorted(set(args.frames) - {r.frame for r in results})
-        if missing:
-            raise InputError(f"no such frame(s) {missing}", path=cap.root, field="--frames")
-    primary = [e for r in results for e in primary_estimates(r)]
-    write_csv(out / "fiducials.csv", FIDUCIAL_COLUMNS, estimate_rows(primary))
-    write_csv(out / "fiducials_all.csv", FIDUCIAL_COLUMNS,
-              estimate_rows(e for r in results for e in r.estimates))
-    stages = sorted({k for r in results for k in r.timings_s})
-    summary = {
-        "capture": str(cap.root.resolve()),
-        "options": {"marker_diameter_mm": list(options.marker_diameter_mm),
-                    "min_depth_mm": options.min_depth_mm, "max_depth_mm": options.max_depth_mm,
-                    "threshold": options.threshold, "methods": list(options.methods)},
-        "n_frames": len(results),
-        "frames": [{"frame": r.frame, "n_markers": r.n_markers,
-                    "detections": {c: len(d) for c, d in r.detections.items()},
-                    "timings_s": r.timings_s} for r in results],
-        "timings_s": {k: sum(r.timings_s.get(k, 0.0) for r in results) for k in stages},
-        "total_s": time.perf_counter() - t0,
-    }
-    write_json(out / "fiducials_summary.json", summary)
+    results = locate_to_files(args.capture, args.out, options=options, frames=args.frames,
+                              progress=progress)
     if not args.quiet:
-        print(f"wrote {out / 'fiducials.csv'} ({len(primary)} rows, "
+        n_rows = sum(len(primary_estimates(r)) for r in results)
+        print(f"wrote {Path(args.out) / 'fiducials.csv'} ({n_rows} rows, "
               f"{sum(r.n_markers for r in results)} marker(s) over {len(results)} frame(s))",
               file=sys.stderr)
     return 0

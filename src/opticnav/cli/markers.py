@@ -29,26 +29,17 @@ from __future__ import annotations
 
 import argparse
 import sys
-import time
 from pathlib import Path
-
-import cv2
-import numpy as np
 
 from opticnav.cli._common import add_marker_arguments
 from opticnav.errors import InputError
 from opticnav.geometry.rig import Rig, load_rig
-from opticnav.io.atomic import write_json
 from opticnav.markers.aruco import DetectorOptions, get_dictionary
-from opticnav.markers.poses_io import rows_from_results, write_poses
 from opticnav.markers.tracking import (
     COLOUR_SPACES,
     ColourMask,
-    FrameResult,
-    Tracker,
     TrackingOptions,
 )
-from opticnav.evaluation.stats import describe
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -131,131 +122,33 @@ def _parse_cameras(specs: list[str], rig: Rig) -> dict[str, str]:
     return out
 
 
-def _check_video_counts(sources: dict[str, str]) -> None:
-    """Video files of different frame counts are an error (live cameras are not checked)."""
-    counts = {}
-    for name, src in sources.items():
-        if src.strip().isdigit() or "://" in src:
-            continue
-        cap = cv2.VideoCapture(src)
-        try:
-            if not cap.isOpened():
-                raise InputError(f"cannot open video for camera {name!r}", path=src)
-            n = int(cap.get(cv2.CAP_PROP_FRAME_COUNT))
-            if n <= 0:
-                n = 0
-                while cap.grab():
-                    n += 1
-            counts[name] = n
-        finally:
-            cap.release()
-    if len(set(counts.values())) > 1:
-        desc = ", ".join(f"{k} has {v}" for k, v in counts.items())
-        raise InputError(f"frame count mismatch between the cameras' videos: {desc} frames",
-                         field="camera")
-
-
-def _frames(args, rig: Rig, colour: bool):
-    """(n_frames or None, iterator of (index, images))."""
-    if args.camera:
-        from opticnav.capture.reader import open_sources
-
-        specs = _parse_cameras(args.camera, rig)
-        missing = [n for n in rig.names if n not in specs]
-        if missing:
-            raise InputError(f"no --camera for rig camera(s) {', '.join(missing)}",
-                             field="camera")
-        _check_video_counts(specs)
-        sources = open_sources(specs, colour=colour, max_frames=args.max_frames, rig=rig)
-        return args.max_frames, ((sf.index, sf.images) for sf in sources)
-    if args.capture is None:
-        raise InputError("give a CAPTURE folder or --camera NAME=SOURCE for every rig camera")
-    from opticnav.capture.reader import open_capture
-
-    cap = open_capture(args.capture, rig=rig)
-    n = len(cap) if args.max_frames is None else min(len(cap), args.max_frames)
-
-    def gen():
-        for i, fr in enumerate(cap.frames(colour=colour)):
-            if i >= n:
-                return
-            yield fr.index, fr.images
-    return n, gen()
-
-
-def summarize(results: list[FrameResult], rig: Rig, options: TrackingOptions,
-              read_s: float, wall_s: float) -> dict:
-    """summary.json content from the per-frame results."""
-    n = len(results)
-    ids = sorted({i for r in results for i in r.markers})
-    per_marker = {}
-    for i in ids:
-        errs = [r.markers[i].triangulation_error_mm for r in results if i in r.markers]
-        rms = [r.markers[i].reprojection_rms_px for r in results if i in r.markers]
-        per_marker[str(i)] = {
-            "detection_rate": sum(i in r.markers for r in results) / max(n, 1),
-            "triangulation_error_mm": describe(errs),
-            "reprojection_rms_px": describe(rms),
-        }
-    per_cam = {c: sum(bool(r.detections.get(c)) for r in results) / max(n, 1)
-               for c in rig.names}
-    stages = ["preprocess", "detect", "pose"]
-    timing = {f"{s}_ms": 1000 * float(np.mean([r.timing_s[s] for r in results])) if n else
-              float("nan") for s in stages}
-    timing["read_ms"] = 1000 * read_s / max(n, 1)
-    timing["total_ms_per_frame"] = 1000 * wall_s / max(n, 1)
-    timing["full_frame_searches"] = int(sum(sum(r.full_frame.values()) for r in results))
-    return {
-        "n_frames": n,
-        "method": options.method,
-        "refine": options.detector.refine,
-        "dictionary": options.detector.dictionary,
-        "marker_length_mm": options.marker_length_mm,
-        "detection_rate": sum(bool(r.markers) for r in results) / max(n, 1),
-        "per_marker": per_marker,
-        "per_camera_detection_rate": per_cam,
-        "timing": timing,
-    }
-
-
 def run(args) -> int:
+    from opticnav.capture.reader import open_frame_stream
+    from opticnav.evaluation.marker_tracking import track_to_files
+
     options = _options(args)
     rig = _rig(args)
-    n, frames = _frames(args, rig, colour=options.colour_mask is not None)
-    tracker = Tracker(rig, options)
-    results: list[FrameResult] = []
-    read_s = 0.0
-    t_start = time.perf_counter()
+    sources = _parse_cameras(args.camera, rig) if args.camera else None
+    n, frames = open_frame_stream(rig=rig, capture=args.capture, sources=sources,
+                                  colour=options.colour_mask is not None,
+                                  max_frames=args.max_frames)
     progress = None
-    task = None
     if not args.no_progress and (n is None or n > 20) and sys.stderr.isatty():
         from rich.progress import Progress
 
         progress = Progress(transient=True)
-        progress.start()
         task = progress.add_task("tracking markers", total=n)
+        progress.start()
     try:
-        it = iter(frames)
-        while True:
-            t0 = time.perf_counter()
-            try:
-                index, images = next(it)
-            except StopIteration:
-                break
-            read_s += time.perf_counter() - t0
-            results.append(tracker.track(index, images))
-            if progress is not None:
-                progress.advance(task)
-    except KeyboardInterrupt:
-        print("interrupted: writing the frames tracked so far", file=sys.stderr)
+        run = track_to_files(rig, frames, args.out, options=options,
+                             progress=None if progress is None else
+                             lambda: progress.advance(task))
     finally:
         if progress is not None:
             progress.stop()
-    wall = time.perf_counter() - t_start
-    out = Path(args.out)
-    write_poses(out / "poses.csv", rows_from_results(results))
-    summary = summarize(results, rig, options, read_s, wall)
-    write_json(out / "summary.json", summary)
+    if run.interrupted:
+        print("interrupted: writing the frames tracked so far", file=sys.stderr)
+    summary = run.summary
     print(f"{summary['n_frames']} frames, markers found in {100 * summary['detection_rate']:.1f}%"
-          f" of them; wrote {out / 'poses.csv'}")
+          f" of them; wrote {run.poses_path}")
     return 0

@@ -24,28 +24,21 @@ OUT/overlay.json (frames, frames with the model drawn).
 from __future__ import annotations
 
 import argparse
-from pathlib import Path
-
-import cv2
 
 from opticnav.capture.reader import open_capture
 from opticnav.cli._common import add_marker_arguments
 from opticnav.errors import InputError
 from opticnav.geometry.rigid import Rigid3
-from opticnav.io.atomic import write_image, write_json
 from opticnav.markers.aruco import DetectorOptions, get_dictionary
-from opticnav.markers.bodies import BodyTracker
 from opticnav.markers.overlay import (
     MODEL_SPACES,
     OVERLAY_MODES,
     OverlayStyle,
-    draw_overlay,
     load_mesh,
     load_registration,
-    place_model,
 )
 from opticnav.markers.rigid_body import load_sksurgery_tag_geometry
-from opticnav.markers.tracking import Tracker, TrackingOptions
+from opticnav.markers.tracking import TrackingOptions
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -94,6 +87,8 @@ def _bodies(specs: list[str]):
 
 
 def run(args) -> int:
+    from opticnav.markers.overlay_video import overlay_capture
+
     style = _style(args)
     get_dictionary(args.dictionary)
     if args.max_frames is not None and args.max_frames <= 0:
@@ -104,64 +99,13 @@ def run(args) -> int:
     anchor_from_model = (load_registration(args.registration, invert=args.invert_registration)
                          if args.registration else Rigid3.identity())
     models = _bodies(args.rigid_body)
-    if args.anchor_body is not None and args.anchor_body not in [m.name for m in models]:
-        raise InputError(f"no --rigid-body {args.anchor_body}=FILE for the anchor",
-                         field="anchor-body")
     cap = open_capture(args.capture)
-    rig = cap.rig
-    tracking = args.anchor_marker is not None or args.anchor_body is not None
-    tracker = body_tracker = None
-    if tracking:
-        ids = (None if args.anchor_body is None else
-               tuple(next(m for m in models if m.name == args.anchor_body).ids))
-        if args.anchor_marker is not None:
-            ids = (args.anchor_marker,)
-        tracker = Tracker(rig, TrackingOptions(
-            marker_length_mm=args.marker_length_mm, marker_ids=ids,
-            detector=DetectorOptions(dictionary=args.dictionary, refine=args.refine)))
-        body_tracker = BodyTracker(rig, models)
-    out = Path(args.out) / "overlay"
-    writers: dict[str, cv2.VideoWriter] = {}
-    n = drawn = 0
-    try:
-        for fr in cap.frames(colour=True):
-            if args.max_frames is not None and n >= args.max_frames:
-                break
-            pose = Rigid3.identity()
-            if tracker is not None:
-                res = tracker.track(fr.index, fr.images)
-                if args.anchor_marker is not None:
-                    m = res.markers.get(args.anchor_marker)
-                    pose = None if m is None else m.world_from_marker
-                else:
-                    b = body_tracker.track(res).get(args.anchor_body)
-                    pose = None if b is None else b.world_from_body
-            placed = None if pose is None else place_model(pose, anchor_from_model)
-            drawn += placed is not None
-            for name, img in fr.images.items():
-                cam = rig[name]
-                shown = (cv2.cvtColor(img, cv2.COLOR_GRAY2BGR) if img.ndim == 2 else img) \
-                    if placed is None else draw_overlay(img, cam, mesh, placed, style)
-                if args.video:
-                    if name not in writers:
-                        path = out / f"{name}.mp4"
-                        path.parent.mkdir(parents=True, exist_ok=True)
-                        writers[name] = cv2.VideoWriter(str(path),
-                                                        cv2.VideoWriter_fourcc(*"mp4v"),
-                                                        args.fps, cam.size)
-                        if not writers[name].isOpened():
-                            raise InputError("cannot write an mp4 video here", path=path)
-                    writers[name].write(shown)
-                else:
-                    write_image(out / f"{fr.index:06d}" / f"{name}.png", shown)
-            n += 1
-    finally:
-        for w in writers.values():
-            w.release()
-    write_json(Path(args.out) / "overlay.json",
-               {"n_frames": n, "frames_drawn": drawn, "vertices": len(mesh.vertices_mm),
-                "triangles": len(mesh.faces), "style": style.mode,
-                "anchor": (f"marker {args.anchor_marker}" if args.anchor_marker is not None
-                           else f"body {args.anchor_body}" if args.anchor_body else "world")})
-    print(f"{n} frames, model drawn in {drawn}; wrote {out}")
+    tracking = TrackingOptions(marker_length_mm=args.marker_length_mm,
+                               detector=DetectorOptions(dictionary=args.dictionary,
+                                                        refine=args.refine))
+    run = overlay_capture(cap, mesh, anchor_from_model, args.out, style=style, tracking=tracking,
+                          anchor_marker=args.anchor_marker, anchor_body=args.anchor_body,
+                          bodies=models, video=args.video, fps=args.fps,
+                          max_frames=args.max_frames)
+    print(f"{run.n_frames} frames, model drawn in {run.frames_drawn}; wrote {run.out_dir}")
     return 0

@@ -15,9 +15,6 @@ complete, so an error leaves no half-written output.
 from __future__ import annotations
 
 import ast
-import os
-import shutil
-import tempfile
 import time
 from pathlib import Path
 
@@ -133,25 +130,10 @@ def _run_skin(args, tmp: Path) -> str:
 
 
 def run(args) -> int:
-    out: Path = args.out
-    if out.exists() and not out.is_dir():
-        raise InputError("exists and is not a folder", path=out)
-    if out.is_dir() and any(out.iterdir()) and not args.force:
-        raise InputError("folder is not empty (use --force to replace it)", path=out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f"{out.name}.tmp-", dir=out.parent))
+    from opticnav.io.atomic import atomic_dir
+
     t0 = time.perf_counter()
-    try:
+    with atomic_dir(args.out, replace=args.force) as tmp:
         what = args._phantom(args, tmp)
-        if out.exists():
-            old = Path(tempfile.mkdtemp(prefix=f"{out.name}.old-", dir=out.parent))
-            os.replace(out, old / out.name)
-            os.replace(tmp, out)
-            shutil.rmtree(old, ignore_errors=True)
-        else:
-            os.replace(tmp, out)
-    finally:
-        if tmp.exists():
-            shutil.rmtree(tmp, ignore_errors=True)
-    print(f"{out}: {what} ({time.perf_counter() - t0:.1f} s)")
+    print(f"{args.out}: {what} ({time.perf_counter() - t0:.1f} s)")
     return 0

@@ -30,10 +30,10 @@ import numpy as np
 from opticnav.errors import InputError
 from opticnav.io.atomic import write_json
 from opticnav.markers.pivot import (
-    PivotResult,
-    load_pose_matrices,
     pivot_calibration,
     pivot_calibration_ransac,
+    pivot_summary,
+    read_pose_series,
 )
 
 
@@ -50,75 +50,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--ransac-min-inliers", type=float, default=0.25,
                         help="minimum inlier fraction (default 0.25)")
     parser.add_argument("--seed", type=int, default=0, help="RANSAC random seed")
-
-
-def _select(values: list, wanted, what: str, option: str, path: Path):
-    found = sorted(set(values))
-    if not found:
-        raise InputError("holds no pose rows", path=path)
-    if wanted is None:
-        if len(found) > 1:
-            raise InputError(f"holds several {what}s ({', '.join(map(str, found))}): choose one "
-                             f"with {option}", path=path, field=option.lstrip("-"))
-        return found[0]
-    if wanted not in found:
-        raise InputError(f"no {what} {wanted!r} (found: {', '.join(map(str, found))})",
-                         path=path, field=option.lstrip("-"))
-    return wanted
-
-
-def read_pose_series(path: str | Path, *, body: str | None = None,
-                     marker_id: int | None = None) -> tuple[np.ndarray, str]:
-    """(N, 4, 4) world_from_body poses and a description of what was read."""
-    path = Path(path)
-    if path.is_dir():
-        files = sorted(p for p in path.iterdir() if p.is_file() and not p.name.startswith("."))
-        if not files:
-            raise InputError("folder holds no matrix files", path=path)
-        return np.concatenate([load_pose_matrices(p) for p in files]), f"{len(files)} files"
-    if not path.is_file():
-        raise InputError("poses file not found", path=path)
-    if path.suffix.lower() == ".csv":
-        with open(path, encoding="utf-8") as f:
-            header = [h.strip() for h in f.readline().split(",")]
-        if "body" in header:
-            from opticnav.markers.bodies import read_bodies
-
-            if marker_id is not None:
-                raise InputError("a bodies.csv is selected with --body, not --marker-id",
-                                 path=path, field="marker-id")
-            rows = read_bodies(path)
-            name = _select([r.body for r in rows], body, "body", "--body", path)
-            T = [r.world_from_body.as_matrix() for r in rows if r.body == name]
-            return np.array(T), f"body {name}"
-        if "marker_id" in header:
-            from opticnav.markers.poses_io import read_poses
-
-            if body is not None:
-                raise InputError("a poses.csv is selected with --marker-id, not --body",
-                                 path=path, field="body")
-            rows = read_poses(path)
-            mid = _select([r.marker_id for r in rows], marker_id, "marker", "--marker-id", path)
-            T = [r.world_from_marker.as_matrix() for r in rows if r.marker_id == mid]
-            return np.array(T), f"marker {mid}"
-        raise InputError("a CSV with neither a 'body' nor a 'marker_id' column", path=path)
-    if body is not None or marker_id is not None:
-        raise InputError("--body / --marker-id select rows of a bodies.csv / poses.csv",
-                         path=path)
-    return load_pose_matrices(path), "4x4 matrices"
-
-
-def _describe(r: PivotResult) -> dict:
-    inl = r.inliers
-    err = r.tip_errors_mm[inl]
-    return {
-        "tip_body_mm": [float(x) for x in r.tip_body],
-        "pivot_world_mm": [float(x) for x in r.pivot_world],
-        "residual_mm": float(r.residual_mm),
-        "tip_error_rms_mm": float(np.sqrt(np.mean(err**2))) if len(err) else float("nan"),
-        "n_poses": int(len(inl)),
-        "n_inliers": int(inl.sum()),
-    }
 
 
 def _print(label: str, d: dict) -> None:
@@ -144,7 +75,7 @@ def run(args) -> int:
     if not r:
         raise InputError(f"{len(poses)} poses do not determine the tip (need >= 3 poses "
                          "rotated about more than one axis)", path=args.poses)
-    result = {"method": "algebraic", "source": f"{args.poses} ({what})", **_describe(r)}
+    result = {"method": "algebraic", "source": f"{args.poses} ({what})", **pivot_summary(r)}
     _print("algebraic one-step", result)
     if args.ransac:
         rr = pivot_calibration_ransac(poses, max_error_mm=args.ransac_threshold_mm,
@@ -154,8 +85,8 @@ def run(args) -> int:
         if not rr:
             raise InputError("RANSAC found no consensus (try a larger --ransac-threshold-mm)",
                              path=args.poses)
-        result = {"method": "ransac", "source": result["source"], **_describe(rr),
-                  "algebraic": _describe(r)}
+        result = {"method": "ransac", "source": result["source"], **pivot_summary(rr),
+                  "algebraic": pivot_summary(r)}
         _print("RANSAC", result)
     if args.out:
         write_json(Path(args.out), result)

@@ -24,22 +24,12 @@ from __future__ import annotations
 import argparse
 import math
 import sys
-from pathlib import Path
 
-import numpy as np
 from rich.console import Console
 from rich.table import Table
 
 from opticnav.errors import InputError
-from opticnav.io.atomic import write_json
-from opticnav.evaluation.skin_tables import (
-    STAT_KEYS,
-    TableOptions,
-    build_tables,
-    gt_distances,
-    load_results,
-    read_gt_features,
-)
+from opticnav.evaluation.skin_tables import STAT_KEYS, TableOptions
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -53,52 +43,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--max-gate-mm", type=float, default=TableOptions().max_gate_mm,
                         help="largest distance to a ground-truth feature (default 2 mm)")
     parser.add_argument("--quiet", action="store_true", help="do not print the tables")
-
-
-def _find_capture(folder, given: str | None) -> Path | None:
-    cands = []
-    if given:
-        p = Path(given)
-        if not p.is_dir():
-            raise InputError("capture folder not found", path=p, field="--capture")
-        return p
-    rec = folder.summary.get("capture")
-    if isinstance(rec, str) and rec:
-        cands += [Path(rec), folder.path / rec]
-    for c in cands:
-        if (c / "rig.yaml").is_file():
-            return c
-    return None
-
-
-def _images(capture: Path, folder, pair: str | None, frame: int | None):
-    from opticnav.capture.reader import open_capture
-
-    cap = open_capture(capture)
-    ft = folder.features
-    frames = [f for f in cap.frame_ids if frame is None or f == frame]
-    if frame is not None and not frames:
-        raise InputError(f"no frame {frame}", path=capture, field="--frame")
-    fr = frames[0] if frames else None
-    if fr is None:
-        return None, None, None
-    if pair is None:
-        sel = ft.frame == fr
-        names, counts = np.unique(ft.pair[sel], return_counts=True)
-        if len(names) == 0:
-            pairs = cap.rig.pairs() if cap.rig is not None else []
-            if not pairs:
-                return None, None, None
-            pair = "|".join(pairs[0])
-        else:
-            pair = str(names[int(np.argmax(counts))])
-    cams = pair.split("|")
-    if len(cams) != 2 or any(c not in cap.cameras for c in cams):
-        raise InputError(f"not a pair of the capture's cameras: {pair!r}", field="--pair")
-    imgs = {c: cap.read(fr, c) for c in cams}
-    if any(v is None for v in imgs.values()):
-        return None, None, None
-    return imgs, pair, fr
 
 
 def _fmt(v) -> str:
@@ -143,39 +87,15 @@ def _print_tables(tables: dict) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from opticnav.evaluation.skin_report import build_report, write_report
+    from opticnav.evaluation.skin_report import write_skin_report
 
     try:
         options = TableOptions(max_gate_mm=args.max_gate_mm)
     except ValueError as e:
         raise InputError(str(e).removeprefix("TableOptions."), field="--max-gate-mm") from None
-    names = [Path(p).resolve().name for p in args.results]
-    # distinct names for the tables, even for folders with the same basename
-    names = [n if names.count(n) == 1 else f"{n}#{i + 1}" for i, n in enumerate(names)]
-    folders = [load_results(p, name=n) for p, n in zip(args.results, names)]
-    gts = None
-    if args.gt:
-        if len(args.gt) not in (1, len(folders)):
-            raise InputError(f"expected 1 or {len(folders)} ground-truth folders, got "
-                             f"{len(args.gt)}", field="--gt")
-        gts = [read_gt_features(g) for g in args.gt]
-    tables = build_tables(folders, gt=gts, options=options)
-    dist = None
-    if gts is not None:
-        g = gts * len(folders) if len(gts) == 1 else gts
-        dist = [gt_distances(f.features, gg, options.max_gate_mm) for f, gg in zip(folders, g)]
-    capture = _find_capture(folders[0], args.capture)
-    imgs = pair = frame = None
-    notes = []
-    if capture is not None:
-        imgs, pair, frame = _images(capture, folders[0], args.pair, args.frame)
-        notes.append(f"Capture of {folders[0].name}: {capture}")
-    text = build_report(folders, tables, images=imgs, pair=pair, frame=frame, distances=dist,
-                        notes=notes)
-    out = folders[0].path
-    write_report(out / "report.html", text)
-    write_json(out / "report_tables.json", tables)
+    tables, path = write_skin_report(args.results, gt=args.gt, capture=args.capture,
+                                     pair=args.pair, frame=args.frame, options=options)
     if not args.quiet:
         _print_tables(tables)
-        print(f"wrote {out / 'report.html'}", file=sys.stderr)
+        print(f"wrote {path}", file=sys.stderr)
     return 0

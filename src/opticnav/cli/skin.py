@@ -65,31 +65,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
 
 
-def _inside(out: Path, capture: Path) -> bool:
-    try:
-        out.resolve().relative_to(capture.resolve())
-        return True
-    except ValueError:
-        return False
-
-
 def run(args) -> int:
-    from opticnav.capture.reader import open_capture
-    from opticnav.io.atomic import write_json
-    from opticnav.skin.pipeline import SkinOptions, process_capture
-    from opticnav.skin.results_io import write_features
-    from opticnav.evaluation.skin_summary import summarize
+    from opticnav.evaluation.skin_analysis import analyze_capture
+    from opticnav.skin.pipeline import SkinOptions
 
-    capture_dir = Path(args.capture)
-    out = Path(args.out)
-    if capture_dir.exists() and _inside(out, capture_dir):
-        raise InputError("--out lies inside the capture; results are never written into a "
-                         "capture", path=out, field="--out")
-    if out.exists() and not out.is_dir():
-        raise InputError("--out exists and is not a folder", path=out, field="--out")
-    if args.jobs < 1:
-        raise InputError(f"--jobs must be >= 1, got {args.jobs}", field="--jobs")
-    cap = open_capture(capture_dir)
     frames = _parse_frames(args.frames) if args.frames else None
     kw: dict = {"detectors": ("surf", "mser") if args.detector == "both" else (args.detector,),
                 "auto_roi": bool(args.auto_roi), "surface": args.surface}
@@ -101,30 +80,25 @@ def run(args) -> int:
         options = SkinOptions(**kw)
     except ValueError as e:
         raise InputError(str(e)) from None
-    n = len(cap) if frames is None else len(frames)
-
-    if args.quiet or n <= 1:
-        results = process_capture(cap, options=options, frames=frames, jobs=args.jobs,
-                                  seed=args.seed, use_rois=not args.no_rois)
+    run_kw = {"options": options, "frames": frames, "jobs": args.jobs, "seed": args.seed,
+              "use_rois": not args.no_rois}
+    if args.quiet:
+        n_rows, summary = analyze_capture(args.capture, args.out, **run_kw)
     else:
         from rich.progress import BarColumn, MofNCompleteColumn, Progress, TimeRemainingColumn
 
         with Progress("[progress.description]{task.description}", BarColumn(),
                       MofNCompleteColumn(), TimeRemainingColumn(), transient=True) as prog:
-            task = prog.add_task("skin features", total=n)
-            results = process_capture(cap, options=options, frames=frames, jobs=args.jobs,
-                                      seed=args.seed, use_rois=not args.no_rois,
-                                      progress=lambda done, total: prog.update(task,
-                                                                               completed=done))
-    n_rows = write_features(out / "features.csv", results)
-    summary = summarize(results, options=options)
-    summary["capture"] = str(capture_dir)
-    write_json(out / "summary.json", summary)
+            task = prog.add_task("skin features", total=None)
+            n_rows, summary = analyze_capture(
+                args.capture, args.out, **run_kw,
+                progress=lambda done, total: prog.update(task, completed=done, total=total))
     for m in dict.fromkeys(summary["messages"]):
         print(f"opticnav skin: {m}", file=sys.stderr)
     parts = []
     for det, s in summary["detectors"].items():
         parts.append(f"{det}: {s['n_inliers']}/{s['n_matches']} inliers, triangulation error "
                      f"rms {s['rms']:.3f} mm")
-    print(f"{n} frame(s), {n_rows} rows -> {out / 'features.csv'}; " + "; ".join(parts))
+    print(f"{len(summary['frames'])} frame(s), {n_rows} rows -> {Path(args.out) / 'features.csv'}; "
+          + "; ".join(parts))
     return 0

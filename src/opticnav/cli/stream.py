@@ -27,26 +27,18 @@ cameras run until --max-frames or Ctrl-C.
 from __future__ import annotations
 
 import argparse
-import sys
-import time
-from pathlib import Path
 
 import numpy as np
 
 from opticnav.cli._common import add_marker_arguments
 from opticnav.errors import InputError
 from opticnav.geometry.rig import Rig, load_rig
-from opticnav.live.igtl import DEFAULT_PORT, IgtlSender, check_device_name, device_name
-from opticnav.io.atomic import write_json
+from opticnav.live.igtl import DEFAULT_PORT, check_device_name
+from opticnav.live.tracker import TIP_SUFFIX
 from opticnav.markers.aruco import DetectorOptions, get_dictionary
 from opticnav.markers.bodies import (
-    BodyTrackingOptions,
     load_tip,
-    rows_from_bodies,
-    write_bodies,
 )
-from opticnav.live.tracker import TIP_SUFFIX, LiveFrame, LiveTracker
-from opticnav.markers.poses_io import rows_from_results, write_poses
 from opticnav.markers.rigid_body import RigidBodyModel, load_sksurgery_tag_geometry
 from opticnav.markers.tracking import TrackingOptions
 
@@ -143,74 +135,25 @@ def _options(args) -> TrackingOptions:
                                                     refine=args.refine))
 
 
-def _stats(latency_s: list[float], wall_s: float, n: int) -> dict:
-    lat = 1000 * np.asarray(latency_s) if latency_s else np.full(1, np.nan)
-    return {"n_frames": n, "wall_s": wall_s, "fps": n / wall_s if wall_s > 0 else float("nan"),
-            "latency_ms_mean": float(np.mean(lat)), "latency_ms_p95": float(np.percentile(lat, 95)),
-            "latency_ms_max": float(np.max(lat))}
-
-
 def run(args) -> int:
-    options = _options(args)
+    from opticnav.live.stream import StreamOptions, run_stream
+
+    tracking = _options(args)
+    try:
+        options = StreamOptions(
+            port=args.igtl_port, host=args.igtl_host, frames_space=args.frames_space,
+            wait_for_client_s=args.wait_for_client, linger_s=args.linger_s,
+            report_every_s=args.report_every_s, max_frames=args.max_frames,
+            bodies_only=args.bodies_only, min_tags=args.min_tags)
+    except ValueError as e:
+        raise InputError(str(e)) from None
     rig = load_rig(args.rig)
     specs = parse_cameras(args.camera, rig)
     models, tips = parse_bodies(args.rigid_body, args.tip)
-    live = LiveTracker.from_sources(rig, specs, max_frames=args.max_frames, tracking=options,
-                                    bodies=models,
-                                    body_options=BodyTrackingOptions(min_tags=args.min_tags),
-                                    tips=tips)
-    sender = IgtlSender(args.igtl_port, host=args.igtl_host, frames_space=args.frames_space)
-    frames: list[LiveFrame] = []
-    latency: list[float] = []
-    sent = 0
-    seen_names: set[str] = set()
-    try:
-        sender.start()
-    except OSError as e:
-        raise InputError(f"cannot open the OpenIGTLink server ({e.strerror or e})",
-                         field="igtl-port") from None
-    port = sender.port  # the bound one (0 asks for any free port)
-    t_start = time.perf_counter()
-    try:
-        print(f"OpenIGTLink server on port {port}", flush=True)
-        if args.wait_for_client > 0:
-            ok = sender.wait_for_client(args.wait_for_client)
-            print("client connected" if ok else
-                  f"no client after {args.wait_for_client:g} s: streaming anyway", flush=True)
-        t_start = time.perf_counter()
-        t_report, n_report = t_start, 0
-        for lf in live:
-            poses = lf.poses(markers=not args.bodies_only)
-            sent += sender.send_poses(poses, timestamp=time.time())
-            t_sent = time.perf_counter()
-            latency.append(t_sent - lf.t_read_start_s)
-            seen_names.update(device_name(k) for k in poses)
-            frames.append(lf)
-            n_report += 1
-            if args.report_every_s > 0 and t_sent - t_report >= args.report_every_s:
-                rate = n_report / (t_sent - t_report)
-                print(f"frame {lf.index}: {rate:.1f} fps, latency "
-                      f"{1000 * np.mean(latency[-n_report:]):.1f} ms, "
-                      f"{len(lf.result.markers)} markers, {len(lf.bodies)} bodies", flush=True)
-                t_report, n_report = t_sent, 0
-        if sender.is_connected() and args.linger_s > 0:
-            time.sleep(args.linger_s)  # let the queued messages go out
-    except KeyboardInterrupt:
-        print("interrupted", file=sys.stderr)
-    finally:
-        wall = time.perf_counter() - t_start
-        sender.close()
-        live.close()
-    stats = _stats(latency, wall, len(frames))
-    stats.update({"messages_sent": sent, "devices": sorted(seen_names),
-                  "igtl_port": port})
-    print(f"{stats['n_frames']} frames in {wall:.2f} s: {stats['fps']:.1f} fps; latency mean "
-          f"{stats['latency_ms_mean']:.1f} ms, p95 {stats['latency_ms_p95']:.1f} ms; "
-          f"{sent} messages sent ({', '.join(stats['devices']) or 'nothing tracked'})")
-    if args.out:
-        out = Path(args.out)
-        write_poses(out / "poses.csv", rows_from_results(lf.result for lf in frames))
-        write_bodies(out / "bodies.csv", [r for lf in frames
-                                         for r in rows_from_bodies(lf.index, lf.bodies)])
-        write_json(out / "stream.json", stats)
+    stats = run_stream(rig, specs, tracking=tracking, options=options, bodies=models, tips=tips,
+                       out=args.out, say=lambda m: print(m, flush=True))
+    print(f"{stats['n_frames']} frames in {stats['wall_s']:.2f} s: {stats['fps']:.1f} fps; "
+          f"latency mean {stats['latency_ms_mean']:.1f} ms, p95 {stats['latency_ms_p95']:.1f} "
+          f"ms; {stats['messages_sent']} messages sent "
+          f"({', '.join(stats['devices']) or 'nothing tracked'})")
     return 0

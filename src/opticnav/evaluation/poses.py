@@ -20,10 +20,10 @@ import cv2
 import numpy as np
 
 from opticnav.errors import InputError
+from opticnav.evaluation.stats import describe
 from opticnav.geometry.rig import Rig
 from opticnav.geometry.rigid import align
 from opticnav.markers.poses_io import read_poses as read_pose_rows
-from opticnav.evaluation.stats import describe
 
 
 @dataclass(frozen=True)

@@ -31,10 +31,20 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-from opticnav.io.atomic import write_text  # noqa: E402
-from opticnav.evaluation.skin_tables import STAT_KEYS, ResultsFolder  # noqa: E402
+from opticnav.capture.reader import open_capture  # noqa: E402
+from opticnav.errors import InputError  # noqa: E402
+from opticnav.evaluation.skin_tables import (  # noqa: E402
+    STAT_KEYS,
+    ResultsFolder,
+    TableOptions,
+    build_tables,
+    gt_distances,
+    load_results,
+    read_gt_features,
+)
+from opticnav.io.atomic import write_json, write_text  # noqa: E402
 
-__all__ = ["build_report", "write_report", "figure_png", "FIGURES"]
+__all__ = ["build_report", "write_report", "write_skin_report", "figure_png", "FIGURES"]
 
 FIGURES = ("matches", "histogram", "boxplots", "cloud", "timings")
 DET_COLOURS = {"mser": "#1f77b4", "surf": "#ff7f0e"}
@@ -332,3 +342,87 @@ def build_report(folders: Sequence[ResultsFolder], tables: dict, *, images=None,
 def write_report(path: str | Path, text: str) -> None:
     """Write the HTML atomically."""
     write_text(path, text)
+
+
+# -- the whole report ------------------------------------------------------------
+
+def find_capture(folder, given: str | None) -> Path | None:
+    cands = []
+    if given:
+        p = Path(given)
+        if not p.is_dir():
+            raise InputError("capture folder not found", path=p, field="--capture")
+        return p
+    rec = folder.summary.get("capture")
+    if isinstance(rec, str) and rec:
+        cands += [Path(rec), folder.path / rec]
+    for c in cands:
+        if (c / "rig.yaml").is_file():
+            return c
+    return None
+
+
+def pair_images(capture: Path, folder, pair: str | None, frame: int | None):
+    cap = open_capture(capture)
+    ft = folder.features
+    frames = [f for f in cap.frame_ids if frame is None or f == frame]
+    if frame is not None and not frames:
+        raise InputError(f"no frame {frame}", path=capture, field="--frame")
+    fr = frames[0] if frames else None
+    if fr is None:
+        return None, None, None
+    if pair is None:
+        sel = ft.frame == fr
+        names, counts = np.unique(ft.pair[sel], return_counts=True)
+        if len(names) == 0:
+            pairs = cap.rig.pairs() if cap.rig is not None else []
+            if not pairs:
+                return None, None, None
+            pair = "|".join(pairs[0])
+        else:
+            pair = str(names[int(np.argmax(counts))])
+    cams = pair.split("|")
+    if len(cams) != 2 or any(c not in cap.cameras for c in cams):
+        raise InputError(f"not a pair of the capture's cameras: {pair!r}", field="--pair")
+    imgs = {c: cap.read(fr, c) for c in cams}
+    if any(v is None for v in imgs.values()):
+        return None, None, None
+    return imgs, pair, fr
+
+
+def write_skin_report(results: Sequence[str | Path], *, gt: Sequence[str | Path] | None = None,
+                      capture: str | Path | None = None, pair: str | None = None,
+                      frame: int | None = None,
+                      options: TableOptions | None = None) -> tuple[dict, Path]:
+    """report.html and report_tables.json in the first results folder (``opticnav report``);
+    returns (the tables, the report's path)."""
+    options = options or TableOptions()
+    names = [Path(p).resolve().name for p in results]
+    # distinct names for the tables, even for folders with the same basename
+    names = [n if names.count(n) == 1 else f"{n}#{i + 1}" for i, n in enumerate(names)]
+    folders = [load_results(p, name=n) for p, n in zip(results, names)]
+    gts = None
+    if gt:
+        if len(gt) not in (1, len(folders)):
+            raise InputError(f"expected 1 or {len(folders)} ground-truth folders, got "
+                             f"{len(gt)}", field="--gt")
+        gts = [read_gt_features(g) for g in gt]
+    tables = build_tables(folders, gt=gts, options=options)
+    dist = None
+    if gts is not None:
+        g = gts * len(folders) if len(gts) == 1 else gts
+        dist = [gt_distances(f.features, gg, options.max_gate_mm) for f, gg in zip(folders, g)]
+    cap_dir = find_capture(folders[0], None if capture is None else str(capture))
+    imgs = None
+    notes = []
+    if cap_dir is not None:
+        imgs, pair, frame = pair_images(cap_dir, folders[0], pair, frame)
+        notes.append(f"Capture of {folders[0].name}: {cap_dir}")
+    else:
+        pair = frame = None
+    text = build_report(folders, tables, images=imgs, pair=pair, frame=frame, distances=dist,
+                        notes=notes)
+    out = folders[0].path
+    write_report(out / "report.html", text)
+    write_json(out / "report_tables.json", tables)
+    return tables, out / "report.html"

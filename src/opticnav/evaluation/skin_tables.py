@@ -32,9 +32,9 @@ from pathlib import Path
 import numpy as np
 
 from opticnav.errors import InputError
+from opticnav.evaluation.stats import STAT_KEYS, describe, f_test, t_test
 from opticnav.io.tables import read_table
 from opticnav.skin.results_io import FeatureTable, read_features
-from opticnav.evaluation.stats import STAT_KEYS, describe, f_test, t_test
 
 __all__ = ["TableOptions", "ResultsFolder", "load_results", "gt_distances", "build_tables",
            "STAT_KEYS"]

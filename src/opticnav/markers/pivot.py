@@ -12,10 +12,12 @@ while the tip slipped.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 
 from opticnav._checks import as_array
+from opticnav.errors import InputError
 
 
 @dataclass(frozen=True)
@@ -104,8 +106,6 @@ def pivot_calibration_ransac(poses, *, max_error_mm: float = 4.0, iterations: in
 
 def load_pose_matrices(path) -> np.ndarray:
     """Read 4x4 matrices stacked as text rows (4 rows per matrix), as SciKit-Surgery writes."""
-    from opticnav.errors import InputError
-
     try:
         m = np.loadtxt(path, ndmin=2)
     except (OSError, ValueError) as e:
@@ -113,3 +113,77 @@ def load_pose_matrices(path) -> np.ndarray:
     if m.shape[1] != 4 or m.shape[0] % 4:
         raise InputError(f"expected rows of 4 values in groups of 4, got {m.shape}", path=path)
     return m.reshape(-1, 4, 4)
+
+
+# -- pose series from files, and the result as plain data -------------------------------
+
+def _select(values: list, wanted, what: str, option: str, path: Path):
+    found = sorted(set(values))
+    if not found:
+        raise InputError("holds no pose rows", path=path)
+    if wanted is None:
+        if len(found) > 1:
+            raise InputError(f"holds several {what}s ({', '.join(map(str, found))}): choose one "
+                             f"with {option}", path=path, field=option.lstrip("-"))
+        return found[0]
+    if wanted not in found:
+        raise InputError(f"no {what} {wanted!r} (found: {', '.join(map(str, found))})",
+                         path=path, field=option.lstrip("-"))
+    return wanted
+
+
+def read_pose_series(path: str | Path, *, body: str | None = None,
+                     marker_id: int | None = None) -> tuple[np.ndarray, str]:
+    """(N, 4, 4) world_from_body poses and a description of what was read: a text file of
+    stacked 4x4 matrices, a folder of such files (name order), a bodies.csv (``body``) or a
+    poses.csv (``marker_id``); InputError naming the file and the selection field."""
+    path = Path(path)
+    if path.is_dir():
+        files = sorted(p for p in path.iterdir() if p.is_file() and not p.name.startswith("."))
+        if not files:
+            raise InputError("folder holds no matrix files", path=path)
+        return np.concatenate([load_pose_matrices(p) for p in files]), f"{len(files)} files"
+    if not path.is_file():
+        raise InputError("poses file not found", path=path)
+    if path.suffix.lower() == ".csv":
+        with open(path, encoding="utf-8") as f:
+            header = [h.strip() for h in f.readline().split(",")]
+        if "body" in header:
+            from opticnav.markers.bodies import read_bodies
+
+            if marker_id is not None:
+                raise InputError("a bodies.csv is selected with --body, not --marker-id",
+                                 path=path, field="marker-id")
+            rows = read_bodies(path)
+            name = _select([r.body for r in rows], body, "body", "--body", path)
+            T = [r.world_from_body.as_matrix() for r in rows if r.body == name]
+            return np.array(T), f"body {name}"
+        if "marker_id" in header:
+            from opticnav.markers.poses_io import read_poses
+
+            if body is not None:
+                raise InputError("a poses.csv is selected with --marker-id, not --body",
+                                 path=path, field="body")
+            rows = read_poses(path)
+            mid = _select([r.marker_id for r in rows], marker_id, "marker", "--marker-id", path)
+            T = [r.world_from_marker.as_matrix() for r in rows if r.marker_id == mid]
+            return np.array(T), f"marker {mid}"
+        raise InputError("a CSV with neither a 'body' nor a 'marker_id' column", path=path)
+    if body is not None or marker_id is not None:
+        raise InputError("--body / --marker-id select rows of a bodies.csv / poses.csv",
+                         path=path)
+    return load_pose_matrices(path), "4x4 matrices"
+
+
+def pivot_summary(r: PivotResult) -> dict:
+    """What tip.json holds of one result (mm)."""
+    inl = r.inliers
+    err = r.tip_errors_mm[inl]
+    return {
+        "tip_body_mm": [float(x) for x in r.tip_body],
+        "pivot_world_mm": [float(x) for x in r.pivot_world],
+        "residual_mm": float(r.residual_mm),
+        "tip_error_rms_mm": float(np.sqrt(np.mean(err**2))) if len(err) else float("nan"),
+        "n_poses": int(len(inl)),
+        "n_inliers": int(inl.sum()),
+    }
