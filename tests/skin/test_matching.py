@@ -57,8 +57,12 @@ def test_ratio_mutual_and_sign():
     db = np.vstack([da[0] + noise[0], da[0] + noise[1], da[1]]).astype(np.float32)
     db /= np.linalg.norm(db, axis=1, keepdims=True)
     xy_b = np.array([[380.0, 100.0], [360.0, 100.5], [550.0, 300.0]])
-    m = match_rectified(xy_a, da, xy_b, db, disparity_range_px=(100, 200))
+    m = match_rectified(xy_a, da, xy_b, db, disparity_range_px=(100, 200),
+                        options=MatchOptions(ratio=0.9))
     assert m.indices.tolist() == [[1, 2]]
+    # by default no ratio test (the other cameras' check stands in for it): mutual best only
+    m = match_rectified(xy_a, da, xy_b, db, disparity_range_px=(100, 200))
+    assert len(m) == 2 and m.indices[1].tolist() == [1, 2]
     loose = match_rectified(xy_a, da, xy_b, db, disparity_range_px=(100, 200),
                             options=MatchOptions(ratio=None, mutual=False))
     assert loose.indices[:, 0].tolist() == [0, 1]

@@ -5,7 +5,15 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from opticnav.skin.mser import MserOptions, detect_mser, innermost, regions_to_keypoints
+from opticnav.skin.mser import (
+    MserOptions,
+    detect_mser,
+    innermost,
+    most_contrasted,
+    nesting,
+    region_contrast,
+    regions_to_keypoints,
+)
 
 
 def _blobs(centres, *, radius=5.0, core=None, size=(200, 260), bright=None, seed=0):
@@ -42,21 +50,47 @@ def test_dark_blobs_subpixel_centres_and_scale():
     for c in CENTRES:
         d, i = _nearest(kp, c)
         assert d < 0.1
-        # a disc of radius r: Gaussian-equivalent scale r / sqrt(2); the innermost stable
-        # region of a soft-edged disc is somewhat smaller than its half-contrast disc
-        assert 0.5 * 5.0 / np.sqrt(2) < kp.scale[i] <= 1.1 * 5.0 / np.sqrt(2)
+        # a disc of radius r: Gaussian-equivalent scale r / sqrt(2); the most contrasted
+        # region of a soft-edged disc takes in its soft edge (radius ~5.5 px)
+        assert 0.9 * 5.0 / np.sqrt(2) < kp.scale[i] <= 1.2 * 5.0 / np.sqrt(2)
 
 
-def test_nested_regions_keep_innermost():
+def test_nested_regions_keep_the_mole_not_its_core():
     img = _blobs(CENTRES, core=2.5)
     kp_all = detect_mser(img, options=MserOptions(min_area_px=10, max_area_px=800,
-                                                 innermost_only=False))
+                                                 nested="all"))
     kp = detect_mser(img, options=OPTS)
-    assert len(kp) == len(CENTRES) < len(kp_all)
+    core = detect_mser(img, options=MserOptions(min_area_px=10, max_area_px=800,
+                                               nested="innermost"))
+    assert len(kp) == len(core) == len(CENTRES) < len(kp_all)
     for c in CENTRES:
         d, i = _nearest(kp, c)
         assert d < 0.1
-        assert kp.response[i] < 40  # the core (radius 2.5 px), not the mole (radius 5 px)
+        assert kp.response[i] > 70  # the mole (radius 5 px: area 79 px), not its core
+        d, i = _nearest(core, c)
+        assert d < 0.1 and core.response[i] < 40  # the core (radius 2.5 px)
+
+
+def test_most_contrasted_of_nested_regions():
+    # a bright square (value 200, 10 x 10) on 100 with a brighter 4 x 4 core (210), and a
+    # region leaking out of the square into the background (12 x 12)
+    img = np.full((30, 30), 100, np.uint8)
+    img[5:15, 5:15] = 200
+    img[8:12, 8:12] = 210
+
+    def box(x0, x1, y0, y1):
+        return np.array([(x, y) for x in range(x0, x1) for y in range(y0, y1)], np.int32)
+
+    regions = [box(4, 16, 4, 16), box(5, 15, 5, 15), box(8, 12, 8, 12), box(22, 26, 22, 26)]
+    parent = nesting(regions, img.shape)
+    assert parent.tolist() == [-1, 0, 1, -1]
+    c = region_contrast(img, regions, ring_ratio=0.3)
+    assert c[1] == pytest.approx(200 + 16 * 10 / 100 - 100)  # ring all background
+    assert c[2] == pytest.approx(10.0)  # core against the square around it
+    assert c[3] == pytest.approx(0.0)  # flat background
+    # the square wins its chain; the lone flat region is no better than nothing above it
+    assert most_contrasted(parent, c).tolist() == [1, 3]
+    assert len(most_contrasted(np.zeros(0, np.int64), np.zeros(0))) == 0
 
 
 def test_bright_only_when_asked():

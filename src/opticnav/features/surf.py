@@ -298,7 +298,8 @@ def _describe(ii, keypoints: Keypoints, upright, orient, extended):
 
 
 def describe_surf(image, keypoints: Keypoints, *, upright: bool = False, orient: bool = True,
-                  extended: bool = False) -> tuple[Keypoints, np.ndarray, np.ndarray]:
+                  extended: bool = False, integral: np.ndarray | None = None
+                  ) -> tuple[Keypoints, np.ndarray, np.ndarray]:
     """SURF descriptors of any keypoints (SURF's, MSER's, ...), in the input order.
 
     ``keypoints.scale`` is the Gaussian-equivalent sigma (px), as every opticnav detector
@@ -313,15 +314,26 @@ def describe_surf(image, keypoints: Keypoints, *, upright: bool = False, orient:
       valid: (N,) bool, False where some Haar wavelet of the descriptor window leaves the image.
         Those descriptors are still computed, treating the image as 0 outside its border, and
         are usually unreliable: drop them (``detect_and_describe_surf`` does).
+
+    ``integral``: ``integral_image`` of ``image`` (0..255 scale) when the caller already has
+    it (describing several keypoint sets of one image); None = computed here.
     """
     img = _to_255(image)
+    if integral is not None:
+        integral = np.asarray(integral)
+        if integral.dtype != np.float64 or integral.shape != (img.shape[0] + 1,
+                                                               img.shape[1] + 1):
+            raise ValueError(f"integral: expected float64 of shape ({img.shape[0] + 1}, "
+                             f"{img.shape[1] + 1}) (integral_image of the image), got "
+                             f"{integral.dtype} {integral.shape}")
     if not isinstance(keypoints, Keypoints):
         raise ValueError(f"keypoints: expected Keypoints, got {type(keypoints).__name__}")
     if len(keypoints) and not (np.all(np.isfinite(keypoints.xy))
                                and np.all(np.isfinite(keypoints.scale))
                                and np.all(keypoints.scale > 0)):
         raise ValueError("keypoints: xy and scale must be finite, scale > 0")
-    return _describe(integral_image(img), keypoints, upright, orient, extended)
+    ii = integral_image(img) if integral is None else integral
+    return _describe(ii, keypoints, upright, orient, extended)
 
 
 def detect_and_describe_surf(image, *, options: SurfOptions = SurfOptions(),

@@ -421,7 +421,7 @@ def _pick_mser(crop: np.ndarray, area: float, cx: float, cy: float, r: float) ->
 
     opts = MserOptions(delta=4, min_area_px=max(5, int(0.4 * area)),
                        max_area_px=max(int(0.4 * area) + 2, int(2.0 * area)),
-                       max_variation=0.5, dark=False, bright=True, innermost_only=False,
+                       max_variation=0.5, dark=False, bright=True, nested="all",
                        max_eccentricity=None)
     kp = detect_mser(crop, options=opts)
     if len(kp) == 0:

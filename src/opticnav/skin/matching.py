@@ -51,14 +51,30 @@ class MatchOptions:
     mutual:               keep only mutual best matches.
     same_sign:            require the same Laplacian sign (0 matches anything).
     max_ssd:              upper bound on the SSD (unit descriptors: in [0, 4]); None = none.
+    third_view_factor:    consistency with the other cameras (``skin.consistency``): a
+                          match is confirmed by a camera that sees its point when the
+                          descriptor there has a mean SSD to the two matched ones of at
+                          most this times the frame's SSD scale (the median SSD of its
+                          loop-closed matches); None = no check.
+    two_view_factor:      matches no other camera confirms are kept only with an SSD of at
+                          most this times the frame's SSD scale.
+    third_view_max_ssd, two_view_max_ssd: absolute caps on those two thresholds (SSD of
+                          unit descriptors; unrelated patches give ~1).
+    min_loops:            fewest loop-closed matches for the SSD scale (else the median SSD
+                          of all matches is used).
     """
 
-    y_tolerance_px: float = 1.0
+    y_tolerance_px: float = 2.5
     disparity_margin_px: float = 4.0
-    ratio: float | None = 0.9
+    ratio: float | None = None
     mutual: bool = True
     same_sign: bool = True
     max_ssd: float | None = 0.5
+    third_view_factor: float | None = 6.0
+    two_view_factor: float = 1.0
+    third_view_max_ssd: float = 0.4
+    two_view_max_ssd: float = 0.1
+    min_loops: int = 10
 
     def __post_init__(self):
         if not (_num(self.y_tolerance_px) and self.y_tolerance_px > 0):
@@ -70,8 +86,18 @@ class MatchOptions:
         if self.ratio is not None and not (_num(self.ratio) and 0 < self.ratio <= 1):
             raise ValueError(f"MatchOptions.ratio: expected None or in (0, 1], "
                              f"got {self.ratio!r}")
-        if self.max_ssd is not None and not (_num(self.max_ssd) and self.max_ssd > 0):
-            raise ValueError(f"MatchOptions.max_ssd: expected None or > 0, got {self.max_ssd!r}")
+        for f in ("max_ssd", "third_view_factor"):
+            v = getattr(self, f)
+            if v is not None and not (_num(v) and v > 0):
+                raise ValueError(f"MatchOptions.{f}: expected None or > 0, got {v!r}")
+        for f in ("two_view_factor", "third_view_max_ssd", "two_view_max_ssd"):
+            if not (_num(getattr(self, f)) and getattr(self, f) >= 0):
+                raise ValueError(f"MatchOptions.{f}: expected a number >= 0, "
+                                 f"got {getattr(self, f)!r}")
+        if isinstance(self.min_loops, bool) or not isinstance(self.min_loops, int) \
+                or self.min_loops < 1:
+            raise ValueError(f"MatchOptions.min_loops: expected an integer >= 1, "
+                             f"got {self.min_loops!r}")
         for f in ("mutual", "same_sign"):
             if not isinstance(getattr(self, f), bool):
                 raise ValueError(f"MatchOptions.{f}: expected a bool")

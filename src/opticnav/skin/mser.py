@@ -7,12 +7,24 @@ image, bright regions (optional) with pass 2 on the image itself, so the polarit
 every region is known exactly (``Keypoints.sign``: +1 dark blob, -1 bright blob, as
 SURF's Laplacian sign).
 
-Nested regions: MSERs of one polarity form a tree (level sets: nested or disjoint). Of
-nested regions we keep the INNERMOST (a region that contains no other kept-size region):
-measured by the lead's team, the innermost region's centre is the accurate one; outer
-regions leak into the surrounding skin texture. Implementation: regions are painted into
-a label image in order of decreasing area, so each pixel ends up labelled with the
-smallest region covering it; a region is innermost iff all its pixels kept its label.
+Nested regions: MSERs of one polarity form a tree (level sets: nested or disjoint). Of a
+chain of nested regions around one mole only one becomes a feature (``nested``):
+
+* ``"contrast"`` (default): the region that stands out most from its surroundings -- the
+  largest difference between its mean intensity and that of the ring just outside it
+  (``contrast_ring_ratio`` times its equivalent radius wide, at least 2 px). A region is
+  kept when it has more contrast than every region nested in it and than the region it
+  is nested in. Inner regions of a mottled mole have mole all around them (little
+  contrast), outer regions that leak into the skin texture have skin inside (little
+  contrast); the mole's own outline has the most. Measured on the 'pores' skin phantom
+  (seed 41), whose moles are mottled: per-mole RMS 0.083 mm against 0.108 mm for
+  ``"innermost"``; on the 'noise' texture (seed 40) 0.053 against 0.067 mm.
+* ``"innermost"``: the region that contains no other (the darkest core of a mole).
+* ``"all"``: every region.
+
+Painting the regions into a label image in order of decreasing area labels each pixel
+with the smallest region covering it; a region's parent is the label under it just before
+it is painted.
 
 Centre and scale: the region's pixel moments (mean and covariance of the pixel centres,
 OpenCV's pixel convention). A uniform disc of radius r has per-axis variance r^2 / 4, and
@@ -38,7 +50,10 @@ import numpy as np
 from opticnav._checks import as_gray_image
 from opticnav.features.keypoints import Keypoints
 
-__all__ = ["MserOptions", "detect_mser", "regions_to_keypoints", "innermost"]
+__all__ = ["NESTED", "MserOptions", "detect_mser", "regions_to_keypoints", "innermost",
+           "nesting", "region_contrast", "most_contrasted"]
+
+NESTED = ("contrast", "innermost", "all")
 
 
 def _num(v) -> bool:
@@ -56,7 +71,10 @@ class MserOptions:
     min_diversity:     OpenCV's min_diversity in [0, 1).
     dark:              detect dark-on-bright regions (moles).
     bright:            also detect bright-on-dark regions.
-    innermost_only:    of nested regions keep only the innermost (see module docstring).
+    nested:            which of nested regions to keep: "contrast", "innermost" or "all"
+                       (module docstring).
+    contrast_ring_ratio: width of the ring around a region that "contrast" compares it
+                       with, in units of the region's equivalent radius (> 0).
     max_eccentricity:  reject elongated regions: ratio of the ellipse axes (>= 1; None = any).
     weighted_centre:   intensity-weighted centroid (see ``regions_to_keypoints``).
     """
@@ -68,7 +86,8 @@ class MserOptions:
     min_diversity: float = 0.2
     dark: bool = True
     bright: bool = False
-    innermost_only: bool = True
+    nested: str = "contrast"
+    contrast_ring_ratio: float = 0.3
     max_eccentricity: float | None = 4.0
     weighted_centre: bool = True
 
@@ -87,7 +106,13 @@ class MserOptions:
         if not (_num(self.min_diversity) and 0 <= self.min_diversity < 1):
             raise ValueError(f"MserOptions.min_diversity: expected in [0, 1), "
                              f"got {self.min_diversity!r}")
-        for f in ("dark", "bright", "innermost_only", "weighted_centre"):
+        if self.nested not in NESTED:
+            raise ValueError(f"MserOptions.nested: expected one of {NESTED}, "
+                             f"got {self.nested!r}")
+        if not (_num(self.contrast_ring_ratio) and self.contrast_ring_ratio > 0):
+            raise ValueError(f"MserOptions.contrast_ring_ratio: expected > 0, "
+                             f"got {self.contrast_ring_ratio!r}")
+        for f in ("dark", "bright", "weighted_centre"):
             if not isinstance(getattr(self, f), bool):
                 raise ValueError(f"MserOptions.{f}: expected a bool")
         if not (self.dark or self.bright):
@@ -137,6 +162,79 @@ def innermost(regions, shape: tuple[int, int]) -> np.ndarray:
     lab = labels[labels >= 0]
     np.add.at(kept, lab, 1)
     return np.flatnonzero(kept == areas)
+
+
+def nesting(regions, shape: tuple[int, int]) -> np.ndarray:
+    """(N,) index of the smallest region containing each region (-1: none).
+
+    Regions (list of (K, 2) x, y pixel arrays) of one polarity, nested or disjoint.
+    """
+    n = len(regions)
+    parent = np.full(n, -1, np.int64)
+    if n == 0:
+        return parent
+    areas = np.fromiter((len(r) for r in regions), np.int64, n)
+    labels = np.full(shape, -1, np.int32)
+    for i in np.argsort(-areas, kind="stable"):
+        r = regions[i]
+        parent[i] = labels[r[0, 1], r[0, 0]]
+        labels[r[:, 1], r[:, 0]] = i
+    return parent
+
+
+def region_contrast(image, regions, *, ring_ratio: float = 0.3) -> np.ndarray:
+    """(N,) mean intensity of each region minus that of the ring just outside it.
+
+    The ring is the region dilated by ``max(2, ring_ratio * sqrt(area / pi))`` px (a disc),
+    minus the region, clipped to the image. Positive for regions brighter than their
+    surroundings (MSER's pass-2 regions are bright in the image they were found on).
+    """
+    img = np.asarray(image)
+    h, w = img.shape
+    out = np.zeros(len(regions))
+    kernels: dict[int, np.ndarray] = {}
+    for i, r in enumerate(regions):
+        rad = max(2, int(round(ring_ratio * math.sqrt(len(r) / math.pi))))
+        x0 = max(0, int(r[:, 0].min()) - rad)
+        y0 = max(0, int(r[:, 1].min()) - rad)
+        x1 = min(w, int(r[:, 0].max()) + rad + 1)
+        y1 = min(h, int(r[:, 1].max()) + rad + 1)
+        m = np.zeros((y1 - y0, x1 - x0), np.uint8)
+        m[r[:, 1] - y0, r[:, 0] - x0] = 1
+        k = kernels.get(rad)
+        if k is None:
+            k = kernels[rad] = cv2.getStructuringElement(cv2.MORPH_ELLIPSE,
+                                                         (2 * rad + 1, 2 * rad + 1))
+        ring = cv2.dilate(m, k) > m
+        sub = img[y0:y1, x0:x1]
+        inside = float(sub[m > 0].mean())
+        out[i] = inside - float(sub[ring].mean()) if ring.any() else 0.0
+    return out
+
+
+def most_contrasted(parent, contrast) -> np.ndarray:
+    """Indices of the regions with more contrast than every region nested in them and than
+    the region they are nested in (``parent`` from ``nesting``)."""
+    parent = np.asarray(parent, np.int64)
+    c = np.asarray(contrast, np.float64)
+    n = len(c)
+    if n == 0:
+        return np.zeros(0, np.intp)
+    # children before parents: a region's parent is larger, so sort by depth in the tree
+    depth = np.zeros(n, np.int64)
+    for i in range(n):
+        j, d = parent[i], 0
+        while j >= 0:
+            d += 1
+            j = parent[j]
+        depth[i] = d
+    best_below = np.full(n, -np.inf)
+    for i in np.argsort(-depth, kind="stable"):
+        p = parent[i]
+        if p >= 0:
+            best_below[p] = max(best_below[p], c[i], best_below[i])
+    above = np.where(parent >= 0, c[np.maximum(parent, 0)], -np.inf)
+    return np.flatnonzero((c > best_below) & (c > above))
 
 
 def regions_to_keypoints(regions, sign: int, *, weights_image=None
@@ -199,8 +297,13 @@ def _detect_one(img: np.ndarray, options: MserOptions, sign: int, mask) -> Keypo
     src = 255 - img if sign > 0 else img
     regions, _ = m.detectRegions(src)
     regions = list(regions)
-    if options.innermost_only:
+    if options.nested == "innermost":
         regions = [regions[i] for i in innermost(regions, img.shape)]
+    elif options.nested == "contrast" and regions:
+        keep = most_contrasted(nesting(regions, img.shape),
+                               region_contrast(src, regions,
+                                               ring_ratio=options.contrast_ring_ratio))
+        regions = [regions[i] for i in keep]
     kp, ratio = regions_to_keypoints(regions, sign,
                                      weights_image=src if options.weighted_centre else None)
     keep = np.ones(len(kp), bool)

@@ -5,7 +5,7 @@ Per frame:
 1. **preprocess** (per camera, once): undistort to the ideal pinhole image (same K), the ROI
    mask (rois.json boxes warped to the undistorted image) and/or ``auto_roi``, CLAHE.
 2. **detect** / **describe** (per camera and detector, once): SURF (Fast-Hessian + SURF
-   descriptor) and/or MSER (dark regions, innermost of nested; SURF descriptor at the
+   descriptor) and/or MSER (dark regions, of nested ones the most contrasted; SURF descriptor at the
    region's scale, as the study). Keypoints are ideal pixels of the undistorted image.
 3. **match** (per pair): keypoints mapped to the rectified pair by homographies (images are
    not resampled), candidates within ``y_tolerance_px`` rows and the disparity range of the
@@ -49,11 +49,23 @@ import scipy.spatial
 
 from opticnav.errors import InputError
 from opticnav.features.keypoints import Keypoints
-from opticnav.features.surf import SurfOptions, describe_surf, detect_and_describe_surf
+from opticnav.features.surf import (
+    SurfOptions,
+    describe_surf,
+    detect_and_describe_surf,
+    integral_image,
+)
 from opticnav.geometry.camera import Camera
 from opticnav.geometry.rig import Rig
 from opticnav.geometry.robust import Plane, fit_plane, fit_plane_msac, fit_quadric_msac
 from opticnav.geometry.triangulation import refine_points, triangulate_dlt, triangulate_midpoint
+from opticnav.skin.consistency import (
+    View,
+    consistent_matches,
+    loop_closed,
+    ssd_scale,
+    third_view_costs,
+)
 from opticnav.skin.matching import Matches, MatchOptions, match_rectified, pair_rectification
 from opticnav.skin.mser import MserOptions, detect_mser
 from opticnav.skin.preprocess import (
@@ -390,7 +402,8 @@ def _masks(rig: Rig, images: Mapping[str, np.ndarray], rois, options: SkinOption
 
 
 def _detect_describe(det: str, cam: Camera, img: np.ndarray, mask, options: SkinOptions,
-                     timings: dict[str, float]) -> tuple[Keypoints, np.ndarray]:
+                     timings: dict[str, float], integral: np.ndarray | None = None
+                     ) -> tuple[Keypoints, np.ndarray]:
     if mask is not None and not np.any(mask):
         return Keypoints.empty(), np.zeros((0, 64), np.float32)
     if det == "surf":
@@ -408,7 +421,7 @@ def _detect_describe(det: str, cam: Camera, img: np.ndarray, mask, options: Skin
     timings["detect"] += t1 - t0
     if len(kp) == 0:
         return kp, np.zeros((0, 64), np.float32)
-    kp, desc, valid = describe_surf(img, kp, upright=options.surf_upright)
+    kp, desc, valid = describe_surf(img, kp, upright=options.surf_upright, integral=integral)
     idx = np.flatnonzero(valid)
     timings["describe"] += time.perf_counter() - t1
     return kp.subset(idx), desc[idx]
@@ -483,15 +496,42 @@ def _tracks(rig: Rig, cams: list[str], kps: dict[str, Keypoints],
                   np.zeros(T, bool)), track_of_pair
 
 
-def _run_detector(det: str, rig: Rig, undist: dict[str, np.ndarray], masks, pairs_used,
+def _check_views(rig: Rig, views: dict[str, View], kps: dict[str, Keypoints],
+                 descs: dict[str, np.ndarray], pair_data: list[dict],
+                 options: SkinOptions) -> None:
+    """Drop the matches the other cameras contradict (``skin.consistency``), in place."""
+    mo = options.match
+    if mo.third_view_factor is None or len(views) < 3:
+        return
+    closed = loop_closed([(p["a"], p["b"], p["indices"]) for p in pair_data],
+                         {c: len(kps[c]) for c in views})
+    s2 = ssd_scale([p["ssd"] for p in pair_data], closed, min_loops=mo.min_loops)
+    for p in pair_data:
+        a, b, idx = p["a"], p["b"], p["indices"]
+        if not len(idx):
+            continue
+        costs = third_view_costs(p["points"], cam_a=rig[a], cam_b=rig[b],
+                                 scale_a=kps[a].scale[idx[:, 0]],
+                                 scale_b=kps[b].scale[idx[:, 1]],
+                                 desc_a=descs[a][idx[:, 0]], desc_b=descs[b][idx[:, 1]],
+                                 views=[v for c, v in views.items() if c not in (a, b)],
+                                 upright=options.surf_upright)
+        keep = consistent_matches(
+            costs, p["ssd"], max_cost=min(mo.third_view_factor * s2, mo.third_view_max_ssd),
+            two_view_max_ssd=min(mo.two_view_factor * s2, mo.two_view_max_ssd))
+        for k in ("indices", "ssd", "points", "error"):
+            p[k] = p[k][keep]
+
+
+def _run_detector(det: str, rig: Rig, views: dict[str, View], pairs_used,
                   options: SkinOptions, rng: np.random.Generator,
                   messages: list[str]) -> DetectorResult:
     tm = {s: 0.0 for s in STAGES if s != "preprocess"}
     kps: dict[str, Keypoints] = {}
     descs: dict[str, np.ndarray] = {}
-    for name, img in undist.items():
-        kps[name], descs[name] = _detect_describe(det, rig[name], img, masks.get(name),
-                                                  options, tm)
+    for name, v in views.items():
+        kps[name], descs[name] = _detect_describe(det, rig[name], v.image, v.mask, options, tm,
+                                                  v.integral)
     raw = {}
     t0 = time.perf_counter()
     for name, kp in kps.items():
@@ -530,7 +570,10 @@ def _run_detector(det: str, rig: Rig, undist: dict[str, np.ndarray], masks, pair
         pair_data.append(dict(a=a, b=b, indices=idx, ssd=ssd, points=pts, error=err))
         tm["triangulate"] += time.perf_counter() - t1
     t0 = time.perf_counter()
-    tracks, track_of_pair = _tracks(rig, list(undist), kps, raw, pair_data, options)
+    _check_views(rig, views, kps, descs, pair_data, options)
+    tm["match"] += time.perf_counter() - t0
+    t0 = time.perf_counter()
+    tracks, track_of_pair = _tracks(rig, list(views), kps, raw, pair_data, options)
     tm["triangulate"] += time.perf_counter() - t0
     # outlier removal over all pairs
     t0 = time.perf_counter()
@@ -659,10 +702,11 @@ def process_frame(rig: Rig, images: Mapping[str, np.ndarray], *,
                                                                    undistort=False))
                   for n, im in undist.items()}
     timings = {s: 0.0 for s in STAGES}
+    views = {n: View(rig[n], im, integral_image(im), masks.get(n)) for n, im in undist.items()}
     timings["preprocess"] = time.perf_counter() - t0
     results = {}
     for det in options.detectors:
-        r = _run_detector(det, rig, undist, masks, pairs, options, rng, messages)
+        r = _run_detector(det, rig, views, pairs, options, rng, messages)
         results[det] = r
         for k, v in r.timings_s.items():
             timings[k] += v
