@@ -307,13 +307,13 @@ def _fit(ii, sizes, k, y, x, f):
 
 
 @njit(cache=True)
-def _refine(ii, sizes, k, r, c, f, threshold, max_iter):
+def _refine(ii, sizes, k, r, c, f, thresholds, max_iter):
     """Interpolate the maximum found at fine-grid sample (k, r, c) (pixel (r f, c f)).
 
     Brown & Lowe: fit a 3-D quadratic; while an offset exceeds 0.5 move to the neighbouring
     sample and refit (at most ``max_iter`` fits); reject if it does not converge, leaves the
-    usable grid, or falls below the threshold. Returns (ok, x, y, L, value, sign, k, r, c) with
-    the final sample's indices.
+    usable grid, or falls below the final layer's threshold. Returns (ok, x, y, L, value,
+    sign, k, r, c) with the final sample's indices.
     """
     n_layers = sizes.shape[0]
     h_img = ii.shape[0] - 1
@@ -354,7 +354,7 @@ def _refine(ii, sizes, k, r, c, f, threshold, max_iter):
         lo_r, hi_r, lo_c, hi_c = _row_limits(sizes, kk, f, n_rows, n_cols, h_img, w_img)
         if rr < lo_r or rr > hi_r or cc < lo_c or cc > hi_c:
             break
-    if not (good and value > threshold):
+    if not (good and value > thresholds[kk]):
         return False, 0.0, 0.0, 0.0, 0.0, np.int8(0), kk, rr, cc
     dxx, dyy, _dxy = hessian_at(ii, rr * f, cc * f, sizes[kk])
     sgn = np.int8(1) if dxx + dyy >= 0.0 else np.int8(-1)
@@ -363,15 +363,15 @@ def _refine(ii, sizes, k, r, c, f, threshold, max_iter):
 
 
 @njit(cache=True, parallel=True)
-def detect_octave(ii, sizes, step, fine, threshold, n_bands, cap, max_iter):
+def detect_octave(ii, sizes, step, fine, thresholds, n_bands, cap, max_iter):
     """Fast-Hessian keypoints of one octave: det(H) rows are streamed, never stored whole.
 
     The octave is searched on a grid of ``step`` px (grid point (r, c) = pixel (r step,
     c step)), split into ``n_bands`` bands of rows run in parallel. Each band computes det(H)
     rows for all filter sizes into a 3-row ring buffer and tests the middle row for strict
-    3x3x3 maxima above ``threshold`` (inner layers only). Each maximum is then interpolated
-    (``_refine``) on the grid of ``fine`` px (``step`` = ``fine`` or a multiple of it;
-    the fine-grid samples are evaluated on demand).
+    3x3x3 maxima above the threshold of their layer k, ``thresholds[k]`` (inner layers
+    only). Each maximum is then interpolated (``_refine``) on the grid of ``fine`` px
+    (``step`` = ``fine`` or a multiple of it; the fine-grid samples are evaluated on demand).
 
     Returns (counts (n_bands,), and per band up to ``cap`` rows of) x, y, L, value, sign and
     the final fine-grid sample key k * 2**42 + r * 2**21 + c (for de-duplication).
@@ -416,7 +416,7 @@ def detect_octave(ii, sizes, step, fine, threshold, n_bands, cap, max_iter):
                     continue
                 for c in range(lo_c, hi_c + 1):
                     v = q[k, c]
-                    if v <= threshold or not _is_max_in_layer(p, q, nx, k, c, v):
+                    if v <= thresholds[k] or not _is_max_in_layer(p, q, nx, k, c, v):
                         continue
                     y0 = r * step
                     x0 = c * step
@@ -427,7 +427,7 @@ def detect_octave(ii, sizes, step, fine, threshold, n_bands, cap, max_iter):
                                         sizes[k + 1], y0, x0, step, c, v, False):
                         continue
                     ok, x, y, L, val, sg, fk, fr, fc = _refine(
-                        ii, sizes, k, r * ratio, c * ratio, fine, threshold, max_iter)
+                        ii, sizes, k, r * ratio, c * ratio, fine, thresholds, max_iter)
                     if not ok:
                         continue
                     if n_found < cap:

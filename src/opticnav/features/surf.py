@@ -54,6 +54,21 @@ are taken to be in [0, 1] and multiplied by 255. ``hessian_threshold`` applies t
 the area-normalised box filters on that 0..255 scale (OpenSURF's 0.0004 on [0, 1] images is
 26 here; a sigma-3 blob of contrast 50 grey levels gives det ~ 80).
 
+Adaptive threshold (``contrast_fraction``, ``noise_factor``): how strong a blob must be to
+count depends on the image. det(H) of a blob grows with the square of its contrast C: a
+Gaussian blob of contrast C grey levels gives det ~ ``DET_PER_CONTRAST2`` x C**2 at its
+scale (0.029-0.032 for sigma 1.5-8 px; a sharp disc 0.04-0.08). So a least blob contrast
+C_min is asked, ``det > DET_PER_CONTRAST2 * C_min**2``, with C_min the larger of
+``contrast_fraction`` x the image's contrast (the 1st to 99th percentile range of its
+intensities, inside the mask) and ``noise_factor`` x its noise (Immerkaer's estimate of
+the pixel noise's standard deviation, inside the mask); ``hessian_threshold`` stays a
+floor. Scaling an image's intensities scales both sides alike; a noisier image asks more.
+
+Scale range (``min_sigma_px``, ``max_sigma_px``): keypoints outside it are dropped, and
+octaves whose inner filter sizes all lie outside it are not computed. Density bound
+(``max_per_cell``): of the keypoints in each ``cell_px`` x ``cell_px`` square of the
+image, only the ``max_per_cell`` strongest are kept.
+
 Angles are radians in image axes (x right, y down), i.e. measured clockwise on screen.
 """
 
@@ -62,6 +77,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+import cv2
 import numpy as np
 from scipy.spatial import cKDTree
 
@@ -76,6 +92,8 @@ __all__ = [
     "detect_surf",
     "describe_surf",
     "detect_and_describe_surf",
+    "image_levels",
+    "response_threshold",
 ]
 
 _MAX_FIT_ITER = 5
@@ -114,6 +132,13 @@ class SurfOptions:
                          opposite-sign maximum at least this many times stronger lies inside
                          1.2 x its L x L filter window (module docstring); 0 = keep all, as
                          Bay's SURF does.
+    contrast_fraction:   adaptive threshold (module docstring): least blob contrast as a
+                         fraction of the image's contrast; None = not used.
+    noise_factor:        least blob contrast in units of the image's noise; None = not used.
+    min_sigma_px, max_sigma_px: keypoint scale range (Gaussian-equivalent sigma, px); None =
+                         unbounded.
+    cell_px, max_per_cell: density bound: at most ``max_per_cell`` keypoints (the strongest)
+                         per ``cell_px`` square cell; None = unbounded (both or neither).
     """
 
     hessian_threshold: float = 20.0
@@ -125,8 +150,32 @@ class SurfOptions:
     max_keypoints: int | None = None
     extra_fine_layer: bool = True
     sidelobe_ratio: float = 10.0
+    contrast_fraction: float | None = None
+    noise_factor: float | None = None
+    min_sigma_px: float | None = None
+    max_sigma_px: float | None = None
+    cell_px: float | None = None
+    max_per_cell: int | None = None
 
     def __post_init__(self):
+        for name in ("contrast_fraction", "noise_factor", "min_sigma_px", "max_sigma_px",
+                     "cell_px"):
+            v = getattr(self, name)
+            if v is not None and (isinstance(v, bool) or not isinstance(v, (int, float))
+                                  or not math.isfinite(v) or v <= 0):
+                raise ValueError(f"SurfOptions.{name}: expected None or a finite number > 0, "
+                                 f"got {v!r}")
+        if (self.min_sigma_px is not None and self.max_sigma_px is not None
+                and self.min_sigma_px > self.max_sigma_px):
+            raise ValueError(f"SurfOptions.min_sigma_px, max_sigma_px: min > max "
+                             f"({self.min_sigma_px!r} > {self.max_sigma_px!r})")
+        m = self.max_per_cell
+        if m is not None and (isinstance(m, bool) or not isinstance(m, (int, np.integer))
+                              or m < 1):
+            raise ValueError(f"SurfOptions.max_per_cell: expected None or an integer >= 1, "
+                             f"got {m!r}")
+        if (self.cell_px is None) != (m is None):
+            raise ValueError("SurfOptions.cell_px, max_per_cell: give both or neither")
         for name in ("hessian_threshold", "sidelobe_ratio"):
             t = getattr(self, name)
             if isinstance(t, bool) or not isinstance(t, (int, float)) \
@@ -224,9 +273,77 @@ def _sidelobes(xs, ys, ls, resp, sign, ratio) -> np.ndarray:
     return out
 
 
-def _detect(ii, shape, options: SurfOptions, mask) -> Keypoints:
-    h, w = shape
+def image_levels(image, mask=None) -> tuple[float, float]:
+    """(contrast, noise) of a grey image in grey levels (0..255 scale), inside ``mask``.
+
+    contrast: the 1st to 99th percentile range of the intensities; noise: Immerkaer's
+    estimate of the pixel noise's standard deviation (J. Immerkaer, "Fast noise variance
+    estimation", CVIU 1996: sqrt(pi / 2) / 6 x the mean |I * N| of the 3 x 3 operator
+    N = [[1, -2, 1], [-2, 4, -2], [1, -2, 1]], which cancels linear and quadratic trends).
+    Pixels are subsampled by 2 in each direction for the percentiles.
+    """
+    a = _to_255(image)
+    return _levels(a, _check_mask(mask, a.shape))
+
+
+def _levels(a: np.ndarray, m) -> tuple[float, float]:
+    f = np.asarray(a, np.float32)
+    r = np.abs(cv2.filter2D(f, cv2.CV_32F, _IMMERKAER, borderType=cv2.BORDER_REPLICATE))
+    inner = np.zeros(a.shape, bool)
+    inner[1:-1, 1:-1] = True
+    if m is not None:
+        inner &= m
+    sub = f[::2, ::2][inner[::2, ::2]]
+    if sub.size == 0:
+        return 0.0, 0.0
+    lo, hi = np.percentile(sub, [1.0, 99.0])
+    noise = math.sqrt(math.pi / 2.0) / 6.0 * float(r[inner].mean())
+    return float(hi - lo), noise
+
+
+_IMMERKAER = np.array([[1, -2, 1], [-2, 4, -2], [1, -2, 1]], np.float32)
+#: det(H) per squared contrast (grey levels) of a Gaussian blob at its own scale (measured:
+#: 0.029 at sigma 1.5 px to 0.032 at 8 px; a sharp-edged disc gives 0.04-0.08)
+DET_PER_CONTRAST2 = 0.03
+
+
+def response_threshold(image, options: SurfOptions, mask=None) -> float:
+    """The det(H) threshold of ``options`` for this image (module docstring)."""
+    a = _to_255(image)
+    return _threshold(a, options, _check_mask(mask, a.shape))
+
+
+def _threshold(a: np.ndarray, options: SurfOptions, m) -> float:
     thr = float(options.hessian_threshold)
+    if options.contrast_fraction is None and options.noise_factor is None:
+        return thr
+    contrast, noise = _levels(a, m)
+    c_min = 0.0
+    if options.contrast_fraction is not None:
+        c_min = max(c_min, options.contrast_fraction * contrast)
+    if options.noise_factor is not None:
+        c_min = max(c_min, options.noise_factor * noise)
+    return max(thr, DET_PER_CONTRAST2 * c_min ** 2)
+
+
+def _densest(xs, ys, resp, cell_px: float, max_per_cell: int) -> np.ndarray:
+    """Indices of the ``max_per_cell`` strongest keypoints of each square cell."""
+    cx = np.floor(xs / cell_px).astype(np.int64)
+    cy = np.floor(ys / cell_px).astype(np.int64)
+    cell = cy * (int(cx.max(initial=0)) + 1) + cx
+    order = np.lexsort((-resp, cell))
+    c = cell[order]
+    start = np.flatnonzero(np.r_[True, c[1:] != c[:-1]])
+    rank = np.arange(len(c)) - np.repeat(start, np.diff(np.r_[start, len(c)]))
+    return np.sort(order[rank < max_per_cell])
+
+
+def _detect(ii, shape, options: SurfOptions, mask, threshold: float) -> Keypoints:
+    h, w = shape
+    lo_l = -np.inf if options.min_sigma_px is None else \
+        options.min_sigma_px / SIGMA_PER_FILTER_SIZE
+    hi_l = np.inf if options.max_sigma_px is None else \
+        options.max_sigma_px / SIGMA_PER_FILTER_SIZE
     parts = []
     for o in range(options.n_octaves):
         sizes = filter_sizes(o, options.n_scales_per_octave,
@@ -235,6 +352,13 @@ def _detect(ii, shape, options: SurfOptions, mask) -> Keypoints:
         # the middle layers need layer k+1 and a 3x3 neighbourhood inside the image
         if sizes[2] + 2 * step > min(h, w):
             break
+        # an octave's keypoints have L between its outermost sizes (interpolated from the
+        # inner ones): skip the octaves that cannot give one in the scale range
+        if sizes[-1] < lo_l:
+            continue
+        if 0.5 * (sizes[0] + sizes[1]) > hi_l:
+            break
+        thr = np.full(len(sizes), threshold)
         n_bands = max(1, min(64, ((h - 1) // step + 1) // 16))
         cap = 256
         while True:
@@ -258,7 +382,10 @@ def _detect(ii, shape, options: SurfOptions, mask) -> Keypoints:
         xi = np.clip(np.rint(xs), 0, w - 1).astype(np.intp)
         yi = np.clip(np.rint(ys), 0, h - 1).astype(np.intp)
         ok &= mask[yi, xi]
+    ok &= (ls >= lo_l) & (ls <= hi_l)
     idx = np.flatnonzero(ok)
+    if options.max_per_cell is not None and len(idx):
+        idx = idx[_densest(xs[idx], ys[idx], resp[idx], options.cell_px, options.max_per_cell)]
     order = np.argsort(-resp[idx], kind="stable")
     idx = idx[order]
     if options.max_keypoints is not None:
@@ -277,7 +404,7 @@ def detect_surf(image, *, options: SurfOptions = SurfOptions(), mask=None) -> Ke
         raise ValueError(f"options: expected SurfOptions, got {type(options).__name__}")
     img = _to_255(image)
     m = _check_mask(mask, img.shape)
-    return _detect(integral_image(img), img.shape, options, m)
+    return _detect(integral_image(img), img.shape, options, m, _threshold(img, options, m))
 
 
 def _describe(ii, keypoints: Keypoints, upright, orient, extended):
@@ -350,7 +477,7 @@ def detect_and_describe_surf(image, *, options: SurfOptions = SurfOptions(),
     m = _check_mask(mask, img.shape)
     ii = integral_image(img)
     det_opts = SurfOptions(**{**options.__dict__, "max_keypoints": None})
-    kp = _detect(ii, img.shape, det_opts, m)
+    kp = _detect(ii, img.shape, det_opts, m, _threshold(img, options, m))
     kp, desc, valid = _describe(ii, kp, options.upright, True, options.extended)
     idx = np.flatnonzero(valid)
     if options.max_keypoints is not None:

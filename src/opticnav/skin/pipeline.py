@@ -79,7 +79,14 @@ from opticnav.skin.preprocess import (
 __all__ = [
     "DETECTORS", "SURFACES", "SkinOptions", "PairResult", "DetectorResult", "FrameResult",
     "process_frame", "process_capture", "facing_pairs", "skin_area", "quadric_is_degenerate",
+    "working_distance_mm",
 ]
+
+#: SURF's default response floor and adaptive threshold (``SurfOptions``): least blob
+#: contrast 10 % of the image's contrast and 8 x its noise
+SURF_MIN_RESPONSE = 1.0
+SURF_CONTRAST_FRACTION = 0.1
+SURF_NOISE_FACTOR = 8.0
 
 DETECTORS = ("surf", "mser")
 SURFACES = ("plane", "quadric", "auto")
@@ -100,7 +107,20 @@ class SkinOptions:
                       rois.json boxes where both exist.
     surf:             SURF detector options; ``surf_upright``: U-SURF descriptors (the
                       cameras of a C-arm detector share their orientation, so rotation
-                      invariance only costs distinctiveness and time).
+                      invariance only costs distinctiveness and time). Its pixel sizes
+                      follow the physical sizes unless set in ``surf`` itself: the scale
+                      range from ``mole_diameter_mm`` (a disc of diameter D has the
+                      Gaussian-equivalent sigma D / (2 sqrt 2)) through the pixel size at
+                      the working distance, widened by ``surf_size_slack`` both ways; the
+                      density bound from ``surf_max_per_cm2`` (the strongest per 1 cm x 1 cm
+                      cell of skin at the working distance).
+    surf_max_per_cm2: SURF keypoints kept per cm^2 of skin (the strongest; None = all).
+    surf_size_slack:  factor (>= 1) widening the SURF scale range (blur, foreshortening,
+                      depth over the patch).
+    working_distance_mm: camera to skin distance that sets the pixel size (mm / px =
+                      distance / focal length); None = from the rig: the depth of the
+                      point nearest to all optical axes (their crossing, for a convergent
+                      rig), or the middle of the working depths if they do not cross.
     mser:             MSER options; None = derived from the mole diameters
                       (``mole_diameter_mm``) over the working depths (``MserOptions.for_moles``).
     match:            matching tolerances (``MatchOptions``).
@@ -123,9 +143,14 @@ class SkinOptions:
     preprocess: PreprocessOptions = field(default_factory=PreprocessOptions)
     auto_roi: bool = False
     auto_roi_options: AutoRoiOptions = field(default_factory=AutoRoiOptions)
-    surf: SurfOptions = field(default_factory=lambda: SurfOptions(hessian_threshold=12.0))
+    surf: SurfOptions = field(default_factory=lambda: SurfOptions(
+        hessian_threshold=SURF_MIN_RESPONSE, contrast_fraction=SURF_CONTRAST_FRACTION,
+        noise_factor=SURF_NOISE_FACTOR))
     surf_upright: bool = True
     surf_dark_only: bool = False
+    surf_max_per_cm2: int | None = 8
+    surf_size_slack: float = 1.5
+    working_distance_mm: float | None = None
     mser: MserOptions | None = None
     mole_diameter_mm: tuple[float, float] = (0.8, 4.0)
     match: MatchOptions = field(default_factory=MatchOptions)
@@ -166,6 +191,17 @@ class SkinOptions:
                 and 0 < self.min_depth_mm < self.max_depth_mm):
             raise ValueError(f"SkinOptions.min_depth_mm, max_depth_mm: need 0 < min < max, "
                              f"got {self.min_depth_mm!r}, {self.max_depth_mm!r}")
+        m = self.surf_max_per_cm2
+        if m is not None and (isinstance(m, bool) or not isinstance(m, int) or m < 1):
+            raise ValueError(f"SkinOptions.surf_max_per_cm2: expected None or an integer "
+                             f">= 1, got {m!r}")
+        if not (_num(self.surf_size_slack) and self.surf_size_slack >= 1):
+            raise ValueError(f"SkinOptions.surf_size_slack: expected a number >= 1, "
+                             f"got {self.surf_size_slack!r}")
+        w = self.working_distance_mm
+        if w is not None and not (_num(w) and w > 0):
+            raise ValueError(f"SkinOptions.working_distance_mm: expected None or > 0, "
+                             f"got {w!r}")
         for f in ("max_distance_mm", "max_edge_mm"):
             if not (_num(getattr(self, f)) and getattr(self, f) > 0):
                 raise ValueError(f"SkinOptions.{f}: expected a number > 0, "
@@ -200,6 +236,18 @@ class SkinOptions:
                                      max_depth_mm=self.max_depth_mm,
                                      min_diameter_mm=self.mole_diameter_mm[0],
                                      max_diameter_mm=self.mole_diameter_mm[1])
+
+    def surf_options(self, camera: Camera, working_distance_mm: float) -> SurfOptions:
+        """``surf`` with its pixel sizes from the physical ones (class docstring)."""
+        o = replace(self.surf, upright=self.surf_upright)
+        mm_per_px = working_distance_mm / camera.focal_px
+        if o.min_sigma_px is None and o.max_sigma_px is None:
+            k = 1.0 / (2.0 * math.sqrt(2.0) * mm_per_px)
+            o = replace(o, min_sigma_px=self.mole_diameter_mm[0] * k / self.surf_size_slack,
+                        max_sigma_px=self.mole_diameter_mm[1] * k * self.surf_size_slack)
+        if o.cell_px is None and self.surf_max_per_cm2 is not None:
+            o = replace(o, cell_px=10.0 / mm_per_px, max_per_cell=self.surf_max_per_cm2)
+        return o
 
     def with_(self, **changes) -> SkinOptions:
         return replace(self, **changes)
@@ -310,6 +358,28 @@ def facing_pairs(rig: Rig, surface_normal, *, max_angle_deg: float = 60.0
     return [(a, b) for a, b in rig.pairs() if ok[a] and ok[b]]
 
 
+def working_distance_mm(rig: Rig, *, fallback_mm: float) -> float:
+    """Mean depth (mm, along each camera's axis) of the point nearest to all optical axes
+    (least squares); ``fallback_mm`` for a single camera, axes that do not cross (parallel)
+    or a crossing behind a camera."""
+    if len(rig) < 2:
+        return float(fallback_mm)
+    A = np.zeros((3, 3))
+    rhs = np.zeros(3)
+    for c in rig.cameras:
+        z = c.cam_from_world.R[2]
+        P = np.eye(3) - np.outer(z, z)
+        A += P
+        rhs += P @ c.center_world
+    if np.linalg.cond(A) > 1e6:
+        return float(fallback_mm)
+    X = np.linalg.solve(A, rhs)
+    depths = [float(c.cam_from_world.R[2] @ (X - c.center_world)) for c in rig.cameras]
+    if min(depths) <= 0:
+        return float(fallback_mm)
+    return float(np.mean(depths))
+
+
 def _rays_ideal(cam: Camera, xy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     d = np.column_stack([xy, np.ones(len(xy))]) @ cam.K_inv.T
     d = d @ cam.cam_from_world.R  # R^T d, row-wise
@@ -402,13 +472,13 @@ def _masks(rig: Rig, images: Mapping[str, np.ndarray], rois, options: SkinOption
 
 
 def _detect_describe(det: str, cam: Camera, img: np.ndarray, mask, options: SkinOptions,
-                     timings: dict[str, float], integral: np.ndarray | None = None
-                     ) -> tuple[Keypoints, np.ndarray]:
+                     timings: dict[str, float], integral: np.ndarray | None = None, *,
+                     distance_mm: float) -> tuple[Keypoints, np.ndarray]:
     if mask is not None and not np.any(mask):
         return Keypoints.empty(), np.zeros((0, 64), np.float32)
     if det == "surf":
         t0 = time.perf_counter()
-        sopt = replace(options.surf, upright=options.surf_upright)
+        sopt = options.surf_options(cam, distance_mm)
         kp, desc = detect_and_describe_surf(img, options=sopt, mask=mask)
         if options.surf_dark_only:
             keep = np.flatnonzero(kp.sign > 0)
@@ -529,9 +599,13 @@ def _run_detector(det: str, rig: Rig, views: dict[str, View], pairs_used,
     tm = {s: 0.0 for s in STAGES if s != "preprocess"}
     kps: dict[str, Keypoints] = {}
     descs: dict[str, np.ndarray] = {}
+    dist = options.working_distance_mm
+    if dist is None:
+        dist = working_distance_mm(rig, fallback_mm=0.5 * (options.min_depth_mm
+                                                            + options.max_depth_mm))
     for name, v in views.items():
         kps[name], descs[name] = _detect_describe(det, rig[name], v.image, v.mask, options, tm,
-                                                  v.integral)
+                                                  v.integral, distance_mm=dist)
     raw = {}
     t0 = time.perf_counter()
     for name, kp in kps.items():
