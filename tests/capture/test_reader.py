@@ -397,3 +397,25 @@ def test_source_errors(tmp_path):
     video = write_video(tmp_path / "v.mp4", 2, size=(W + 2, H))
     with pytest.raises(InputError, match=r"v\.mp4: image is 34x24 pixels but camera 'cam1'"):
         list(open_sources({"cam1": video}, rig=make_rig()))
+
+
+@pytest.mark.parametrize("prefetch", [1, 3, 8])
+def test_prefetch_gives_the_same_frames_in_order(tmp_path, prefetch):
+    cap = open_capture(make_capture(tmp_path / "c", n_frames=6, skip={(2, "cam2")}))
+    plain = list(cap.frames())
+    ahead = list(cap.frames(prefetch=prefetch))
+    assert [f.index for f in ahead] == [f.index for f in plain] == list(range(6))
+    for a, b in zip(plain, ahead):
+        assert a.images.keys() == b.images.keys()
+        for k in a.images:
+            assert np.array_equal(a.images[k], b.images[k])
+
+
+def test_prefetch_raises_a_corrupt_frame_when_it_is_reached(tmp_path):
+    root = make_capture(tmp_path / "c", n_frames=5)
+    (root / "frames" / "000003" / "cam1.png").write_bytes(b"\x89PNG\r\n\x1a\n garbage")
+    cap = open_capture(root)
+    it = cap.frames(prefetch=4)
+    assert [next(it).index for _ in range(3)] == [0, 1, 2]
+    with pytest.raises(InputError, match="000003"):
+        next(it)

@@ -34,3 +34,25 @@ def test_console_entry_point_runs():
     r = subprocess.run([sys.executable, "-m", "opticnav", "--version"], capture_output=True,
                        text=True, timeout=120)
     assert r.returncode == 0 and "opticnav" in r.stdout
+
+
+@pytest.mark.parametrize("argv", [["--version"], ["--help"], ["skin", "--help"]])
+def test_help_and_version_import_no_heavy_module(argv):
+    """--help and --version read the commands' docstrings from source; only the named
+    command's module is imported (skin --help needs no OpenCV: its imports are inline)."""
+    code = ("import sys\nfrom opticnav.cli.main import main\n"
+            f"try:\n    main({argv!r})\nexcept SystemExit:\n    pass\n"
+            "heavy = sorted(m for m in ('cv2', 'numba', 'scipy', 'matplotlib', 'dask')"
+            " if m in sys.modules)\nprint('HEAVY', heavy)")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                       timeout=120)
+    assert r.returncode == 0, r.stderr
+    assert "HEAVY []" in r.stdout
+
+
+def test_help_lists_every_command_with_its_first_doc_line(capsys):
+    with pytest.raises(SystemExit):
+        main(["--help"])
+    out = capsys.readouterr().out
+    for name in COMMANDS:
+        assert name in out

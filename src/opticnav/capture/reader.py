@@ -107,9 +107,14 @@ class Capture:
         size = self.sizes.get(camera)
         return () if size is None else (Roi.whole(size),)
 
-    def frames(self, *, colour: bool = False,
-               cameras: Sequence[str] | None = None) -> Iterator[Frame]:
-        """Yield every frame in order, reading its images only then."""
+    def frames(self, *, colour: bool = False, cameras: Sequence[str] | None = None,
+               prefetch: int = 0) -> Iterator[Frame]:
+        """Yield every frame in order, reading its images only then.
+
+        ``prefetch`` > 0 (frame folders): decode up to that many frames ahead on a pool of
+        threads (PNG decoding releases the GIL), so reading overlaps the caller's work; the
+        frames and any ``InputError`` still arrive in order, when their frame is reached.
+        """
         cams = self._cameras(cameras)
         if self.layout == "video":
             sources = [VideoSource(c, str(self.videos[c])) for c in cams]
@@ -117,10 +122,33 @@ class Capture:
                                 max_frames=len(self)):
                 yield Frame(self.frame_ids[sf.index], sf.images)
             return
-        for fid in self.frame_ids:
+
+        def load(fid: int) -> Frame:
             files = _frame_files(self, fid, strict=True)[0]
-            yield Frame(fid, {c: _load_png(files[c], c, self.rig, colour)
-                              for c in cams if c in files})
+            return Frame(fid, {c: _load_png(files[c], c, self.rig, colour)
+                               for c in cams if c in files})
+
+        if prefetch <= 0:
+            for fid in self.frame_ids:
+                yield load(fid)
+            return
+        from collections import deque
+        from concurrent.futures import ThreadPoolExecutor
+
+        with ThreadPoolExecutor(max_workers=min(prefetch, 4),
+                                thread_name_prefix="opticnav-read") as pool:
+            ahead: deque = deque()
+            ids = iter(self.frame_ids)
+            try:
+                for fid in ids:
+                    ahead.append(pool.submit(load, fid))
+                    if len(ahead) > prefetch:
+                        yield ahead.popleft().result()
+                while ahead:
+                    yield ahead.popleft().result()
+            finally:
+                for f in ahead:
+                    f.cancel()
 
     def read(self, frame_index: int, camera: str, *, colour: bool = False) -> np.ndarray | None:
         """One image; ``None`` if that camera is missing from that frame.
@@ -642,10 +670,11 @@ def iter_camera_sources(specs: Mapping[str, int | str | Path], **kwargs) -> Iter
 
 def open_frame_stream(*, rig: Rig, capture: str | Path | None = None,
                       sources: Mapping[str, str] | None = None, colour: bool = False,
-                      max_frames: int | None = None,
+                      max_frames: int | None = None, prefetch: int = 2,
                       ) -> tuple[int | None, Iterator[tuple[int, dict[str, np.ndarray]]]]:
     """(frame count or None for live sources, iterator of (index, images)) from a capture
-    folder or from one source per rig camera (``{name: camera index, URL or video}``)."""
+    folder or from one source per rig camera (``{name: camera index, URL or video}``).
+    Frame folders are decoded ``prefetch`` frames ahead on threads (``Capture.frames``)."""
     if sources is not None:
         missing = [n for n in rig.names if n not in sources]
         if missing:
@@ -660,7 +689,7 @@ def open_frame_stream(*, rig: Rig, capture: str | Path | None = None,
     n = len(cap) if max_frames is None else min(len(cap), max_frames)
 
     def gen():
-        for i, fr in enumerate(cap.frames(colour=colour)):
+        for i, fr in enumerate(cap.frames(colour=colour, prefetch=prefetch)):
             if i >= n:
                 return
             yield fr.index, fr.images

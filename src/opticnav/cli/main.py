@@ -8,8 +8,11 @@ Bad input (``InputError``) prints one line naming the file and field and exits 2
 from __future__ import annotations
 
 import argparse
+import ast
 import importlib
+import importlib.util
 import sys
+from pathlib import Path
 
 from opticnav.errors import InputError
 
@@ -33,15 +36,28 @@ COMMANDS = {
 
 
 def _load(name: str):
-    try:
-        return importlib.import_module(f"opticnav.cli.{COMMANDS[name]}")
-    except ModuleNotFoundError as e:
-        if e.name == f"opticnav.cli.{COMMANDS[name]}":
-            return None
-        raise
+    return importlib.import_module(f"opticnav.cli.{COMMANDS[name]}")
 
 
-def build_parser() -> argparse.ArgumentParser:
+def command_doc(name: str) -> str:
+    """A sub-command's help (its module docstring), read from the source without importing
+    the module: ``opticnav --help`` and ``--version`` must not pay for OpenCV, numba, scipy."""
+    spec = importlib.util.find_spec(f"opticnav.cli.{COMMANDS[name]}")
+    source = Path(spec.origin).read_text(encoding="utf-8")
+    return (ast.get_docstring(ast.parse(source)) or name).strip()
+
+
+def _command_in(argv: list[str]) -> str | None:
+    """The sub-command named in argv (its first non-option word), if any."""
+    for a in argv:
+        if a.startswith("-"):
+            continue
+        return a if a in COMMANDS else None
+    return None
+
+
+def build_parser(command: str | None = None) -> argparse.ArgumentParser:
+    """The parser; only ``command``'s module is imported (for its arguments and ``run``)."""
     parser = argparse.ArgumentParser(
         prog="opticnav", description=__doc__.splitlines()[0],
         formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -50,19 +66,19 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--version", action="version", version=f"opticnav {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     for name in COMMANDS:
-        mod = _load(name)
-        if mod is None:
-            continue
-        doc = (mod.__doc__ or name).strip()
+        doc = command_doc(name)
         p = sub.add_parser(name, help=doc.splitlines()[0].replace("%", "%%"), description=doc,
                            formatter_class=argparse.RawDescriptionHelpFormatter)
-        mod.add_arguments(p)
-        p.set_defaults(_run=mod.run)
+        if name == command:
+            mod = _load(name)
+            mod.add_arguments(p)
+            p.set_defaults(_run=mod.run)
     return parser
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = build_parser()
+    argv = sys.argv[1:] if argv is None else list(argv)
+    parser = build_parser(_command_in(argv))
     args = parser.parse_args(argv)
     if not getattr(args, "_run", None):
         parser.print_help()

@@ -10,7 +10,6 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from scipy import stats
 
 STAT_KEYS = ("n", "mean", "std", "rms", "min", "q1", "median", "q3", "max")
 
@@ -69,6 +68,8 @@ def _clean(x, name):
 def t_test(a, b, *, equal_var: bool = False, alpha: float = 0.05) -> TestResult:
     """Two-sample t-test of the means (Welch's by default; Student's with equal_var)."""
     a, b = _clean(a, "a"), _clean(b, "b")
+    from scipy import stats  # here: scipy.stats costs a second of import to every command
+
     r = stats.ttest_ind(a, b, equal_var=equal_var)
     df = float(r.df)
     return TestResult("welch_t" if not equal_var else "student_t", float(r.statistic),
@@ -80,6 +81,8 @@ def f_test(a, b, *, alpha: float = 0.05) -> TestResult:
     a, b = _clean(a, "a"), _clean(b, "b")
     F = float(a.var(ddof=1) / b.var(ddof=1))
     d1, d2 = a.size - 1, b.size - 1
+    from scipy import stats
+
     cdf = stats.f.cdf(F, d1, d2)
     p = float(min(1.0, 2 * min(cdf, 1 - cdf)))
     return TestResult("f_variance", F, p, (float(d1), float(d2)), alpha)
