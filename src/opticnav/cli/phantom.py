@@ -4,6 +4,7 @@
       [--trajectory square|circle] [--frames N] [--exposure-ms 10]
       [--rolling-shutter-us 0] [--colour] [--calib-views 20]
   opticnav phantom skin OUT --seed N [--frames N] [--surface plane|cylinder]
+      [--motion breathing|patient] [--occluder] [--hidden-fraction F]
       [--set KEY=VALUE ...]
 
 OUT gets capture/ (rig.yaml, frames/), gt/ (poses.csv, rig_true.yaml, ...) and calib/
@@ -60,8 +61,16 @@ def add_arguments(parser) -> None:
     _common(s)
     s.add_argument("--frames", type=int, default=None, help="number of frames (n_frames)")
     s.add_argument("--surface", choices=("plane", "cylinder"), default=None)
+    s.add_argument("--motion", choices=("breathing", "patient"), default=None,
+                   help="patient: breathing plus a smooth rigid shift of the patient "
+                        "(up to patient_shift_mm, patient_rotation_deg)")
+    s.add_argument("--occluder", action="store_true",
+                   help="an instrument shaft sweeping 60-120 mm over the skin")
+    s.add_argument("--hidden-fraction", type=float, default=None, metavar="F",
+                   help="size the occluder to hide this share of the patch at most "
+                        "(implies --occluder)")
     s.add_argument("--set", dest="options", action="append", default=[], metavar="KEY=VALUE",
-                   help="an option of make_skin_phantom (repeatable)")
+                   help="an option of make_skin_phantom, or occluder.FIELD (repeatable)")
     s.set_defaults(_phantom=_run_skin)
 
 
@@ -113,20 +122,25 @@ def _run_skin(args, tmp: Path) -> str:
         options["n_frames"] = args.frames
     if args.surface is not None:
         options["surface"] = args.surface
+    if args.motion is not None:
+        options["motion"] = args.motion
+    if args.occluder or args.hidden_fraction is not None:
+        options["occluder"] = True
+    if args.hidden_fraction is not None:
+        options["occluder.hidden_fraction"] = args.hidden_fraction
     for item in args.options:
         key, sep, value = item.partition("=")
-        if not sep or not key.isidentifier():
+        if not sep or not all(k.isidentifier() for k in key.split(".")):
             raise InputError(f"--set {item!r}: expected KEY=VALUE")
         options[key] = _parse_value(value)
     try:
-        if hasattr(skin, "SkinPhantomOptions"):
-            skin.make_skin_phantom(tmp, seed=args.seed,
-                                   options=skin.SkinPhantomOptions(**options))
-        else:
-            skin.make_skin_phantom(tmp, seed=args.seed, **options)
+        summary = skin.make_skin_phantom(
+            tmp, seed=args.seed, options=skin.SkinPhantomOptions.from_settings(options))
     except (TypeError, ValueError) as e:
         raise InputError(str(e)) from None
-    return "skin phantom"
+    per_frame = summary["render_s_per_frame"]
+    return (f"skin phantom, {len(per_frame)} frames of {len(summary['cameras'])} cameras, "
+            f"{sum(per_frame) / len(per_frame):.1f} s per frame")
 
 
 def run(args) -> int:

@@ -23,6 +23,22 @@ dt / T)) / 2`` (frame 0 at rest, towards the cameras). For the plane the texture
 rigidly; for the cylinder the radius grows by d(k) about a fixed axis and the skin
 stretches around it (material points keep their angle), while the rigid markers keep
 their size. The ground truth is written per frame.
+
+Patient motion (``motion="patient"``): breathing as above, then the whole patient moves
+rigidly (``opticnav.phantom.skin_motion``): a smooth shift of up to ``patient_shift_mm``
+and a rotation of up to ``patient_rotation_deg`` about a pivot ``patient_pivot_depth_mm``
+under the skin at the patch centre, reached at the last frame. Everything on the patient
+(skin, moles, markers, surface.json) moves with it. ``gt/patient_motion.csv`` holds the
+rigid part, ``world_k_from_reference`` (the body's motion: what moves the points beneath
+the skin), and, as extra columns, ``breathing_mm`` (the skin's own offset along its
+normal, in the patient's frame, before the rigid motion) and ``hidden_fraction``.
+
+Occluder (``occluder=OccluderOptions(...)``, ``opticnav.phantom.skin_occluder``): an
+instrument shaft 60-120 mm above the skin sweeps over the patch, ray-cast in every camera
+(so each camera sees it hide other skin) with its shadow. The ``visible`` column of the
+ground truth leaves out the cameras in which a feature is hidden or in the shaft's shadow;
+``gt/occlusion.csv`` gives the hidden share of the patch per frame and camera, and
+``gt/occluder.csv`` the shaft's geometry per frame.
 """
 
 from __future__ import annotations
@@ -33,7 +49,6 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import numba
 import numpy as np
 
 from opticnav.errors import InputError
@@ -41,8 +56,18 @@ from opticnav.geometry.camera import Camera
 from opticnav.geometry.rig import Rig, save_rig
 from opticnav.geometry.rigid import Rigid3
 from opticnav.io.atomic import write_csv, write_image, write_json
+from opticnav.phantom._skin_kernels import shade_kernel
 from opticnav.phantom.render import SensorOptions, render
-from opticnav.phantom.skin_texture import SkinTexture, albedo_point
+from opticnav.phantom.skin_motion import PatientMotion
+from opticnav.phantom.skin_occluder import (
+    LIT_MIN,
+    OccluderOptions,
+    occlusion,
+    patch_fractions,
+    shaft_segments,
+    solve_diameter,
+)
+from opticnav.phantom.skin_texture import SkinTexture
 from opticnav.phantom.surfaces import Cylinder, Plane
 
 FULL_WIDTH_PX = 2592
@@ -54,6 +79,16 @@ FEATURE_HEADER = ("frame", "id", "x_mm", "y_mm", "z_mm", "diameter_mm", "kind", 
                   "semi_major_mm", "semi_minor_mm", "angle_rad", "contrast", "u_mm", "v_mm")
 FIDUCIAL_HEADER = ("frame", "marker", "x_mm", "y_mm", "z_mm", "diameter_mm", "visible",
                    "u_mm", "v_mm")
+MOTION_HEADER = ("frame", "x_mm", "y_mm", "z_mm", "rx", "ry", "rz", "breathing_mm",
+                 "hidden_fraction")
+OCCLUSION_HEADER = ("frame", "camera", "hidden_fraction", "occluded_fraction",
+                    "shadowed_fraction")
+OCCLUDER_HEADER = ("frame", "a_x_mm", "a_y_mm", "a_z_mm", "b_x_mm", "b_y_mm", "b_z_mm",
+                   "diameter_mm")
+#: the light at the detector centre: (x, y, z, intensity, radius_mm), a point light
+DETECTOR_LIGHT = (0.0, 0.0, 0.0, 1.0, 0.0)
+#: spacing (mm, material coordinates) of the patch samples of the hidden shares
+PATCH_SAMPLE_MM = 1.0
 
 
 def _default_sensor() -> SensorOptions:
@@ -78,6 +113,11 @@ class SkinPhantomOptions:
     breathing_amplitude_mm: float = 0.0
     breathing_period_s: float = 4.0
     frame_interval_s: float = 0.5
+    motion: str = "breathing"  # 'breathing' (as set above; 0 = static) or 'patient'
+    patient_shift_mm: float = 10.0  # rigid shift at the last frame (motion='patient')
+    patient_rotation_deg: float = 3.0  # rotation at the last frame
+    patient_pivot_depth_mm: float = 60.0  # pivot under the skin at the patch centre
+    occluder: OccluderOptions | None = None
     focal_px: float = 3450.0  # nominal, full resolution
     baseline_x_mm: float = 300.0
     baseline_y_mm: float = 230.0
@@ -115,6 +155,16 @@ class SkinPhantomOptions:
             bad("breathing_amplitude_mm", "in [0, 30]")
         if not self.breathing_period_s > 0 or not self.frame_interval_s > 0:
             bad("breathing_period_s/frame_interval_s", "must be > 0")
+        if self.motion not in ("breathing", "patient"):
+            bad("motion", f"'breathing' or 'patient', got {self.motion!r}")
+        if not 0 <= self.patient_shift_mm <= 30:
+            bad("patient_shift_mm", "in [0, 30]")
+        if not 0 <= self.patient_rotation_deg <= 10:
+            bad("patient_rotation_deg", "in [0, 10]")
+        if not 0 <= self.patient_pivot_depth_mm <= 300:
+            bad("patient_pivot_depth_mm", "in [0, 300]")
+        if self.occluder is not None and not isinstance(self.occluder, OccluderOptions):
+            bad("occluder", "None or an OccluderOptions")
         if not 1500 <= self.focal_px <= 6000:
             bad("focal_px", "in [1500, 6000]")
         if not (50 <= self.baseline_x_mm <= 600 and 50 <= self.baseline_y_mm <= 600):
@@ -152,6 +202,38 @@ class SkinPhantomOptions:
         d = dataclasses.asdict(self)
         d["marker_diameter_mm"] = list(self.marker_diameter_mm)
         return d
+
+    @staticmethod
+    def from_settings(settings: dict) -> SkinPhantomOptions:
+        """Options from flat ``{name: value}`` settings (the CLI's ``--set``): a field name,
+        or ``occluder.<field>`` for the occluder (``occluder=True`` for the default
+        shaft, ``False``/``None`` for none). ValueError naming an unknown field."""
+        top, nested = {}, {}
+        for key, value in settings.items():
+            head, dot, rest = key.partition(".")
+            if dot:
+                if head != "occluder":
+                    raise ValueError(f"SkinPhantomOptions.{head}: has no fields to set "
+                                     f"({key!r})")
+                nested.setdefault(head, {})[rest] = value
+            else:
+                top[key] = value
+        names = {f.name for f in dataclasses.fields(SkinPhantomOptions)}
+        for key in top:
+            if key not in names:
+                raise ValueError(f"SkinPhantomOptions.{key}: no such option")
+        occ = top.pop("occluder", None)
+        occ_fields = {f.name for f in dataclasses.fields(OccluderOptions)}
+        for key in nested.get("occluder", {}):
+            if key not in occ_fields:
+                raise ValueError(f"OccluderOptions.{key}: no such option")
+        if occ not in (None, True, False):
+            raise ValueError(f"SkinPhantomOptions.occluder: True, False or None, got {occ!r}")
+        if occ is True or (occ is None and "occluder" in nested):
+            top["occluder"] = OccluderOptions(**nested.get("occluder", {}))
+        elif "occluder" in nested:
+            raise ValueError("SkinPhantomOptions.occluder: occluder.* set with occluder off")
+        return SkinPhantomOptions(**top)
 
 
 # -- rig ------------------------------------------------------------------------------
@@ -215,8 +297,33 @@ def _plane_normal(options: SkinPhantomOptions) -> np.ndarray:
             + axis * (axis @ n0) * (1 - np.cos(th)))
 
 
-def surface_at(options: SkinPhantomOptions, frame: int) -> Plane | Cylinder:
-    """The true skin surface of ``frame`` (u lateral, v along the spine)."""
+def surface_at(options: SkinPhantomOptions, frame: int,
+               motion: PatientMotion | None = None) -> Plane | Cylinder:
+    """The true skin surface of ``frame`` (u lateral, v along the spine): breathing, then
+    ``motion`` (``make_patient_motion``; required with ``options.motion == 'patient'``)."""
+    surf = _breathing_surface_at(options, frame)
+    if motion is None:
+        if options.motion == "patient" and options.n_frames > 1:
+            raise ValueError("surface_at: motion='patient' needs the PatientMotion "
+                             "(make_patient_motion)")
+        return surf
+    return surf.moved(motion.world_k_from_reference(frame))
+
+
+def make_patient_motion(options: SkinPhantomOptions, rng: np.random.Generator
+                        ) -> PatientMotion | None:
+    """The patient's rigid motion (None unless ``options.motion == 'patient'``)."""
+    if options.motion != "patient":
+        return None
+    ref = _breathing_surface_at(options, 0)
+    c = ref.point_at(np.zeros((1, 2)))
+    pivot = c[0] - options.patient_pivot_depth_mm * ref.normal_at(c)[0]
+    return PatientMotion.random(options.n_frames, pivot_mm=pivot,
+                                shift_mm=options.patient_shift_mm,
+                                rotation_rad=np.radians(options.patient_rotation_deg), rng=rng)
+
+
+def _breathing_surface_at(options: SkinPhantomOptions, frame: int) -> Plane | Cylinder:
     d = breathing_offset_mm(options, frame)
     D = options.distance_mm
     if options.surface == "plane":
@@ -234,17 +341,30 @@ def _stretch(options: SkinPhantomOptions, surf) -> float:
     return 1.0
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class SkinScene:
-    """Everything needed to shade one frame (picklable for a process pool)."""
+    """Everything needed to shade one frame (picklable for a process pool).
+
+    ``motion``: the patient's rigid motion (None: static); ``occluder``: the shaft's
+    capsule (7,) of this frame (``skin_occluder.shaft_segments``) or None; ``lights``:
+    (L, 5) rows (x, y, z, intensity, radius_mm), default the detector light.
+    """
 
     options: SkinPhantomOptions
     texture: SkinTexture
     frame: int
+    motion: PatientMotion | None = None
+    occluder: np.ndarray | None = None
+    lights: np.ndarray | None = None
 
     @property
     def surface(self):
-        return surface_at(self.options, self.frame)
+        return surface_at(self.options, self.frame, self.motion)
+
+    @property
+    def light_rows(self) -> np.ndarray:
+        return (np.array([DETECTOR_LIGHT]) if self.lights is None
+                else np.ascontiguousarray(self.lights, np.float64))
 
     def marker_uv_frame(self) -> np.ndarray:
         """Marker centres in the frame's surface coordinates (rigid stickers)."""
@@ -258,89 +378,39 @@ class SkinScene:
     def shader(self, camera: Camera):
         """``shade(origin, dirs, rows)`` for ``camera`` (render.Shade).
 
-        One fused numba kernel per band: ray-surface intersection, surface coordinates,
-        footprint, irradiance and albedo (same formulas as ``surfaces.py``).
+        One fused numba kernel per band (``_skin_kernels.shade_kernel``): ray-surface and
+        ray-shaft intersection, surface coordinates, footprint, irradiance with shadows
+        and albedo (same formulas as ``surfaces.py``).
         """
         surf = self.surface
         k = _stretch(self.options, surf)
         targs = self.texture.kernel_args(marker_uv_mm=self.marker_uv_frame())
         alpha = 1.0 / (camera.focal_px * self.options.supersample)  # sub-pixel ray (rad)
-        if isinstance(surf, Plane):
-            stype = 0
-            geo = np.concatenate([surf.point_mm, surf.normal, surf.u_axis, surf.v_axis])
-        else:
-            stype = 1
-            b = np.cross(surf.axis_dir, surf.ref)
-            geo = np.concatenate([surf.axis_point_mm, surf.axis_dir, surf.ref, b,
-                                  [surf.radius_mm]])
-        light = np.zeros(3)  # diffuse light at the detector centre
+        stype, geo = surface_geometry(surf)
+        lights = self.light_rows
         d_ref = float(self.options.distance_mm)
+        has_occ = self.occluder is not None
+        occ = (np.zeros(7) if self.occluder is None
+               else np.ascontiguousarray(self.occluder, np.float64))
+        occ_albedo = self.options.occluder.albedo if has_occ else 0.0
 
         def shade(origin, dirs, rows):
-            return _shade_kernel(np.ascontiguousarray(origin, np.float64),
-                                 np.ascontiguousarray(dirs, np.float64), stype, geo, alpha,
-                                 light, d_ref, k, BACKGROUND_RADIANCE, targs)
+            return shade_kernel(np.ascontiguousarray(origin, np.float64),
+                                np.ascontiguousarray(dirs, np.float64), stype, geo, alpha,
+                                lights, d_ref, k, BACKGROUND_RADIANCE, targs, occ, has_occ,
+                                occ_albedo)
 
         return shade
 
 
-@numba.njit(cache=True, parallel=True, fastmath=False)
-def _shade_kernel(origin, dirs, stype, geo, alpha, light, d_ref, k_stretch, background, T):
-    n = dirs.shape[0]
-    out = np.empty(n, np.float32)
-    ox, oy, oz = origin[0], origin[1], origin[2]
-    for i in numba.prange(n):
-        dx, dy, dz = dirs[i, 0], dirs[i, 1], dirs[i, 2]
-        t = np.nan
-        u = 0.0
-        v = 0.0
-        nx = ny = nz = 0.0
-        px = py = pz = 0.0
-        if stype == 0:
-            denom = dx * geo[3] + dy * geo[4] + dz * geo[5]
-            if denom != 0.0:
-                t = ((geo[0] - ox) * geo[3] + (geo[1] - oy) * geo[4]
-                     + (geo[2] - oz) * geo[5]) / denom
-            if t > 0:
-                px, py, pz = ox + t * dx, oy + t * dy, oz + t * dz
-                qx, qy, qz = px - geo[0], py - geo[1], pz - geo[2]
-                u = qx * geo[6] + qy * geo[7] + qz * geo[8]
-                v = qx * geo[9] + qy * geo[10] + qz * geo[11]
-                nx, ny, nz = geo[3], geo[4], geo[5]
-        else:
-            ax, ay, az = geo[3], geo[4], geo[5]
-            radius = geo[12]
-            qx, qy, qz = ox - geo[0], oy - geo[1], oz - geo[2]
-            qa = qx * ax + qy * ay + qz * az
-            opx, opy, opz = qx - qa * ax, qy - qa * ay, qz - qa * az
-            da = dx * ax + dy * ay + dz * az
-            dpx, dpy, dpz = dx - da * ax, dy - da * ay, dz - da * az
-            A = dpx * dpx + dpy * dpy + dpz * dpz
-            B = 2.0 * (dpx * opx + dpy * opy + dpz * opz)
-            C = opx * opx + opy * opy + opz * opz - radius * radius
-            disc = B * B - 4.0 * A * C
-            if disc >= 0.0 and A > 0.0:
-                t = (-B - np.sqrt(disc)) / (2.0 * A)
-            if t > 0:
-                px, py, pz = ox + t * dx, oy + t * dy, oz + t * dz
-                qx, qy, qz = px - geo[0], py - geo[1], pz - geo[2]
-                v = qx * ax + qy * ay + qz * az
-                rx, ry, rz = qx - v * ax, qy - v * ay, qz - v * az
-                ang = np.arctan2(rx * geo[9] + ry * geo[10] + rz * geo[11],
-                                 rx * geo[6] + ry * geo[7] + rz * geo[8])
-                u = ang * radius
-                rn = np.sqrt(rx * rx + ry * ry + rz * rz)
-                nx, ny, nz = rx / rn, ry / rn, rz / rn
-        if not t > 0:
-            out[i] = background
-            continue
-        cos_view = abs(dx * nx + dy * ny + dz * nz)
-        foot = t * alpha / np.sqrt(max(cos_view, 0.05))
-        lx, ly, lz = light[0] - px, light[1] - py, light[2] - pz
-        dist = np.sqrt(lx * lx + ly * ly + lz * lz)
-        irr = max((lx * nx + ly * ny + lz * nz) / dist, 0.0) * (d_ref / dist) ** 2
-        out[i] = albedo_point(u / k_stretch, v, u, v, foot, T) * irr
-    return out
+def surface_geometry(surf) -> tuple[int, np.ndarray]:
+    """(type, parameters) of a surface for the kernels: 0 = plane (point, normal, u, v),
+    1 = cylinder (axis point, axis direction, ref, axis x ref, radius)."""
+    if isinstance(surf, Plane):
+        return 0, np.concatenate([surf.point_mm, surf.normal, surf.u_axis, surf.v_axis])
+    b = np.cross(surf.axis_dir, surf.ref)
+    return 1, np.concatenate([surf.axis_point_mm, surf.axis_dir, surf.ref, b,
+                              [surf.radius_mm]])
 
 
 def _render_one(args):
@@ -350,9 +420,22 @@ def _render_one(args):
 
 # -- ground truth -------------------------------------------------------------------------
 
-def _visible(rig: Rig, points, normals, radius_mm, margin_px) -> list[str]:
-    """Per point: the cameras that see it ('|'-joined): facing, inside with a margin."""
+def _visible(rig: Rig, points, normals, radius_mm, margin_px, *, surface=None,
+             occluder=None, lights=None, d_ref_mm: float = 0.0) -> list[str]:
+    """Per point: the cameras that see it ('|'-joined): facing, inside with a margin, and
+    (with an ``occluder``) neither hidden by it nor in its shadow at the centre and at 8
+    points of its rim (``radius_mm`` along the ``surface``'s tangents), with the same
+    margin (px) from the shaft's and its shadow's edges."""
     names = [[] for _ in range(len(points))]
+    radius_mm = np.broadcast_to(np.asarray(radius_mm, float), (len(points),))
+    if occluder is not None and len(points):
+        e_u, e_v = surface.tangents_at(points)
+        th = np.linspace(0, 2 * np.pi, 8, endpoint=False)
+        rim = [points]
+        for a in th:
+            rim.append(points + radius_mm[:, None] * (np.cos(a) * e_u + np.sin(a) * e_v))
+        samples = np.concatenate(rim)  # (9 N, 3), sample j of point i at j * N + i
+        snormals = np.tile(normals, (9, 1))
     for cam in rig.cameras:
         c = cam.center_world
         to_cam = c - points
@@ -365,21 +448,34 @@ def _visible(rig: Rig, points, normals, radius_mm, margin_px) -> list[str]:
         inside = np.zeros(len(points), bool)
         for i in np.flatnonzero(ok):
             inside[i] = cam.in_image(px[i:i + 1], margin_px=r_px[i] + margin_px)[0]
-        for i in np.flatnonzero(ok & inside):
+        seen = ok & inside
+        if occluder is not None and len(points):
+            # the shaft widened by the margin (at its distance), as the image border is
+            grown = np.array(occluder, np.float64)
+            grown[6] += margin_px * np.linalg.norm(0.5 * (grown[:3] + grown[3:6]) - c) \
+                / cam.focal_px
+            occ, lit = occlusion(samples, snormals, c, grown, lights, d_ref_mm)
+            hidden = (occ | (lit < LIT_MIN)).reshape(9, len(points)).any(axis=0)
+            seen &= ~hidden
+        for i in np.flatnonzero(seen):
             names[i].append(cam.name)
     return ["|".join(x) for x in names]
 
 
-def ground_truth(options: SkinPhantomOptions, texture: SkinTexture, rig: Rig, frame: int):
-    """(feature rows, fiducial rows, surface json) of ``frame``."""
-    scene = SkinScene(options, texture, frame)
+def ground_truth(options: SkinPhantomOptions, texture: SkinTexture, rig: Rig, frame: int,
+                 scene: SkinScene | None = None):
+    """(feature rows, fiducial rows, surface json) of ``frame`` (``scene``: its motion,
+    occluder and lights; default a static scene)."""
+    scene = SkinScene(options, texture, frame) if scene is None else scene
     surf = scene.surface
     k = _stretch(options, surf)
+    occ = dict(surface=surf, occluder=scene.occluder, lights=scene.light_rows,
+               d_ref_mm=float(options.distance_mm))
     f = texture.features
     fuv = scene.feature_uv_frame()
     fp = surf.point_at(fuv)
     diam = f.diameter_mm * np.sqrt(k)  # stretched around the cylinder
-    vis = _visible(rig, fp, surf.normal_at(fp), 0.5 * diam, options.visible_margin_px)
+    vis = _visible(rig, fp, surf.normal_at(fp), 0.5 * diam, options.visible_margin_px, **occ)
     kinds = f.kind_names
     frows = []
     for i in range(len(f)):
@@ -390,11 +486,47 @@ def ground_truth(options: SkinPhantomOptions, texture: SkinTexture, rig: Rig, fr
     m = texture.markers
     muv = scene.marker_uv_frame()
     mp = surf.point_at(muv)
-    mvis = _visible(rig, mp, surf.normal_at(mp), 0.5 * m.diameter_mm, options.visible_margin_px)
+    mvis = _visible(rig, mp, surf.normal_at(mp), 0.5 * m.diameter_mm, options.visible_margin_px,
+                    **occ)
     mrows = [(frame, j, float(mp[j, 0]), float(mp[j, 1]), float(mp[j, 2]),
               float(m.diameter_mm[j]), mvis[j], float(muv[j, 0]), float(muv[j, 1]))
              for j in range(len(m))]
     return frows, mrows, {"frame": frame, **surf.to_json()}
+
+
+def patch_samples(options: SkinPhantomOptions, surf, *, spacing_mm: float = PATCH_SAMPLE_MM):
+    """(points, normals) (N, 3): the exposed patch on a regular grid of the skin's material
+    coordinates (cell centres, ``spacing_mm``), on the frame's surface ``surf``."""
+    u0, u1, v0, v1 = options.patch_mm
+    us = np.arange(u0 + 0.5 * spacing_mm, u1, spacing_mm)
+    vs = np.arange(v0 + 0.5 * spacing_mm, v1, spacing_mm)
+    uu, vv = np.meshgrid(us, vs)
+    uv = np.stack([uu.ravel() * _stretch(options, surf), vv.ravel()], axis=1)
+    p = surf.point_at(uv)
+    return p, surf.normal_at(p)
+
+
+def occluder_capsules(options: SkinPhantomOptions, rig: Rig, motion: PatientMotion | None,
+                      lights_of_frame) -> np.ndarray | None:
+    """(n_frames, 7) shaft capsules, the diameter solved for ``hidden_fraction`` if set."""
+    oc = options.occluder
+    if oc is None:
+        return None
+    ref = _breathing_surface_at(options, 0)
+    n = options.n_frames
+    if oc.hidden_fraction is None:
+        return shaft_segments(oc, ref, n)
+    samples = [patch_samples(options, surface_at(options, k, motion), spacing_mm=2.0)
+               for k in range(n)]
+    d_ref = float(options.distance_mm)
+
+    def worst_hidden(diameter_mm):
+        caps = shaft_segments(oc, ref, n, diameter_mm=diameter_mm)
+        return max(patch_fractions(rig, p, nrm, caps[k], lights_of_frame(k), d_ref)[:, 2].mean()
+                   for k, (p, nrm) in enumerate(samples))
+
+    return shaft_segments(oc, ref, n, diameter_mm=solve_diameter(worst_hidden,
+                                                                 oc.hidden_fraction))
 
 
 # -- the phantom ----------------------------------------------------------------------------
@@ -404,8 +536,9 @@ def make_skin_phantom(out_dir: str | Path, *, seed: int,
     """Render the skin phantom into ``out_dir`` (must be empty or absent); return a summary.
 
     Writes ``capture/rig.yaml``, ``capture/frames/NNNNNN/camK.png``, ``gt/skin_features.csv``,
-    ``gt/fiducials.csv``, ``gt/surface.json``, ``gt/rig_true.yaml`` and ``gt/phantom.json``
-    (options, seed, summary). Every file is written atomically.
+    ``gt/fiducials.csv``, ``gt/surface.json``, ``gt/patient_motion.csv``,
+    ``gt/rig_true.yaml`` and ``gt/phantom.json`` (options, seed, summary), and with an
+    occluder ``gt/occluder.csv`` and ``gt/occlusion.csv``. Every file is written atomically.
     """
     options = SkinPhantomOptions() if options is None else options
     if not isinstance(options, SkinPhantomOptions):
@@ -420,20 +553,49 @@ def make_skin_phantom(out_dir: str | Path, *, seed: int,
                                    marker_diameter_mm=options.marker_diameter_mm,
                                    texel_mm=options.texel_mm)
     noise_rngs = rng.spawn(options.n_frames * len(rig))
+    # drawn after everything above, so that the options added since leave the
+    # phantoms of the earlier options unchanged
+    motion = make_patient_motion(options, rng)
+
+    def lights_of_frame(k):
+        return np.array([DETECTOR_LIGHT])
+
+    capsules = occluder_capsules(options, rig, motion, lights_of_frame)
+    scenes = [SkinScene(options, texture, fr, motion,
+                        None if capsules is None else capsules[fr], lights_of_frame(fr))
+              for fr in range(options.n_frames)]
 
     cap = out / "capture"
     gt = out / "gt"
     save_rig(rig, cap / "rig.yaml")
     save_rig(rig, gt / "rig_true.yaml")
-    feat_rows, fid_rows, surfaces = [], [], []
-    for fr in range(options.n_frames):
-        a, b, s = ground_truth(options, texture, rig, fr)
+    feat_rows, fid_rows, surfaces, motion_rows, occl_rows = [], [], [], [], []
+    d_ref = float(options.distance_mm)
+    for sc in scenes:
+        fr = sc.frame
+        a, b, s = ground_truth(options, texture, rig, fr, sc)
         feat_rows += a
         fid_rows += b
         surfaces.append(s)
+        hidden = 0.0
+        if sc.occluder is not None:
+            p, nrm = patch_samples(options, sc.surface)
+            fr_occ = patch_fractions(rig, p, nrm, sc.occluder, sc.light_rows, d_ref)
+            hidden = float(fr_occ[:, 2].mean())
+            occl_rows += [(fr, cam.name, float(h), float(o), float(sh))
+                          for cam, (o, sh, h) in zip(rig.cameras, fr_occ)]
+        m = Rigid3() if motion is None else motion.world_k_from_reference(fr)
+        motion_rows.append((fr, *(float(x) for x in m.t), *(float(x) for x in m.rvec),
+                            breathing_offset_mm(options, fr), hidden))
     write_csv(gt / "skin_features.csv", FEATURE_HEADER, feat_rows)
     write_csv(gt / "fiducials.csv", FIDUCIAL_HEADER, fid_rows)
     write_json(gt / "surface.json", {"frames": surfaces})
+    write_csv(gt / "patient_motion.csv", MOTION_HEADER, motion_rows)
+    if capsules is not None:
+        write_csv(gt / "occluder.csv", OCCLUDER_HEADER,
+                  [(fr, *(float(x) for x in c[:6]), float(2 * c[6]))
+                   for fr, c in enumerate(capsules)])
+        write_csv(gt / "occlusion.csv", OCCLUSION_HEADER, occl_rows)
 
     t0 = time.perf_counter()
     frame_s = []
@@ -443,10 +605,10 @@ def make_skin_phantom(out_dir: str | Path, *, seed: int,
 
         pool = mp.get_context("fork").Pool(options.workers)
     try:
-        for fr in range(options.n_frames):
+        for sc in scenes:
+            fr = sc.frame
             t1 = time.perf_counter()
-            scene = SkinScene(options, texture, fr)
-            jobs = [(scene, cam, noise_rngs[fr * len(rig) + i])
+            jobs = [(sc, cam, noise_rngs[fr * len(rig) + i])
                     for i, cam in enumerate(rig.cameras)]
             images = pool.map(_render_one, jobs) if pool else [_render_one(j) for j in jobs]
             for cam, img in zip(rig.cameras, images):
@@ -467,6 +629,9 @@ def make_skin_phantom(out_dir: str | Path, *, seed: int,
         "moles_visible_all": int(sum(n == len(rig) for n in n_vis)),
         "render_s": time.perf_counter() - t0, "render_s_per_frame": frame_s,
     }
+    if capsules is not None:
+        summary["occluder_diameter_mm"] = float(2 * capsules[0, 6])
+        summary["hidden_fraction"] = [r[-1] for r in motion_rows]
     write_text_json = {"seed": int(seed), "options": options.to_json(), "summary": summary}
     write_json(gt / "phantom.json", json.loads(json.dumps(write_text_json, default=str)))
     return summary

@@ -10,6 +10,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from opticnav._checks import as_array
+from opticnav.geometry.rigid import Rigid3
 
 
 def _unit(v, name):
@@ -72,6 +73,16 @@ class Plane:
 
     def distance(self, points) -> np.ndarray:
         return np.abs((np.asarray(points) - self.point_mm) @ self.normal)
+
+    def moved(self, b_from_a: Rigid3) -> Plane:
+        """The plane carried by the rigid motion ``b_from_a`` (same (u, v) on the material)."""
+        return Plane(b_from_a.apply(self.point_mm[None])[0], b_from_a.R @ self.normal,
+                     u_axis=b_from_a.R @ self.u_axis)
+
+    def tangents_at(self, points) -> tuple[np.ndarray, np.ndarray]:
+        """Unit (d point / du, d point / dv) at (N, 3) points on the surface."""
+        n = len(np.atleast_2d(points))
+        return np.tile(self.u_axis, (n, 1)), np.tile(self.v_axis, (n, 1))
 
     def to_json(self) -> dict:
         return {"type": "plane", "point_mm": self.point_mm.tolist(),
@@ -144,6 +155,16 @@ class Cylinder:
         d = np.asarray(points) - self.axis_point_mm
         radial = d - (d @ self.axis_dir)[:, None] * self.axis_dir
         return np.abs(np.linalg.norm(radial, axis=1) - self.radius_mm)
+
+    def moved(self, b_from_a: Rigid3) -> Cylinder:
+        """The cylinder carried by the rigid motion ``b_from_a`` (same (u, v))."""
+        return Cylinder(b_from_a.apply(self.axis_point_mm[None])[0], b_from_a.R @ self.axis_dir,
+                        self.radius_mm, b_from_a.R @ self.ref)
+
+    def tangents_at(self, points) -> tuple[np.ndarray, np.ndarray]:
+        """Unit (d point / du, d point / dv) at (N, 3) points on the surface."""
+        n = self.normal_at(np.atleast_2d(points))
+        return np.cross(self.axis_dir, n), np.tile(self.axis_dir, (len(n), 1))
 
     def to_json(self) -> dict:
         return {"type": "cylinder", "axis_point_mm": self.axis_point_mm.tolist(),
