@@ -188,14 +188,14 @@ def test_from_settings():
 def test_cli_patient_motion_and_occluder(tmp_path, capsys):
     out = tmp_path / "ph"
     assert main(["phantom", "skin", str(out), "--seed", "3", "--frames", "2",
-                 "--motion", "patient", "--hidden-fraction", "0.3",
+                 "--motion", "patient", "--hidden-fraction", "0.3", "--texture", "pores",
                  "--set", "image_scale=0.05", "--set", "supersample=1",
                  "--set", "occluder.sweep_mm=(-10, 10)"]) == 0
     assert "2 frames" in capsys.readouterr().out
     for f in ("patient_motion.csv", "occlusion.csv", "occluder.csv", "skin_features.csv"):
         assert (out / "gt" / f).is_file()
     ph = json.loads((out / "gt" / "phantom.json").read_text())
-    assert ph["options"]["motion"] == "patient"
+    assert ph["options"]["motion"] == "patient" and ph["options"]["texture"] == "pores"
     assert ph["options"]["occluder"]["hidden_fraction"] == 0.3
     # bad input: exit 2, the field named, nothing written
     bad = tmp_path / "bad"

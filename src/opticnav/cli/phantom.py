@@ -4,8 +4,8 @@
       [--trajectory square|circle] [--frames N] [--exposure-ms 10]
       [--rolling-shutter-us 0] [--colour] [--calib-views 20]
   opticnav phantom skin OUT --seed N [--frames N] [--surface plane|cylinder]
-      [--motion breathing|patient] [--occluder] [--hidden-fraction F]
-      [--set KEY=VALUE ...]
+      [--texture noise|pores] [--motion breathing|patient] [--occluder]
+      [--hidden-fraction F] [--set KEY=VALUE ...]
 
 OUT gets capture/ (rig.yaml, frames/), gt/ (poses.csv, rig_true.yaml, ...) and calib/
 (frames/, board.json), as shared/capture-format.md says. A non-empty OUT is refused
@@ -61,6 +61,9 @@ def add_arguments(parser) -> None:
     _common(s)
     s.add_argument("--frames", type=int, default=None, help="number of frames (n_frames)")
     s.add_argument("--surface", choices=("plane", "cylinder"), default=None)
+    s.add_argument("--texture", choices=("noise", "pores"), default=None,
+                   help="skin texture model: noise (default) or pores (pores, furrows, "
+                        "freckles: opticnav.phantom.skin_pores)")
     s.add_argument("--motion", choices=("breathing", "patient"), default=None,
                    help="patient: breathing plus a smooth rigid shift of the patient "
                         "(up to patient_shift_mm, patient_rotation_deg)")
@@ -122,6 +125,8 @@ def _run_skin(args, tmp: Path) -> str:
         options["n_frames"] = args.frames
     if args.surface is not None:
         options["surface"] = args.surface
+    if args.texture is not None:
+        options["texture"] = args.texture
     if args.motion is not None:
         options["motion"] = args.motion
     if args.occluder or args.hidden_fraction is not None:

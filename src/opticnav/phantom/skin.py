@@ -67,7 +67,7 @@ from opticnav.phantom.skin_occluder import (
     shaft_segments,
     solve_diameter,
 )
-from opticnav.phantom.skin_texture import SkinTexture
+from opticnav.phantom.skin_texture import KIND_NAMES, MODELS, SkinTexture
 from opticnav.phantom.surfaces import Cylinder, Plane
 
 FULL_WIDTH_PX = 2592
@@ -81,6 +81,10 @@ FIDUCIAL_HEADER = ("frame", "marker", "x_mm", "y_mm", "z_mm", "diameter_mm", "vi
                    "u_mm", "v_mm")
 MOTION_HEADER = ("frame", "x_mm", "y_mm", "z_mm", "rx", "ry", "rz", "breathing_mm",
                  "hidden_fraction")
+#: gt/distractors.csv: marks on the skin that are NOT features to find (freckles, blood
+#: drops, hairs): (x, y, z) its centre (a hair's root), (x2, y2, z2) its other end
+DISTRACTOR_HEADER = ("frame", "kind", "id", "x_mm", "y_mm", "z_mm", "size_mm", "contrast",
+                     "visible", "u_mm", "v_mm", "x2_mm", "y2_mm", "z2_mm")
 OCCLUSION_HEADER = ("frame", "camera", "hidden_fraction", "occluded_fraction",
                     "shadowed_fraction")
 OCCLUDER_HEADER = ("frame", "a_x_mm", "a_y_mm", "a_z_mm", "b_x_mm", "b_y_mm", "b_z_mm",
@@ -107,6 +111,7 @@ class SkinPhantomOptions:
     patch_length_mm: float = 250.0  # along the spine (v)
     distance_mm: float = 650.0  # detector to the skin at the patch centre
     n_moles: int = 275
+    texture: str = "noise"  # skin texture model: 'noise' or 'pores' (skin_pores.py)
     n_markers: int = 8
     marker_diameter_mm: tuple[float, float] = (8.0, 12.0)
     n_frames: int = 1
@@ -142,6 +147,8 @@ class SkinPhantomOptions:
                 bad(f, "in [60, 400]")
         if not 300 <= self.distance_mm <= 1500:
             bad("distance_mm", "in [300, 1500]")
+        if self.texture not in MODELS:
+            bad("texture", f"one of {MODELS}, got {self.texture!r}")
         if int(self.n_moles) != self.n_moles or not 150 <= self.n_moles <= 400:
             bad("n_moles", "integer in [150, 400]")
         if int(self.n_markers) != self.n_markers or not 6 <= self.n_markers <= 10:
@@ -464,8 +471,8 @@ def _visible(rig: Rig, points, normals, radius_mm, margin_px, *, surface=None,
 
 def ground_truth(options: SkinPhantomOptions, texture: SkinTexture, rig: Rig, frame: int,
                  scene: SkinScene | None = None):
-    """(feature rows, fiducial rows, surface json) of ``frame`` (``scene``: its motion,
-    occluder and lights; default a static scene)."""
+    """(feature rows, fiducial rows, surface json, distractor rows) of ``frame``
+    (``scene``: its motion, occluder and lights; default a static scene)."""
     scene = SkinScene(options, texture, frame) if scene is None else scene
     surf = scene.surface
     k = _stretch(options, surf)
@@ -491,7 +498,19 @@ def ground_truth(options: SkinPhantomOptions, texture: SkinTexture, rig: Rig, fr
     mrows = [(frame, j, float(mp[j, 0]), float(mp[j, 1]), float(mp[j, 2]),
               float(m.diameter_mm[j]), mvis[j], float(muv[j, 0]), float(muv[j, 1]))
              for j in range(len(m))]
-    return frows, mrows, {"frame": frame, **surf.to_json()}
+    drows = []
+    marks = texture.marks
+    if marks is not None and len(marks):
+        duv = marks.uv_mm * np.array([k, 1.0])
+        dp = surf.point_at(duv)
+        dd = marks.diameter_mm * np.sqrt(k)
+        dvis = _visible(rig, dp, surf.normal_at(dp), 0.5 * dd, options.visible_margin_px, **occ)
+        for i in range(len(marks)):
+            x = tuple(float(c) for c in dp[i])
+            drows.append((frame, KIND_NAMES[marks.kind[i]], i, *x, float(dd[i]),
+                          float(marks.contrast[i]), dvis[i], float(duv[i, 0]),
+                          float(duv[i, 1]), *x))
+    return frows, mrows, {"frame": frame, **surf.to_json()}, drows
 
 
 def patch_samples(options: SkinPhantomOptions, surf, *, spacing_mm: float = PATCH_SAMPLE_MM):
@@ -537,8 +556,10 @@ def make_skin_phantom(out_dir: str | Path, *, seed: int,
 
     Writes ``capture/rig.yaml``, ``capture/frames/NNNNNN/camK.png``, ``gt/skin_features.csv``,
     ``gt/fiducials.csv``, ``gt/surface.json``, ``gt/patient_motion.csv``,
-    ``gt/rig_true.yaml`` and ``gt/phantom.json`` (options, seed, summary), and with an
-    occluder ``gt/occluder.csv`` and ``gt/occlusion.csv``. Every file is written atomically.
+    ``gt/rig_true.yaml`` and ``gt/phantom.json`` (options, seed, summary), with an
+    occluder ``gt/occluder.csv`` and ``gt/occlusion.csv``, and where the skin carries
+    marks that are not features (freckles, ...) ``gt/distractors.csv``.
+    Every file is written atomically.
     """
     options = SkinPhantomOptions() if options is None else options
     if not isinstance(options, SkinPhantomOptions):
@@ -551,7 +572,7 @@ def make_skin_phantom(out_dir: str | Path, *, seed: int,
     texture = SkinTexture.generate(options.patch_mm, n_features=options.n_moles,
                                    n_markers=options.n_markers, rng=rng,
                                    marker_diameter_mm=options.marker_diameter_mm,
-                                   texel_mm=options.texel_mm)
+                                   texel_mm=options.texel_mm, model=options.texture)
     noise_rngs = rng.spawn(options.n_frames * len(rig))
     # drawn after everything above, so that the options added since leave the
     # phantoms of the earlier options unchanged
@@ -569,13 +590,14 @@ def make_skin_phantom(out_dir: str | Path, *, seed: int,
     gt = out / "gt"
     save_rig(rig, cap / "rig.yaml")
     save_rig(rig, gt / "rig_true.yaml")
-    feat_rows, fid_rows, surfaces, motion_rows, occl_rows = [], [], [], [], []
+    feat_rows, fid_rows, surfaces, motion_rows, occl_rows, dis_rows = [], [], [], [], [], []
     d_ref = float(options.distance_mm)
     for sc in scenes:
         fr = sc.frame
-        a, b, s = ground_truth(options, texture, rig, fr, sc)
+        a, b, s, d = ground_truth(options, texture, rig, fr, sc)
         feat_rows += a
         fid_rows += b
+        dis_rows += d
         surfaces.append(s)
         hidden = 0.0
         if sc.occluder is not None:
@@ -591,6 +613,8 @@ def make_skin_phantom(out_dir: str | Path, *, seed: int,
     write_csv(gt / "fiducials.csv", FIDUCIAL_HEADER, fid_rows)
     write_json(gt / "surface.json", {"frames": surfaces})
     write_csv(gt / "patient_motion.csv", MOTION_HEADER, motion_rows)
+    if dis_rows:
+        write_csv(gt / "distractors.csv", DISTRACTOR_HEADER, dis_rows)
     if capsules is not None:
         write_csv(gt / "occluder.csv", OCCLUDER_HEADER,
                   [(fr, *(float(x) for x in c[:6]), float(2 * c[6]))

@@ -12,13 +12,20 @@ The albedo of the skin patch is the product of
   fainter and softer). A uniform grid of cells lists the features overlapping each
   cell, so each ray only tests the few features near it.
 
+A second, independent model (``model="pores"``, ``opticnav.phantom.skin_pores``) builds
+the fine raster from pores, furrows and mottling instead, adds faint freckles and gives the
+moles irregular (point-symmetric) outlines. Marks that are not features to find
+(``marks``: freckles, and the surgery conditions' blood drops) are rendered by the same
+elliptical-disc code but kept apart from ``features``.
+
 Bright adhesive skin markers (flat white discs with a sharp edge) are painted on top.
 Their edge is prefiltered analytically over the ray's footprint on the surface (a
 linear coverage ramp one footprint wide), so the marker edge is antialiased beyond
 what supersampling alone gives. Outside the skin patch lies a dark surgical drape.
 
 Coordinates: a feature's (u, v) is its centre on the surface (mm); ``diameter_mm``
-is the equivalent diameter ``2 * sqrt(a * b)`` of its ellipse at half contrast.
+is the equivalent diameter ``2 * sqrt(a * b)`` of its ellipse at half contrast (of the
+base ellipse, before any irregular outline).
 All randomness comes from the ``rng`` passed in.
 """
 
@@ -30,8 +37,13 @@ import numba
 import numpy as np
 import scipy.fft
 
-MOLE, SPOT = 0, 1
-KIND_NAMES = ("mole", "spot")
+from opticnav.phantom.skin_pores import PoresModel, mottle_weight, pores_raster
+
+MOLE, SPOT, FRECKLE, BLOOD = 0, 1, 2, 3
+KIND_NAMES = ("mole", "spot", "freckle", "blood")
+#: the kinds that are skin features to find (gt/skin_features.csv)
+FEATURE_KINDS = (MOLE, SPOT)
+MODELS = ("noise", "pores")
 
 # Nominal albedos (radiance at unit irradiance).
 SKIN_ALBEDO = 0.47
@@ -50,10 +62,41 @@ class SkinFeatures:
     edge_mm: np.ndarray  # (N,) width of the soft edge (10-90 %)
     contrast: np.ndarray  # (N,) relative darkening at the centre, 0..1
     core: np.ndarray  # (N,) darkening falls to contrast * (1 - core) at the rim
-    kind: np.ndarray  # (N,) int, MOLE or SPOT
+    kind: np.ndarray  # (N,) int, MOLE, SPOT, FRECKLE or BLOOD
+    #: (N, 6) irregular outline (a2, p2, a3, p3, a4, p4): the boundary's radius is divided
+    #: by 1 + sum_k a_k cos(k theta + p_k); None = elliptic. a3 = 0 keeps the centroid.
+    shape: np.ndarray | None = None
 
     def __len__(self) -> int:
         return len(self.uv_mm)
+
+    @property
+    def shape_or_zeros(self) -> np.ndarray:
+        return (np.zeros((len(self), 6)) if self.shape is None
+                else np.ascontiguousarray(self.shape, np.float64).reshape(-1, 6))
+
+    @property
+    def reach_mm(self) -> np.ndarray:
+        """(N,) radius beyond which a feature has no effect (outline and soft edge)."""
+        sh = self.shape_or_zeros
+        grow = 1.0 / np.maximum(1.0 - np.abs(sh[:, 0::2]).sum(axis=1), 0.2)
+        return self.semi_major_mm * grow + self.edge_mm
+
+    @staticmethod
+    def concat(*parts: SkinFeatures) -> SkinFeatures:
+        parts = [p for p in parts if p is not None]
+        cat = np.concatenate
+        return SkinFeatures(
+            cat([p.uv_mm.reshape(-1, 2) for p in parts]),
+            *(cat([getattr(p, f) for p in parts]) for f in
+              ("semi_major_mm", "semi_minor_mm", "angle_rad", "edge_mm", "contrast", "core")),
+            cat([p.kind for p in parts]).astype(np.int64),
+            cat([p.shape_or_zeros for p in parts]))
+
+    @staticmethod
+    def empty() -> SkinFeatures:
+        z = np.zeros(0)
+        return SkinFeatures(np.zeros((0, 2)), z, z, z, z, z, z, np.zeros(0, np.int64))
 
     @property
     def diameter_mm(self) -> np.ndarray:
@@ -119,6 +162,11 @@ def _tone_weight(f: np.ndarray) -> np.ndarray:
     return np.exp(-0.5 * (f / 0.02) ** 2) * (f > 0)
 
 
+def _tone_weight_pores(f: np.ndarray) -> np.ndarray:
+    """The 'pores' model's tone: wavelengths beyond ~20 mm."""
+    return np.exp(-0.5 * (f / 0.03) ** 2) * (f > 0)
+
+
 @dataclass(frozen=True)
 class SkinTexture:
     """A skin patch: background rasters, features and markers, in surface mm.
@@ -143,14 +191,23 @@ class SkinTexture:
     skin_albedo: float = SKIN_ALBEDO
     drape_albedo: float = DRAPE_ALBEDO
     marker_albedo: float = MARKER_ALBEDO
+    #: rendered like the features but not features to find: freckles, blood drops
+    marks: SkinFeatures | None = None
+    model: str = "noise"
 
     # -- construction ------------------------------------------------------------
     @staticmethod
     def generate(patch_mm, *, n_features: int, n_markers: int, rng: np.random.Generator,
                  marker_diameter_mm=(8.0, 12.0), texel_mm: float = 0.05,
                  fine_std: float = 0.035, tone_std: float = 0.04,
-                 marker_separation_mm: float = 30.0) -> SkinTexture:
-        """Random skin patch with ``n_features`` moles/spots and ``n_markers`` markers."""
+                 marker_separation_mm: float = 30.0, model: str = "noise",
+                 pores: PoresModel | None = None) -> SkinTexture:
+        """Random skin patch with ``n_features`` moles/spots and ``n_markers`` markers.
+
+        ``model``: ``'noise'`` (band-limited fine noise of std ``fine_std``) or ``'pores'``
+        (``pores``, default ``PoresModel()``: pores, furrows, mottling, freckles; its own
+        tone std replaces ``tone_std``).
+        """
         u0, u1, v0, v1 = (float(x) for x in patch_mm)
         if not (u1 > u0 and v1 > v0):
             raise ValueError("patch_mm: need u_max > u_min and v_max > v_min")
@@ -158,9 +215,22 @@ class SkinTexture:
             raise ValueError("texel_mm: in [0.005, 1]")
         if n_features < 0 or n_markers < 0:
             raise ValueError("n_features, n_markers: must be >= 0")
+        if model not in MODELS:
+            raise ValueError(f"model: one of {MODELS}, got {model!r}")
+        if pores is not None and not isinstance(pores, PoresModel):
+            raise ValueError("pores: None or a PoresModel")
         markers = _place_markers((u0, u1, v0, v1), n_markers, rng, marker_diameter_mm,
                                  marker_separation_mm)
-        features = _place_features((u0, u1, v0, v1), n_features, rng, markers)
+        grow = 1.0
+        if model == "pores":
+            pores = PoresModel() if pores is None else pores
+            grow = 1.0 / (1.0 - pores.mole_irregularity)
+        features = _place_features((u0, u1, v0, v1), n_features, rng, markers, grow=grow)
+        marks = None
+        if model == "pores":
+            features = _irregular(features, pores.mole_irregularity, rng, odd=False)
+            marks = place_freckles((u0, u1, v0, v1), pores, rng, features, markers)
+            tone_std = pores.tone_std
 
         # Fine texture over the patch plus a small border (the drape edge is soft).
         pad = 2.0
@@ -168,13 +238,20 @@ class SkinTexture:
         nh = int(np.ceil((v1 - v0 + 2 * pad) / texel_mm)) + 2
         if nw * nh > 120_000_000:
             raise ValueError(f"texture of {nh}x{nw} texels is too large: raise texel_mm")
-        fine = 1.0 + fine_std * _band_limited_noise((nh, nw), texel_mm, rng, _fine_weight,
-                                                     absolute=True)
+        if model == "noise":
+            fine = 1.0 + fine_std * _band_limited_noise((nh, nw), texel_mm, rng, _fine_weight,
+                                                         absolute=True)
+            tone_weight = _tone_weight
+        else:
+            fine = pores_raster((nh, nw), (u0 - pad, v0 - pad), texel_mm, pores, rng,
+                                band_limited_noise=_band_limited_noise,
+                                mottle_weight=mottle_weight)
+            tone_weight = _tone_weight_pores
         tone_texel = 1.0
         tw = int(np.ceil((u1 - u0 + 2 * pad) / tone_texel)) + 2
         th = int(np.ceil((v1 - v0 + 2 * pad) / tone_texel)) + 2
         # generate on a larger periodic canvas so the tone is not forced periodic
-        big = _band_limited_noise((2 * th, 2 * tw), tone_texel, rng, _tone_weight)[:th, :tw]
+        big = _band_limited_noise((2 * th, 2 * tw), tone_texel, rng, tone_weight)[:th, :tw]
         big = (big - big.mean()) / max(float(big.std()), 1e-12)
         tone = (1.0 + tone_std * big).astype(np.float32)
 
@@ -182,14 +259,20 @@ class SkinTexture:
         cell_origin = (u0 - cell, v0 - cell)
         ncu = int(np.ceil((u1 - u0 + 2 * cell) / cell)) + 1
         ncv = int(np.ceil((v1 - v0 + 2 * cell) / cell)) + 1
-        start, items = _build_cells(features, cell_origin, cell, ncu, ncv)
+        start, items = _build_cells(SkinFeatures.concat(features, marks), cell_origin, cell,
+                                    ncu, ncv)
         return SkinTexture(
             patch_mm=(u0, u1, v0, v1), features=features, markers=markers,
             fine=np.ascontiguousarray(fine, dtype=np.float32),
             fine_origin_mm=(u0 - pad, v0 - pad), texel_mm=float(texel_mm),
             tone=tone, tone_origin_mm=(u0 - pad, v0 - pad), tone_texel_mm=tone_texel,
             cell_mm=cell, cell_origin_mm=cell_origin, cell_shape=(ncv, ncu),
-            cell_start=start, cell_items=items)
+            cell_start=start, cell_items=items, marks=marks, model=model)
+
+    @property
+    def all_marks(self) -> SkinFeatures:
+        """The features followed by the other marks: the kernel's disc list."""
+        return SkinFeatures.concat(self.features, self.marks)
 
     # -- evaluation --------------------------------------------------------------
     def albedo(self, u_mm, v_mm, footprint_mm=None, *, markers: bool = True,
@@ -222,7 +305,7 @@ class SkinTexture:
     def kernel_args(self, *, markers: bool = True, marker_uv_mm: np.ndarray | None = None
                     ) -> tuple:
         """The texture as a tuple for the numba function ``albedo_point``."""
-        f = self.features
+        f = self.all_marks
         m_uv = self.markers.uv_mm if marker_uv_mm is None else np.asarray(marker_uv_mm, float)
         m_r = 0.5 * self.markers.diameter_mm
         if not markers:
@@ -242,7 +325,7 @@ class SkinTexture:
             np.ascontiguousarray(f.semi_major_mm, f64), np.ascontiguousarray(f.semi_minor_mm, f64),
             np.cos(f.angle_rad).astype(f64), np.sin(f.angle_rad).astype(f64),
             np.ascontiguousarray(f.edge_mm, f64), np.ascontiguousarray(f.contrast, f64),
-            np.ascontiguousarray(f.core, f64),
+            np.ascontiguousarray(f.core, f64), f.shape_or_zeros,
             np.ascontiguousarray(m_uv, f64).reshape(-1, 2), np.ascontiguousarray(m_r, f64),
             f64(self.skin_albedo), f64(self.drape_albedo), f64(self.marker_albedo))
 
@@ -313,8 +396,10 @@ def _place_markers(patch, n, rng, diam_range, separation_mm) -> SkinMarkers:
     return SkinMarkers(np.array(uv, float).reshape(-1, 2), np.array(diam, float))
 
 
-def _place_features(patch, n, rng, markers: SkinMarkers) -> SkinFeatures:
-    """Non-overlapping moles/spots, 0.8-4 mm, skewed to small, away from the markers."""
+def _place_features(patch, n, rng, markers: SkinMarkers, *, grow: float = 1.0
+                    ) -> SkinFeatures:
+    """Non-overlapping moles/spots, 0.8-4 mm, skewed to small, away from the markers
+    (``grow``: room for outlines up to that many times the semi-major axis)."""
     u0, u1, v0, v1 = patch
     kind = np.where(rng.random(n) < 0.45, MOLE, SPOT)
     diam = 0.8 + 3.2 * rng.beta(1.3, 3.2, size=n)
@@ -328,7 +413,7 @@ def _place_features(patch, n, rng, markers: SkinMarkers) -> SkinFeatures:
     contrast = np.where(kind == MOLE, rng.uniform(0.25, 0.6, n), rng.uniform(0.07, 0.28, n))
     core = np.where(kind == MOLE, rng.uniform(0.0, 0.35, n), rng.uniform(0.0, 0.15, n))
     centres = np.empty((n, 2))
-    reach = a + edge  # radius beyond which a feature has no effect
+    reach = a * grow + edge  # radius beyond which a feature has no effect
     grid: dict[tuple[int, int], list[int]] = {}
     g = 6.0
     for i in range(n):
@@ -361,10 +446,67 @@ def _place_features(patch, n, rng, markers: SkinMarkers) -> SkinFeatures:
                         contrast[order], core[order], kind[order].astype(np.int64))
 
 
+def _irregular(features: SkinFeatures, amplitude: float, rng, *, odd: bool) -> SkinFeatures:
+    """The features with random irregular outlines, harmonics 2 and 4 (and 3 if ``odd``)
+    of amplitudes up to ``amplitude`` (their sum at most ``amplitude``)."""
+    n = len(features)
+    a = rng.uniform(0.0, 1.0, (n, 3))
+    if not odd:
+        a[:, 1] = 0.0
+    a *= amplitude / np.maximum(a.sum(axis=1, keepdims=True), 1e-12) * rng.uniform(0, 1, (n, 1))
+    p = rng.uniform(0.0, 2 * np.pi, (n, 3))
+    shape = np.stack([a[:, 0], p[:, 0], a[:, 1], p[:, 1], a[:, 2], p[:, 2]], axis=1)
+    return SkinFeatures(features.uv_mm, features.semi_major_mm, features.semi_minor_mm,
+                        features.angle_rad, features.edge_mm, features.contrast, features.core,
+                        features.kind, shape)
+
+
+def place_freckles(patch, model: PoresModel, rng, features: SkinFeatures,
+                   markers: SkinMarkers, *, clearance_mm: float = 2.5) -> SkinFeatures:
+    """Faint irregular freckles (``FRECKLE``) in ``model.freckle_clusters`` clusters, at
+    least ``clearance_mm`` beyond the reach of every feature and marker (so that a detected
+    freckle is never taken for a mole nearby), and apart from each other."""
+    u0, u1, v0, v1 = patch
+    area_cm2 = (u1 - u0) * (v1 - v0) / 100.0
+    n = int(rng.poisson(model.freckles_per_cm2 * area_cm2))
+    diam = rng.uniform(*model.freckle_diameter_mm, size=n)
+    centres = np.stack([rng.uniform(u0, u1, model.freckle_clusters),
+                        rng.uniform(v0, v1, model.freckle_clusters)], axis=1)
+    spread = 0.12 * min(u1 - u0, v1 - v0)
+    obst_uv = np.concatenate([features.uv_mm.reshape(-1, 2), markers.uv_mm.reshape(-1, 2)])
+    obst_r = np.concatenate([features.reach_mm, 0.5 * markers.diameter_mm])
+    uv, keep = [], []
+    for i in range(n):
+        for _ in range(200):
+            p = centres[rng.integers(len(centres))] + rng.normal(0.0, spread, 2)
+            r = 0.5 * diam[i] * 1.23 / 0.75 + 0.8  # widest outline, plus the soft edge
+            if not (u0 + r + 1 < p[0] < u1 - r - 1 and v0 + r + 1 < p[1] < v1 - r - 1):
+                continue
+            if np.any(np.hypot(*(obst_uv - p).T) < obst_r + r + clearance_mm):
+                continue
+            if uv and np.min(np.hypot(*(np.array(uv) - p).T)) < r + 0.5 * diam.max() + 1.0:
+                continue
+            uv.append(p)
+            keep.append(i)
+            break
+    m = len(uv)
+    if m == 0:
+        return SkinFeatures.empty()
+    d = diam[keep]
+    aspect = rng.uniform(1.0, 1.5, m)
+    a = 0.5 * d * np.sqrt(aspect)
+    b = 0.5 * d / np.sqrt(aspect)
+    f = SkinFeatures(np.array(uv), a, b, rng.uniform(0, np.pi, m),
+                     np.minimum(rng.uniform(0.3, 0.8, m), 1.2 * b),
+                     rng.uniform(*model.freckle_contrast, size=m), rng.uniform(0.0, 0.2, m),
+                     np.full(m, FRECKLE, np.int64))
+    return _irregular(f, 0.25, rng, odd=True)
+
+
 def _build_cells(features: SkinFeatures, origin, cell, ncu, ncv):
     """CSR lists of the features whose reach (plus a 1 mm guard) overlaps each cell."""
     lists: list[list[int]] = [[] for _ in range(ncu * ncv)]
-    reach = features.semi_major_mm + features.edge_mm + 1.0
+    reach = features.reach_mm + 1.0
     for i, (p, r) in enumerate(zip(features.uv_mm, reach)):
         iu0 = max(0, int(np.floor((p[0] - r - origin[0]) / cell)))
         iu1 = min(ncu - 1, int(np.floor((p[0] + r - origin[0]) / cell)))
@@ -418,7 +560,7 @@ def albedo_point(uu, vv, mu, mv, foot, T):
     ``foot`` is the ray's footprint (mm); ``T`` is ``SkinTexture.kernel_args()``.
     """
     (patch, fine, fu0, fv0, texel, tone, tu0, tv0, ttexel, cu0, cv0, cell, ncv, ncu,
-     cstart, citems, fuv, fa, fb, fca, fsa, fedge, fcon, fcore, muv, mr,
+     cstart, citems, fuv, fa, fb, fca, fsa, fedge, fcon, fcore, fshape, muv, mr,
      skin_albedo, drape_albedo, marker_albedo) = T
     if not (np.isfinite(uu) and np.isfinite(vv)):
         return 0.0
@@ -444,6 +586,11 @@ def albedo_point(uu, vv, mu, mv, foot, T):
                 b = fb[k]
                 r = np.sqrt(x * x + y * y)
                 rho = np.sqrt((x / a) ** 2 + (y / b) ** 2)
+                if fshape[k, 0] != 0.0 or fshape[k, 2] != 0.0 or fshape[k, 4] != 0.0:
+                    th = np.arctan2(y / b, x / a)
+                    rho *= (1.0 + fshape[k, 0] * np.cos(2.0 * th + fshape[k, 1])
+                            + fshape[k, 2] * np.cos(3.0 * th + fshape[k, 3])
+                            + fshape[k, 4] * np.cos(4.0 * th + fshape[k, 5]))
                 # signed distance to the boundary along the radius from the centre
                 sd = r - r / rho if rho > 1e-12 else -b
                 half = 0.5 * np.sqrt(fedge[k] ** 2 + 0.25 * foot * foot) + 1e-6
