@@ -4,8 +4,9 @@
       [--trajectory square|circle] [--frames N] [--exposure-ms 10]
       [--rolling-shutter-us 0] [--colour] [--calib-views 20]
   opticnav phantom skin OUT --seed N [--frames N] [--surface plane|cylinder]
-      [--texture noise|pores] [--motion breathing|patient] [--occluder]
-      [--hidden-fraction F] [--set KEY=VALUE ...]
+      [--conditions ideal|realistic] [--texture noise|pores]
+      [--motion breathing|patient] [--occluder] [--hidden-fraction F]
+      [--set KEY=VALUE ...]
 
 OUT gets capture/ (rig.yaml, frames/), gt/ (poses.csv, rig_true.yaml, ...) and calib/
 (frames/, board.json), as shared/capture-format.md says. A non-empty OUT is refused
@@ -61,6 +62,10 @@ def add_arguments(parser) -> None:
     _common(s)
     s.add_argument("--frames", type=int, default=None, help="number of frames (n_frames)")
     s.add_argument("--surface", choices=("plane", "cylinder"), default=None)
+    s.add_argument("--conditions", choices=("ideal", "realistic"), default=None,
+                   help="surgery conditions: ideal (default) or realistic (wet skin with "
+                        "highlights under surgical lamps, hair, iodine and blood, the drape "
+                        "edge, lamps changing between frames; written to gt/phantom.json)")
     s.add_argument("--texture", choices=("noise", "pores"), default=None,
                    help="skin texture model: noise (default) or pores (pores, furrows, "
                         "freckles: opticnav.phantom.skin_pores)")
@@ -73,7 +78,8 @@ def add_arguments(parser) -> None:
                    help="size the occluder to hide this share of the patch at most "
                         "(implies --occluder)")
     s.add_argument("--set", dest="options", action="append", default=[], metavar="KEY=VALUE",
-                   help="an option of make_skin_phantom, or occluder.FIELD (repeatable)")
+                   help="an option of make_skin_phantom, occluder.FIELD or conditions.FIELD "
+                        "(repeatable)")
     s.set_defaults(_phantom=_run_skin)
 
 
@@ -125,6 +131,8 @@ def _run_skin(args, tmp: Path) -> str:
         options["n_frames"] = args.frames
     if args.surface is not None:
         options["surface"] = args.surface
+    if args.conditions is not None:
+        options["conditions"] = args.conditions
     if args.texture is not None:
         options["texture"] = args.texture
     if args.motion is not None:

@@ -39,6 +39,17 @@ instrument shaft 60-120 mm above the skin sweeps over the patch, ray-cast in eve
 ground truth leaves out the cameras in which a feature is hidden or in the shaft's shadow;
 ``gt/occlusion.csv`` gives the hidden share of the patch per frame and camera, and
 ``gt/occluder.csv`` the shaft's geometry per frame.
+
+Surgery conditions (``conditions=SurgeryConditions.preset('realistic')``,
+``opticnav.phantom.skin_conditions``): wet skin with view-dependent specular highlights
+from surgical lamps, body hair, iodine and blood stains, a raised, wavy, woven drape edge,
+and lamps that move and dim between frames; ``'ideal'`` (the default) has none. Their
+parameters are written to ``gt/phantom.json``. What is not a feature is in the ground
+truth: blood drops, freckles and hairs in ``gt/distractors.csv``, and per frame and camera
+``gt/masks/NNNNNN/<camera>.png`` (with conditions or an occluder), a uint8 image whose
+bits flag the pixels that any sub-pixel ray of which met: 1 a specular highlight, 2 a hair,
+4 blood, 8 the occluder, 16 its shadow, 32 the drape, 64 iodine (``MASK_BITS``).
+The lamps of every frame are in ``gt/lights.csv``.
 """
 
 from __future__ import annotations
@@ -56,8 +67,22 @@ from opticnav.geometry.camera import Camera
 from opticnav.geometry.rig import Rig, save_rig
 from opticnav.geometry.rigid import Rigid3
 from opticnav.io.atomic import write_csv, write_image, write_json
-from opticnav.phantom._skin_kernels import shade_kernel
-from opticnav.phantom.render import SensorOptions, render
+from opticnav.phantom import _skin_kernels as K
+from opticnav.phantom.render import SensorOptions, render, render_radiance, sensor
+from opticnav.phantom.skin_conditions import (
+    HAIR_POINTS,
+    PRESETS,
+    Hairs,
+    SurgeryConditions,
+    bump_rasters,
+    drape_fold_raster,
+    drape_wave,
+    hair_cells,
+    iodine_raster,
+    lamp_rows,
+    make_blood,
+    make_hairs,
+)
 from opticnav.phantom.skin_motion import PatientMotion
 from opticnav.phantom.skin_occluder import (
     LIT_MIN,
@@ -67,7 +92,13 @@ from opticnav.phantom.skin_occluder import (
     shaft_segments,
     solve_diameter,
 )
-from opticnav.phantom.skin_texture import KIND_NAMES, MODELS, SkinTexture
+from opticnav.phantom.skin_texture import (
+    DRAPE_ALBEDO,
+    KIND_NAMES,
+    MODELS,
+    SkinTexture,
+    _band_limited_noise,
+)
 from opticnav.phantom.surfaces import Cylinder, Plane
 
 FULL_WIDTH_PX = 2592
@@ -89,6 +120,10 @@ OCCLUSION_HEADER = ("frame", "camera", "hidden_fraction", "occluded_fraction",
                     "shadowed_fraction")
 OCCLUDER_HEADER = ("frame", "a_x_mm", "a_y_mm", "a_z_mm", "b_x_mm", "b_y_mm", "b_z_mm",
                    "diameter_mm")
+LIGHTS_HEADER = ("frame", "light", "x_mm", "y_mm", "z_mm", "intensity", "radius_mm")
+#: gt/masks bits, in the order of the kernel's flag channels (CH_HIGHLIGHT..CH_DRAPE)
+MASK_BITS = {"highlight": 1, "hair": 2, "blood": 4, "occluder": 8, "shadow": 16, "drape": 32,
+             "iodine": 64}
 #: the light at the detector centre: (x, y, z, intensity, radius_mm), a point light
 DETECTOR_LIGHT = (0.0, 0.0, 0.0, 1.0, 0.0)
 #: spacing (mm, material coordinates) of the patch samples of the hidden shares
@@ -123,6 +158,7 @@ class SkinPhantomOptions:
     patient_rotation_deg: float = 3.0  # rotation at the last frame
     patient_pivot_depth_mm: float = 60.0  # pivot under the skin at the patch centre
     occluder: OccluderOptions | None = None
+    conditions: SurgeryConditions = field(default_factory=SurgeryConditions)
     focal_px: float = 3450.0  # nominal, full resolution
     baseline_x_mm: float = 300.0
     baseline_y_mm: float = 230.0
@@ -172,6 +208,8 @@ class SkinPhantomOptions:
             bad("patient_pivot_depth_mm", "in [0, 300]")
         if self.occluder is not None and not isinstance(self.occluder, OccluderOptions):
             bad("occluder", "None or an OccluderOptions")
+        if not isinstance(self.conditions, SurgeryConditions):
+            bad("conditions", "a SurgeryConditions (SurgeryConditions.preset(name))")
         if not 1500 <= self.focal_px <= 6000:
             bad("focal_px", "in [1500, 6000]")
         if not (50 <= self.baseline_x_mm <= 600 and 50 <= self.baseline_y_mm <= 600):
@@ -213,13 +251,15 @@ class SkinPhantomOptions:
     @staticmethod
     def from_settings(settings: dict) -> SkinPhantomOptions:
         """Options from flat ``{name: value}`` settings (the CLI's ``--set``): a field name,
-        or ``occluder.<field>`` for the occluder (``occluder=True`` for the default
-        shaft, ``False``/``None`` for none). ValueError naming an unknown field."""
+        ``occluder.<field>`` for the occluder (``occluder=True`` for the default shaft,
+        ``False``/``None`` for none), ``conditions`` a preset name (``'ideal'``,
+        ``'realistic'``) and ``conditions.<field>`` a change to it. ValueError naming an
+        unknown or bad field."""
         top, nested = {}, {}
         for key, value in settings.items():
             head, dot, rest = key.partition(".")
             if dot:
-                if head != "occluder":
+                if head not in ("occluder", "conditions"):
                     raise ValueError(f"SkinPhantomOptions.{head}: has no fields to set "
                                      f"({key!r})")
                 nested.setdefault(head, {})[rest] = value
@@ -229,17 +269,27 @@ class SkinPhantomOptions:
         for key in top:
             if key not in names:
                 raise ValueError(f"SkinPhantomOptions.{key}: no such option")
+        for head, cls in (("occluder", OccluderOptions), ("conditions", SurgeryConditions)):
+            fields = {f.name for f in dataclasses.fields(cls)}
+            for key in nested.get(head, {}):
+                if key not in fields:
+                    raise ValueError(f"{cls.__name__}.{key}: no such option")
         occ = top.pop("occluder", None)
-        occ_fields = {f.name for f in dataclasses.fields(OccluderOptions)}
-        for key in nested.get("occluder", {}):
-            if key not in occ_fields:
-                raise ValueError(f"OccluderOptions.{key}: no such option")
         if occ not in (None, True, False):
             raise ValueError(f"SkinPhantomOptions.occluder: True, False or None, got {occ!r}")
         if occ is True or (occ is None and "occluder" in nested):
             top["occluder"] = OccluderOptions(**nested.get("occluder", {}))
         elif "occluder" in nested:
             raise ValueError("SkinPhantomOptions.occluder: occluder.* set with occluder off")
+        cond = top.pop("conditions", "ideal")
+        if isinstance(cond, str):
+            if cond not in PRESETS:
+                raise ValueError(f"SkinPhantomOptions.conditions: one of {PRESETS}, "
+                                 f"got {cond!r}")
+            cond = SurgeryConditions.preset(cond)
+        if not isinstance(cond, SurgeryConditions):
+            raise ValueError(f"SkinPhantomOptions.conditions: a preset name, got {cond!r}")
+        top["conditions"] = dataclasses.replace(cond, **nested.get("conditions", {}))
         return SkinPhantomOptions(**top)
 
 
@@ -349,12 +399,57 @@ def _stretch(options: SkinPhantomOptions, surf) -> float:
 
 
 @dataclass(frozen=True, eq=False)
+class SceneExtras:
+    """The surgery conditions' data of a phantom, drawn once and shared by its frames
+    (all in the skin's material coordinates, carried with the patient)."""
+
+    conditions: SurgeryConditions
+    hairs: Hairs
+    hair_grid: tuple  # skin_conditions.hair_cells
+    bump: tuple | None  # (slope_u, slope_v, origin, texel) of the wet film
+    folds: tuple | None  # (raster, origin, texel) of the drape
+    wave: np.ndarray  # (4, 3, 3) drape edge
+
+    @staticmethod
+    def none() -> SceneExtras:
+        z = np.zeros(0)
+        return SceneExtras(SurgeryConditions(), Hairs(np.zeros((0, HAIR_POINTS, 3)), z, z),
+                           ((0.0, 0.0), 1.0, 1, 1, np.zeros(2, np.int64),
+                            np.zeros(0, np.int64)), None, None, np.zeros((4, 3, 3)))
+
+
+def make_extras(options: SkinPhantomOptions, texture: SkinTexture, rng: np.random.Generator
+                ) -> tuple[SceneExtras, SkinTexture]:
+    """The conditions' hairs, film, drape (SceneExtras) and the texture with their stains."""
+    c = options.conditions
+    patch = options.patch_mm
+    bln = _band_limited_noise
+    # one generator each: turning one condition off leaves the others as they were
+    r_hair, r_blood, r_iodine, r_bump, r_folds, r_wave = rng.spawn(6)
+    hairs = make_hairs(c, patch, r_hair)
+    blood = None
+    if c.blood_drops_per_cm2 > 0 or c.blood_smears > 0:
+        blood = make_blood(c, patch, r_blood, features=texture.features,
+                           markers=texture.markers, marks=texture.marks)
+    stain = (iodine_raster(c, patch, r_iodine, band_limited_noise=bln)
+             if c.iodine_coverage > 0 else None)
+    bump = bump_rasters(c, patch, r_bump, band_limited_noise=bln) if c.wet else None
+    folds = (drape_fold_raster(c, patch, r_folds, band_limited_noise=bln)
+             if c.has_drape_model else None)
+    wave = drape_wave(c, r_wave)
+    if blood is not None or stain is not None:
+        texture = texture.with_additions(marks=blood, stain=stain)
+    return SceneExtras(c, hairs, hair_cells(hairs, patch), bump, folds, wave), texture
+
+
+@dataclass(frozen=True, eq=False)
 class SkinScene:
     """Everything needed to shade one frame (picklable for a process pool).
 
     ``motion``: the patient's rigid motion (None: static); ``occluder``: the shaft's
     capsule (7,) of this frame (``skin_occluder.shaft_segments``) or None; ``lights``:
-    (L, 5) rows (x, y, z, intensity, radius_mm), default the detector light.
+    (L, 5) rows (x, y, z, intensity, radius_mm), default the detector light; ``extras``:
+    the surgery conditions (default none); ``masks``: also render the flag channels.
     """
 
     options: SkinPhantomOptions
@@ -363,6 +458,8 @@ class SkinScene:
     motion: PatientMotion | None = None
     occluder: np.ndarray | None = None
     lights: np.ndarray | None = None
+    extras: SceneExtras | None = None
+    masks: bool = False
 
     @property
     def surface(self):
@@ -373,6 +470,10 @@ class SkinScene:
         return (np.array([DETECTOR_LIGHT]) if self.lights is None
                 else np.ascontiguousarray(self.lights, np.float64))
 
+    @property
+    def extras_or_none(self) -> SceneExtras:
+        return SceneExtras.none() if self.extras is None else self.extras
+
     def marker_uv_frame(self) -> np.ndarray:
         """Marker centres in the frame's surface coordinates (rigid stickers)."""
         k = _stretch(self.options, self.surface)
@@ -382,16 +483,92 @@ class SkinScene:
         k = _stretch(self.options, self.surface)
         return self.texture.features.uv_mm * np.array([k, 1.0])
 
-    def shader(self, camera: Camera):
-        """``shade(origin, dirs, rows)`` for ``camera`` (render.Shade).
+    def hair_points(self) -> np.ndarray:
+        """(H, HAIR_POINTS, 3) the hairs' polylines in world mm at this frame."""
+        hairs = self.extras_or_none.hairs
+        if len(hairs) == 0:
+            return np.zeros((0, HAIR_POINTS, 3))
+        surf = self.surface
+        k = _stretch(self.options, surf)
+        uv = hairs.uvh[:, :, :2].reshape(-1, 2) * np.array([k, 1.0])
+        p = surf.point_at(uv)
+        return (p + hairs.uvh[:, :, 2].reshape(-1, 1) * surf.normal_at(p)).reshape(
+            len(hairs), HAIR_POINTS, 3)
 
-        One fused numba kernel per band (``_skin_kernels.shade_kernel``): ray-surface and
-        ray-shaft intersection, surface coordinates, footprint, irradiance with shadows
-        and albedo (same formulas as ``surfaces.py``).
+    def condition_args(self) -> tuple:
+        """(cp, geo_d, wave, bump_u, bump_v, folds, hair points, widths, albedos, start,
+        items): the surgery conditions for ``_skin_kernels.shade_kernel``."""
+        ex = self.extras_or_none
+        c = ex.conditions
+        surf = self.surface
+        cp = np.zeros(K.N_CP)
+        cp[K.CP_WET] = float(c.wet)
+        cp[K.CP_F0] = c.film_f0
+        cp[K.CP_ROUGH] = c.film_roughness
+        cp[K.CP_AMBIENT] = c.ambient
+        cp[K.CP_DRAPE] = float(c.has_drape_model)
+        cp[K.CP_RAISED] = c.drape_raised_mm
+        cp[K.CP_DRAPE_ALB] = DRAPE_ALBEDO
+        cp[K.CP_WEAVE] = c.drape_weave
+        cp[K.CP_WEAVE_MM] = c.drape_weave_mm
+        cp[K.CP_OPENING:K.CP_OPENING + 4] = self.options.patch_mm
+        # the drape's layer: the skin surface offset along its normal
+        raised = c.drape_raised_mm
+        if isinstance(surf, Plane):
+            off = Plane(surf.point_mm + raised * surf.normal, surf.normal, u_axis=surf.u_axis)
+            cp[K.CP_USCALE] = 1.0
+        else:
+            off = Cylinder(surf.axis_point_mm, surf.axis_dir, surf.radius_mm + raised, surf.ref)
+            cp[K.CP_USCALE] = surf.radius_mm / off.radius_mm  # angle x the skin's radius
+        geo_d = surface_geometry(off)[1]
+        one = np.ones((2, 2), np.float32)
+        bump_u = bump_v = one
+        if ex.bump is not None:
+            bump_u, bump_v, (cp[K.CP_BUMP_U0], cp[K.CP_BUMP_V0]), cp[K.CP_BUMP_TEXEL] = ex.bump
+        else:
+            cp[K.CP_BUMP_TEXEL] = 1.0
+        folds = one
+        if ex.folds is not None:
+            folds, (cp[K.CP_FOLD_U0], cp[K.CP_FOLD_V0]), cp[K.CP_FOLD_TEXEL] = ex.folds
+        else:
+            cp[K.CP_FOLD_TEXEL] = 1.0
+        (cp[K.CP_HAIR_U0], cp[K.CP_HAIR_V0]), cp[K.CP_HAIR_CELL], ncu, ncv, start, items = \
+            ex.hair_grid
+        cp[K.CP_HAIR_NCU], cp[K.CP_HAIR_NCV] = ncu, ncv
+        cp[K.CP_NHAIR] = len(ex.hairs)
+        f32 = np.float32
+        return (cp, geo_d, wave_table(ex.wave, self.options.patch_mm),
+                np.ascontiguousarray(bump_u, f32), np.ascontiguousarray(bump_v, f32),
+                np.ascontiguousarray(folds, f32),
+                np.ascontiguousarray(self.hair_points(), np.float64),
+                np.ascontiguousarray(ex.hairs.width_mm, np.float64),
+                np.ascontiguousarray(ex.hairs.albedo, np.float64),
+                np.ascontiguousarray(start, np.int64), np.ascontiguousarray(items, np.int64))
+
+    def drape_args(self):
+        """The arguments of ``_skin_kernels.drape_kernel`` after the camera centre, or None
+        without a drape model."""
+        if not self.extras_or_none.conditions.has_drape_model:
+            return None
+        cp, geo_d, wave = self.condition_args()[:3]
+        stype = surface_geometry(self.surface)[0]
+        return (stype, geo_d, float(cp[K.CP_USCALE]),
+                float(_stretch(self.options, self.surface)), cp, wave, bool(cp[K.CP_RAISED] > 0))
+
+    def shader(self, camera: Camera):
+        """``shade(origin, dirs, rows)`` for ``camera`` (render.Shade): radiance (M,), or
+        with ``masks`` (M, N_CHANNELS) radiance and flags.
+
+        One fused numba kernel per band (``_skin_kernels.shade_kernel``): ray-surface,
+        ray-drape, ray-shaft and ray-hair intersection, surface coordinates, footprint,
+        irradiance with shadows, the wet film's highlights and albedo (same formulas as
+        ``surfaces.py``).
         """
         surf = self.surface
         k = _stretch(self.options, surf)
-        targs = self.texture.kernel_args(marker_uv_mm=self.marker_uv_frame())
+        ex = self.extras_or_none
+        targs = self.texture.kernel_args(marker_uv_mm=self.marker_uv_frame(),
+                                         no_drape=ex.conditions.has_drape_model)
         alpha = 1.0 / (camera.focal_px * self.options.supersample)  # sub-pixel ray (rad)
         stype, geo = surface_geometry(surf)
         lights = self.light_rows
@@ -400,14 +577,33 @@ class SkinScene:
         occ = (np.zeros(7) if self.occluder is None
                else np.ascontiguousarray(self.occluder, np.float64))
         occ_albedo = self.options.occluder.albedo if has_occ else 0.0
+        cargs = self.condition_args()
+        nch = K.N_CHANNELS if self.masks else 1
 
         def shade(origin, dirs, rows):
-            return shade_kernel(np.ascontiguousarray(origin, np.float64),
-                                np.ascontiguousarray(dirs, np.float64), stype, geo, alpha,
-                                lights, d_ref, k, BACKGROUND_RADIANCE, targs, occ, has_occ,
-                                occ_albedo)
+            out = K.shade_kernel(np.ascontiguousarray(origin, np.float64),
+                                 np.ascontiguousarray(dirs, np.float64), stype, geo, alpha,
+                                 lights, d_ref, k, BACKGROUND_RADIANCE, targs, occ, has_occ,
+                                 occ_albedo, *cargs, nch)
+            return out if nch > 1 else out[:, 0]
 
         return shade
+
+
+def wave_table(wave: np.ndarray, patch_mm, *, step_mm: float = 0.25) -> np.ndarray:
+    """(4, N + 3) the drape edge's offsets (``skin_conditions.drape_wave``) tabulated per
+    side along the side (u for the v sides, v for the u sides), from 50 mm before the patch
+    to 50 mm after it: columns (x0, 1 / step, offsets...)."""
+    u0, u1, v0, v1 = patch_mm
+    out = []
+    spans = [(v0, v1), (v0, v1), (u0, u1), (u0, u1)]
+    n = int(np.ceil((max(u1 - u0, v1 - v0) + 100.0) / step_mm)) + 1
+    for side, (a, _) in enumerate(spans):
+        x = a - 50.0 + step_mm * np.arange(n)
+        off = (wave[side, :, 0, None] * np.sin(2 * np.pi * wave[side, :, 1, None] * x
+                                                + wave[side, :, 2, None])).sum(axis=0)
+        out.append(np.concatenate([[a - 50.0, 1.0 / step_mm], off]))
+    return np.ascontiguousarray(out, np.float64)
 
 
 def surface_geometry(surf) -> tuple[int, np.ndarray]:
@@ -421,21 +617,33 @@ def surface_geometry(surf) -> tuple[int, np.ndarray]:
 
 
 def _render_one(args):
+    """(8-bit image, uint8 mask or None) of one camera."""
     scene, camera, rng = args
-    return render(camera, scene.shader(camera), options=scene.options.sensor_options, rng=rng)
+    opts = scene.options.sensor_options
+    if not scene.masks:
+        return render(camera, scene.shader(camera), options=opts, rng=rng), None
+    rad = render_radiance(camera, scene.shader(camera), supersample=opts.supersample)
+    mask = np.zeros(rad.shape[:2], np.uint8)
+    for ch, bit in zip(range(K.CH_HIGHLIGHT, K.N_CHANNELS), MASK_BITS.values()):
+        mask |= np.where(rad[:, :, ch] > 0, np.uint8(bit), np.uint8(0))
+    return sensor(np.ascontiguousarray(rad[:, :, 0]), options=opts, rng=rng), mask
+
 
 
 # -- ground truth -------------------------------------------------------------------------
 
 def _visible(rig: Rig, points, normals, radius_mm, margin_px, *, surface=None,
-             occluder=None, lights=None, d_ref_mm: float = 0.0) -> list[str]:
+             occluder=None, lights=None, d_ref_mm: float = 0.0, drape=None,
+             uv_material=None) -> list[str]:
     """Per point: the cameras that see it ('|'-joined): facing, inside with a margin, and
     (with an ``occluder``) neither hidden by it nor in its shadow at the centre and at 8
     points of its rim (``radius_mm`` along the ``surface``'s tangents), with the same
-    margin (px) from the shaft's and its shadow's edges."""
+    margin (px) from the shaft's and its shadow's edges; (with a ``drape``, the arguments
+    of ``_skin_kernels.drape_kernel`` after the camera centre) nowhere under the drape or
+    behind its raised edge (``uv_material``: the points' material (u, v))."""
     names = [[] for _ in range(len(points))]
     radius_mm = np.broadcast_to(np.asarray(radius_mm, float), (len(points),))
-    if occluder is not None and len(points):
+    if (occluder is not None or drape is not None) and len(points):
         e_u, e_v = surface.tangents_at(points)
         th = np.linspace(0, 2 * np.pi, 8, endpoint=False)
         rim = [points]
@@ -443,6 +651,11 @@ def _visible(rig: Rig, points, normals, radius_mm, margin_px, *, surface=None,
             rim.append(points + radius_mm[:, None] * (np.cos(a) * e_u + np.sin(a) * e_v))
         samples = np.concatenate(rim)  # (9 N, 3), sample j of point i at j * N + i
         snormals = np.tile(normals, (9, 1))
+        if drape is not None:
+            k = drape[3]
+            suv = np.concatenate([uv_material] + [
+                uv_material + radius_mm[:, None] * np.array([np.cos(a) / k, np.sin(a)])
+                for a in th])
     for cam in rig.cameras:
         c = cam.center_world
         to_cam = c - points
@@ -464,6 +677,12 @@ def _visible(rig: Rig, points, normals, radius_mm, margin_px, *, surface=None,
             occ, lit = occlusion(samples, snormals, c, grown, lights, d_ref_mm)
             hidden = (occ | (lit < LIT_MIN)).reshape(9, len(points)).any(axis=0)
             seen &= ~hidden
+        if drape is not None and len(points):
+            stype, geo_d, u_scale, k, cp, wave, raised = drape
+            blocked = K.drape_kernel(samples, np.ascontiguousarray(suv, np.float64),
+                                     np.ascontiguousarray(c, np.float64), stype, geo_d,
+                                     u_scale, k, cp, wave, raised)
+            seen &= ~blocked.reshape(9, len(points)).any(axis=0)
         for i in np.flatnonzero(seen):
             names[i].append(cam.name)
     return ["|".join(x) for x in names]
@@ -477,12 +696,13 @@ def ground_truth(options: SkinPhantomOptions, texture: SkinTexture, rig: Rig, fr
     surf = scene.surface
     k = _stretch(options, surf)
     occ = dict(surface=surf, occluder=scene.occluder, lights=scene.light_rows,
-               d_ref_mm=float(options.distance_mm))
+               d_ref_mm=float(options.distance_mm), drape=scene.drape_args())
     f = texture.features
     fuv = scene.feature_uv_frame()
     fp = surf.point_at(fuv)
     diam = f.diameter_mm * np.sqrt(k)  # stretched around the cylinder
-    vis = _visible(rig, fp, surf.normal_at(fp), 0.5 * diam, options.visible_margin_px, **occ)
+    vis = _visible(rig, fp, surf.normal_at(fp), 0.5 * diam, options.visible_margin_px,
+                   uv_material=f.uv_mm, **occ)
     kinds = f.kind_names
     frows = []
     for i in range(len(f)):
@@ -494,7 +714,7 @@ def ground_truth(options: SkinPhantomOptions, texture: SkinTexture, rig: Rig, fr
     muv = scene.marker_uv_frame()
     mp = surf.point_at(muv)
     mvis = _visible(rig, mp, surf.normal_at(mp), 0.5 * m.diameter_mm, options.visible_margin_px,
-                    **occ)
+                    uv_material=muv / np.array([k, 1.0]), **occ)
     mrows = [(frame, j, float(mp[j, 0]), float(mp[j, 1]), float(mp[j, 2]),
               float(m.diameter_mm[j]), mvis[j], float(muv[j, 0]), float(muv[j, 1]))
              for j in range(len(m))]
@@ -504,12 +724,25 @@ def ground_truth(options: SkinPhantomOptions, texture: SkinTexture, rig: Rig, fr
         duv = marks.uv_mm * np.array([k, 1.0])
         dp = surf.point_at(duv)
         dd = marks.diameter_mm * np.sqrt(k)
-        dvis = _visible(rig, dp, surf.normal_at(dp), 0.5 * dd, options.visible_margin_px, **occ)
+        dvis = _visible(rig, dp, surf.normal_at(dp), 0.5 * dd, options.visible_margin_px,
+                        uv_material=marks.uv_mm, **occ)
         for i in range(len(marks)):
             x = tuple(float(c) for c in dp[i])
             drows.append((frame, KIND_NAMES[marks.kind[i]], i, *x, float(dd[i]),
                           float(marks.contrast[i]), dvis[i], float(duv[i, 0]),
                           float(duv[i, 1]), *x))
+    hairs = scene.extras_or_none.hairs
+    if len(hairs):
+        hp = scene.hair_points()
+        root = hp[:, 0]
+        hvis = _visible(rig, root, surf.normal_at(root), 0.0, options.visible_margin_px,
+                        uv_material=hairs.uvh[:, 0, :2], **occ)
+        contrast = 1.0 - hairs.albedo / texture.skin_albedo
+        for i in range(len(hairs)):
+            duv = hairs.uvh[i, 0, :2] * np.array([k, 1.0])
+            drows.append((frame, "hair", i, *(float(c) for c in root[i]),
+                          float(hairs.length_mm[i]), float(contrast[i]), hvis[i],
+                          float(duv[0]), float(duv[1]), *(float(c) for c in hp[i, -1])))
     return frows, mrows, {"frame": frame, **surf.to_json()}, drows
 
 
@@ -523,6 +756,21 @@ def patch_samples(options: SkinPhantomOptions, surf, *, spacing_mm: float = PATC
     uv = np.stack([uu.ravel() * _stretch(options, surf), vv.ravel()], axis=1)
     p = surf.point_at(uv)
     return p, surf.normal_at(p)
+
+
+def make_lights(options: SkinPhantomOptions) -> list[np.ndarray]:
+    """Per frame, the (L, 5) light rows: the detector light and the conditions' lamps,
+    placed from the reference skin (frame 0, before any patient motion: the lamps are in
+    the room)."""
+    cond = options.conditions
+    if cond.is_ideal:
+        return [np.array([DETECTOR_LIGHT]) for _ in range(options.n_frames)]
+    ref = _breathing_surface_at(options, 0)
+    c = ref.point_at(np.zeros((1, 2)))
+    n = ref.normal_at(c)[0]
+    spine = ref.tangents_at(c)[1][0]
+    return [lamp_rows(cond, k, options.n_frames, centre=c[0], normal=n, spine=spine,
+                      d_ref_mm=float(options.distance_mm)) for k in range(options.n_frames)]
 
 
 def occluder_capsules(options: SkinPhantomOptions, rig: Rig, motion: PatientMotion | None,
@@ -556,10 +804,10 @@ def make_skin_phantom(out_dir: str | Path, *, seed: int,
 
     Writes ``capture/rig.yaml``, ``capture/frames/NNNNNN/camK.png``, ``gt/skin_features.csv``,
     ``gt/fiducials.csv``, ``gt/surface.json``, ``gt/patient_motion.csv``,
-    ``gt/rig_true.yaml`` and ``gt/phantom.json`` (options, seed, summary), with an
-    occluder ``gt/occluder.csv`` and ``gt/occlusion.csv``, and where the skin carries
-    marks that are not features (freckles, ...) ``gt/distractors.csv``.
-    Every file is written atomically.
+    ``gt/lights.csv``, ``gt/rig_true.yaml`` and ``gt/phantom.json`` (options, seed,
+    summary), with an occluder ``gt/occluder.csv`` and ``gt/occlusion.csv``, where the
+    skin carries marks that are not features (freckles, blood, hair) ``gt/distractors.csv``,
+    and with conditions or an occluder ``gt/masks/``. Every file is written atomically.
     """
     options = SkinPhantomOptions() if options is None else options
     if not isinstance(options, SkinPhantomOptions):
@@ -569,21 +817,24 @@ def make_skin_phantom(out_dir: str | Path, *, seed: int,
         raise InputError("output directory exists and is not empty", path=out)
     rng = np.random.default_rng(seed)
     rig = make_rig(options, rng)
+    cond = options.conditions
     texture = SkinTexture.generate(options.patch_mm, n_features=options.n_moles,
                                    n_markers=options.n_markers, rng=rng,
                                    marker_diameter_mm=options.marker_diameter_mm,
-                                   texel_mm=options.texel_mm, model=options.texture)
+                                   texel_mm=options.texel_mm, model=options.texture,
+                                   pad_mm=2.0 + cond.drape_wave_mm)
     noise_rngs = rng.spawn(options.n_frames * len(rig))
     # drawn after everything above, so that the options added since leave the
     # phantoms of the earlier options unchanged
     motion = make_patient_motion(options, rng)
-
-    def lights_of_frame(k):
-        return np.array([DETECTOR_LIGHT])
-
-    capsules = occluder_capsules(options, rig, motion, lights_of_frame)
+    extras = None
+    if not cond.is_ideal:
+        extras, texture = make_extras(options, texture, rng)
+    lights = make_lights(options)
+    capsules = occluder_capsules(options, rig, motion, lambda k: lights[k])
+    masks = extras is not None or capsules is not None
     scenes = [SkinScene(options, texture, fr, motion,
-                        None if capsules is None else capsules[fr], lights_of_frame(fr))
+                        None if capsules is None else capsules[fr], lights[fr], extras, masks)
               for fr in range(options.n_frames)]
 
     cap = out / "capture"
@@ -620,6 +871,9 @@ def make_skin_phantom(out_dir: str | Path, *, seed: int,
                   [(fr, *(float(x) for x in c[:6]), float(2 * c[6]))
                    for fr, c in enumerate(capsules)])
         write_csv(gt / "occlusion.csv", OCCLUSION_HEADER, occl_rows)
+    write_csv(gt / "lights.csv", LIGHTS_HEADER,
+              [(fr, j, *(float(x) for x in row)) for fr, rows in enumerate(lights)
+               for j, row in enumerate(rows)])
 
     t0 = time.perf_counter()
     frame_s = []
@@ -635,8 +889,10 @@ def make_skin_phantom(out_dir: str | Path, *, seed: int,
             jobs = [(sc, cam, noise_rngs[fr * len(rig) + i])
                     for i, cam in enumerate(rig.cameras)]
             images = pool.map(_render_one, jobs) if pool else [_render_one(j) for j in jobs]
-            for cam, img in zip(rig.cameras, images):
+            for cam, (img, mask) in zip(rig.cameras, images):
                 write_image(cap / "frames" / f"{fr:06d}" / f"{cam.name}.png", img)
+                if mask is not None:
+                    write_image(gt / "masks" / f"{fr:06d}" / f"{cam.name}.png", mask)
             frame_s.append(time.perf_counter() - t1)
     finally:
         if pool is not None:
@@ -656,6 +912,11 @@ def make_skin_phantom(out_dir: str | Path, *, seed: int,
     if capsules is not None:
         summary["occluder_diameter_mm"] = float(2 * capsules[0, 6])
         summary["hidden_fraction"] = [r[-1] for r in motion_rows]
+    if extras is not None:
+        summary["n_hairs"] = len(extras.hairs)
+        summary["n_marks"] = {KIND_NAMES[k]: int(np.sum(texture.marks.kind == k))
+                              for k in np.unique(texture.marks.kind)} \
+            if texture.marks is not None else {}
     write_text_json = {"seed": int(seed), "options": options.to_json(), "summary": summary}
     write_json(gt / "phantom.json", json.loads(json.dumps(write_text_json, default=str)))
     return summary

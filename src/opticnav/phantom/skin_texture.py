@@ -31,6 +31,7 @@ All randomness comes from the ``rng`` passed in.
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 
 import numba
@@ -194,6 +195,10 @@ class SkinTexture:
     #: rendered like the features but not features to find: freckles, blood drops
     marks: SkinFeatures | None = None
     model: str = "noise"
+    #: multiplicative stain raster on the skin (iodine), its origin and texel; None: clean
+    stain: np.ndarray | None = None
+    stain_origin_mm: tuple[float, float] = (0.0, 0.0)
+    stain_texel_mm: float = 0.0
 
     # -- construction ------------------------------------------------------------
     @staticmethod
@@ -201,12 +206,12 @@ class SkinTexture:
                  marker_diameter_mm=(8.0, 12.0), texel_mm: float = 0.05,
                  fine_std: float = 0.035, tone_std: float = 0.04,
                  marker_separation_mm: float = 30.0, model: str = "noise",
-                 pores: PoresModel | None = None) -> SkinTexture:
+                 pores: PoresModel | None = None, pad_mm: float = 2.0) -> SkinTexture:
         """Random skin patch with ``n_features`` moles/spots and ``n_markers`` markers.
 
         ``model``: ``'noise'`` (band-limited fine noise of std ``fine_std``) or ``'pores'``
         (``pores``, default ``PoresModel()``: pores, furrows, mottling, freckles; its own
-        tone std replaces ``tone_std``).
+        tone std replaces ``tone_std``). The rasters reach ``pad_mm`` beyond the patch.
         """
         u0, u1, v0, v1 = (float(x) for x in patch_mm)
         if not (u1 > u0 and v1 > v0):
@@ -228,12 +233,12 @@ class SkinTexture:
         features = _place_features((u0, u1, v0, v1), n_features, rng, markers, grow=grow)
         marks = None
         if model == "pores":
-            features = _irregular(features, pores.mole_irregularity, rng, odd=False)
+            features = irregular(features, pores.mole_irregularity, rng, odd=False)
             marks = place_freckles((u0, u1, v0, v1), pores, rng, features, markers)
             tone_std = pores.tone_std
 
         # Fine texture over the patch plus a small border (the drape edge is soft).
-        pad = 2.0
+        pad = float(pad_mm)
         nw = int(np.ceil((u1 - u0 + 2 * pad) / texel_mm)) + 2
         nh = int(np.ceil((v1 - v0 + 2 * pad) / texel_mm)) + 2
         if nw * nh > 120_000_000:
@@ -274,6 +279,23 @@ class SkinTexture:
         """The features followed by the other marks: the kernel's disc list."""
         return SkinFeatures.concat(self.features, self.marks)
 
+    def with_additions(self, *, marks: SkinFeatures | None = None,
+                       stain: tuple[np.ndarray, tuple[float, float], float] | None = None
+                       ) -> SkinTexture:
+        """This texture with more marks (appended to ``marks``) and/or a stain raster
+        (raster, origin (u, v) mm, texel mm); the cell lists rebuilt."""
+        new_marks = SkinFeatures.concat(self.marks, marks) if marks is not None else self.marks
+        all_marks = SkinFeatures.concat(self.features, new_marks)
+        ncv, ncu = self.cell_shape
+        start, items = _build_cells(all_marks, self.cell_origin_mm, self.cell_mm, ncu, ncv)
+        kw = {}
+        if stain is not None:
+            kw = dict(stain=np.ascontiguousarray(stain[0], np.float32),
+                      stain_origin_mm=(float(stain[1][0]), float(stain[1][1])),
+                      stain_texel_mm=float(stain[2]))
+        return dataclasses.replace(self, marks=new_marks, cell_start=start, cell_items=items,
+                                   **kw)
+
     # -- evaluation --------------------------------------------------------------
     def albedo(self, u_mm, v_mm, footprint_mm=None, *, markers: bool = True,
                marker_uv_mm: np.ndarray | None = None) -> np.ndarray:
@@ -302,9 +324,10 @@ class SkinTexture:
             np.ascontiguousarray(footprint_mm, np.float64),
             self.kernel_args(markers=markers, marker_uv_mm=marker_uv_mm))
 
-    def kernel_args(self, *, markers: bool = True, marker_uv_mm: np.ndarray | None = None
-                    ) -> tuple:
-        """The texture as a tuple for the numba function ``albedo_point``."""
+    def kernel_args(self, *, markers: bool = True, marker_uv_mm: np.ndarray | None = None,
+                    no_drape: bool = False) -> tuple:
+        """The texture as a tuple for the numba function ``albedo_point`` (``no_drape``:
+        skin everywhere, for a drape drawn by the caller)."""
         f = self.all_marks
         m_uv = self.markers.uv_mm if marker_uv_mm is None else np.asarray(marker_uv_mm, float)
         m_r = 0.5 * self.markers.diameter_mm
@@ -312,8 +335,12 @@ class SkinTexture:
             m_uv = np.zeros((0, 2))
             m_r = np.zeros(0)
         f64 = np.float64
+        stain = (np.ones((2, 2), np.float32) if self.stain is None
+                 else np.ascontiguousarray(self.stain, np.float32))
+        patch = (np.array([-1e9, 1e9, -1e9, 1e9]) if no_drape
+                 else np.array(self.patch_mm, f64))
         return (
-            np.array(self.patch_mm, f64),
+            patch,
             self.fine, f64(self.fine_origin_mm[0]), f64(self.fine_origin_mm[1]),
             f64(self.texel_mm),
             self.tone, f64(self.tone_origin_mm[0]), f64(self.tone_origin_mm[1]),
@@ -326,6 +353,9 @@ class SkinTexture:
             np.cos(f.angle_rad).astype(f64), np.sin(f.angle_rad).astype(f64),
             np.ascontiguousarray(f.edge_mm, f64), np.ascontiguousarray(f.contrast, f64),
             np.ascontiguousarray(f.core, f64), f.shape_or_zeros,
+            np.ascontiguousarray(f.kind, np.int64), stain,
+            f64(self.stain_origin_mm[0]), f64(self.stain_origin_mm[1]),
+            f64(self.stain_texel_mm if self.stain is not None else 0.0),
             np.ascontiguousarray(m_uv, f64).reshape(-1, 2), np.ascontiguousarray(m_r, f64),
             f64(self.skin_albedo), f64(self.drape_albedo), f64(self.marker_albedo))
 
@@ -446,7 +476,7 @@ def _place_features(patch, n, rng, markers: SkinMarkers, *, grow: float = 1.0
                         contrast[order], core[order], kind[order].astype(np.int64))
 
 
-def _irregular(features: SkinFeatures, amplitude: float, rng, *, odd: bool) -> SkinFeatures:
+def irregular(features: SkinFeatures, amplitude: float, rng, *, odd: bool) -> SkinFeatures:
     """The features with random irregular outlines, harmonics 2 and 4 (and 3 if ``odd``)
     of amplitudes up to ``amplitude`` (their sum at most ``amplitude``)."""
     n = len(features)
@@ -461,6 +491,35 @@ def _irregular(features: SkinFeatures, amplitude: float, rng, *, odd: bool) -> S
                         features.kind, shape)
 
 
+def place_clear(patch, radius_mm, rng, *, obstacles_uv, obstacles_r, clearance_mm: float,
+                centres=None, spread_mm: float = 0.0, tries: int = 200):
+    """Positions for marks of ``radius_mm`` (N,) on the patch, each at least
+    ``clearance_mm`` beyond every obstacle (centres (K, 2), radii (K,)) and clear of the
+    marks placed before it; uniform, or around random ``centres`` (normal, ``spread_mm``).
+    Returns (uv (M, 2), kept indices (M,)): marks with no room after ``tries`` are dropped."""
+    u0, u1, v0, v1 = patch
+    obst_uv = np.asarray(obstacles_uv, float).reshape(-1, 2)
+    obst_r = np.asarray(obstacles_r, float).reshape(-1)
+    uv, keep, placed_r = [], [], []
+    for i, r in enumerate(np.asarray(radius_mm, float)):
+        for _ in range(tries):
+            if centres is None:
+                p = np.array([rng.uniform(u0, u1), rng.uniform(v0, v1)])
+            else:
+                p = centres[rng.integers(len(centres))] + rng.normal(0.0, spread_mm, 2)
+            if not (u0 + r + 1 < p[0] < u1 - r - 1 and v0 + r + 1 < p[1] < v1 - r - 1):
+                continue
+            if len(obst_r) and np.any(np.hypot(*(obst_uv - p).T) < obst_r + r + clearance_mm):
+                continue
+            if uv and np.any(np.hypot(*(np.array(uv) - p).T) < np.array(placed_r) + r + 1.0):
+                continue
+            uv.append(p)
+            keep.append(i)
+            placed_r.append(r)
+            break
+    return np.array(uv, float).reshape(-1, 2), np.array(keep, np.int64)
+
+
 def place_freckles(patch, model: PoresModel, rng, features: SkinFeatures,
                    markers: SkinMarkers, *, clearance_mm: float = 2.5) -> SkinFeatures:
     """Faint irregular freckles (``FRECKLE``) in ``model.freckle_clusters`` clusters, at
@@ -472,23 +531,13 @@ def place_freckles(patch, model: PoresModel, rng, features: SkinFeatures,
     diam = rng.uniform(*model.freckle_diameter_mm, size=n)
     centres = np.stack([rng.uniform(u0, u1, model.freckle_clusters),
                         rng.uniform(v0, v1, model.freckle_clusters)], axis=1)
-    spread = 0.12 * min(u1 - u0, v1 - v0)
-    obst_uv = np.concatenate([features.uv_mm.reshape(-1, 2), markers.uv_mm.reshape(-1, 2)])
-    obst_r = np.concatenate([features.reach_mm, 0.5 * markers.diameter_mm])
-    uv, keep = [], []
-    for i in range(n):
-        for _ in range(200):
-            p = centres[rng.integers(len(centres))] + rng.normal(0.0, spread, 2)
-            r = 0.5 * diam[i] * 1.23 / 0.75 + 0.8  # widest outline, plus the soft edge
-            if not (u0 + r + 1 < p[0] < u1 - r - 1 and v0 + r + 1 < p[1] < v1 - r - 1):
-                continue
-            if np.any(np.hypot(*(obst_uv - p).T) < obst_r + r + clearance_mm):
-                continue
-            if uv and np.min(np.hypot(*(np.array(uv) - p).T)) < r + 0.5 * diam.max() + 1.0:
-                continue
-            uv.append(p)
-            keep.append(i)
-            break
+    uv, keep = place_clear(
+        patch, 0.5 * diam * 1.23 / 0.75 + 0.8, rng,  # widest outline, plus the soft edge
+        obstacles_uv=np.concatenate([features.uv_mm.reshape(-1, 2),
+                                     markers.uv_mm.reshape(-1, 2)]),
+        obstacles_r=np.concatenate([features.reach_mm, 0.5 * markers.diameter_mm]),
+        clearance_mm=clearance_mm, centres=centres,
+        spread_mm=0.12 * min(u1 - u0, v1 - v0))
     m = len(uv)
     if m == 0:
         return SkinFeatures.empty()
@@ -496,11 +545,11 @@ def place_freckles(patch, model: PoresModel, rng, features: SkinFeatures,
     aspect = rng.uniform(1.0, 1.5, m)
     a = 0.5 * d * np.sqrt(aspect)
     b = 0.5 * d / np.sqrt(aspect)
-    f = SkinFeatures(np.array(uv), a, b, rng.uniform(0, np.pi, m),
+    f = SkinFeatures(uv, a, b, rng.uniform(0, np.pi, m),
                      np.minimum(rng.uniform(0.3, 0.8, m), 1.2 * b),
                      rng.uniform(*model.freckle_contrast, size=m), rng.uniform(0.0, 0.2, m),
                      np.full(m, FRECKLE, np.int64))
-    return _irregular(f, 0.25, rng, odd=True)
+    return irregular(f, 0.25, rng, odd=True)
 
 
 def _build_cells(features: SkinFeatures, origin, cell, ncu, ncv):
@@ -560,8 +609,8 @@ def albedo_point(uu, vv, mu, mv, foot, T):
     ``foot`` is the ray's footprint (mm); ``T`` is ``SkinTexture.kernel_args()``.
     """
     (patch, fine, fu0, fv0, texel, tone, tu0, tv0, ttexel, cu0, cv0, cell, ncv, ncu,
-     cstart, citems, fuv, fa, fb, fca, fsa, fedge, fcon, fcore, fshape, muv, mr,
-     skin_albedo, drape_albedo, marker_albedo) = T
+     cstart, citems, fuv, fa, fb, fca, fsa, fedge, fcon, fcore, fshape, fkind, stain, su0,
+     sv0, stexel, muv, mr, skin_albedo, drape_albedo, marker_albedo) = T
     if not (np.isfinite(uu) and np.isfinite(vv)):
         return 0.0
     # skin vs drape: soft 1 mm transition at the patch border
@@ -598,6 +647,8 @@ def albedo_point(uu, vv, mu, mv, foot, T):
                 if cover > 0.0:
                     rc = min(rho, 1.0)
                     skin *= 1.0 - fcon[k] * cover * (1.0 - fcore[k] * rc * rc)
+        if stexel > 0.0:
+            skin *= _bilinear(stain, (uu - su0) / stexel, (vv - sv0) / stexel)
         alb = wskin * skin + (1.0 - wskin) * drape_albedo
     # markers: flat stickers on top, edge box-prefiltered over the footprint
     for m in range(mr.shape[0]):
