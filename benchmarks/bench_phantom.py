@@ -1,11 +1,13 @@
 """Benchmark: render time of one full-size 4-camera skin-phantom frame (and marker accuracy).
 
     .venv/bin/python -m benchmarks.bench_phantom [--scale 1.0] [--workers 1] [--supersample 2]
+        [--conditions ideal|realistic|both] [--texture noise|pores]
 
-Target: one 4 x 2592 x 1920 frame in < 60 s wall on the 2-core machine. As a
-machine-independent figure it also reports the ratio to a baseline rendered side
-by side: the same four cameras through ``render`` with a constant shade (the cost
-of the ray generation and sensor model alone).
+Target: one 4 x 2592 x 1920 frame in < 60 s wall on the 2-core machine, for the ideal and
+the realistic surgery conditions alike. As machine-independent figures it also reports
+the ratio to a baseline rendered side by side: the same four cameras through ``render``
+with a constant shade (the cost of the ray generation and sensor model alone), and the
+realistic frame's time over the ideal one's (rendered one after the other).
 """
 
 from __future__ import annotations
@@ -33,6 +35,7 @@ from opticnav.phantom.skin import (
     measure_bright_disc_px,
     surface_at,
 )
+from opticnav.phantom.skin_conditions import SurgeryConditions
 
 
 def _cpu_s() -> float:
@@ -81,6 +84,32 @@ def baseline_frame_s(opts: SkinPhantomOptions) -> float:
     return time.perf_counter() - t0
 
 
+def _one(a, conditions: str, out: Path) -> dict:
+    opts = SkinPhantomOptions(surface=a.surface, image_scale=a.scale, workers=a.workers,
+                              supersample=a.supersample, texture=a.texture,
+                              conditions=SurgeryConditions.preset(conditions))
+    wall0, cpu0 = time.perf_counter(), _cpu_s()
+    summary = make_skin_phantom(out, seed=a.seed, options=opts)
+    result = {
+        "conditions": conditions, "texture": a.texture,
+        "scale": a.scale, "workers": a.workers, "supersample": a.supersample,
+        "surface": a.surface, "cpus": os.cpu_count(),
+        "image_size": summary["image_size"],
+        "frame_render_wall_s": summary["render_s_per_frame"][0],
+        "total_wall_s": time.perf_counter() - wall0,
+        "total_cpu_s": _cpu_s() - cpu0,
+        "load_average_1min": os.getloadavg()[0],
+        "moles_visible_ge2": summary["moles_visible_ge2"],
+        "n_moles": summary["n_moles"],
+        "markers": marker_figures(out, opts),
+    }
+    if not a.no_baseline:
+        base = baseline_frame_s(opts)
+        result["baseline_constant_shade_frame_s"] = base
+        result["ratio_to_baseline"] = result["frame_render_wall_s"] / base
+    return result
+
+
 def main(argv: list[str] | None = None) -> int:
     """Returns 1 if a full-size frame took 60 s or more (target missed), else 0."""
     ap = argparse.ArgumentParser(description=__doc__)
@@ -88,34 +117,24 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--workers", type=int, default=1)
     ap.add_argument("--supersample", type=int, default=2)
     ap.add_argument("--surface", default="plane", choices=["plane", "cylinder"])
+    ap.add_argument("--texture", default="noise", choices=["noise", "pores"])
+    ap.add_argument("--conditions", default="both", choices=["ideal", "realistic", "both"])
     ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--keep", type=Path, default=None, help="write the phantom here")
+    ap.add_argument("--keep", type=Path, default=None, help="write the phantom(s) here")
     ap.add_argument("--no-baseline", action="store_true")
     a = ap.parse_args([] if argv is None else argv)
-    opts = SkinPhantomOptions(surface=a.surface, image_scale=a.scale, workers=a.workers,
-                              supersample=a.supersample)
+    which = ["ideal", "realistic"] if a.conditions == "both" else [a.conditions]
+    results = []
     with tempfile.TemporaryDirectory() as tmp:
-        out = a.keep if a.keep is not None else Path(tmp) / "skin"
-        wall0, cpu0 = time.perf_counter(), _cpu_s()
-        summary = make_skin_phantom(out, seed=a.seed, options=opts)
-        result = {
-            "scale": a.scale, "workers": a.workers, "supersample": a.supersample,
-            "surface": a.surface, "cpus": os.cpu_count(),
-            "image_size": summary["image_size"],
-            "frame_render_wall_s": summary["render_s_per_frame"][0],
-            "total_wall_s": time.perf_counter() - wall0,
-            "total_cpu_s": _cpu_s() - cpu0,
-            "load_average_1min": os.getloadavg()[0],
-            "moles_visible_ge2": summary["moles_visible_ge2"],
-            "n_moles": summary["n_moles"],
-            "markers": marker_figures(out, opts),
-        }
-    if not a.no_baseline:
-        base = baseline_frame_s(opts)
-        result["baseline_constant_shade_frame_s"] = base
-        result["ratio_to_baseline"] = result["frame_render_wall_s"] / base
-    print(json.dumps(result, indent=2))
-    return int(a.scale == 1.0 and result["frame_render_wall_s"] >= 60.0)
+        for c in which:
+            root = a.keep if a.keep is not None else Path(tmp)
+            results.append(_one(a, c, root / f"skin_{c}"))
+    out = {"runs": results}
+    if len(results) == 2:
+        out["realistic_over_ideal"] = (results[1]["frame_render_wall_s"]
+                                       / results[0]["frame_render_wall_s"])
+    print(json.dumps(out, indent=2))
+    return int(a.scale == 1.0 and any(r["frame_render_wall_s"] >= 60.0 for r in results))
 
 
 if __name__ == "__main__":

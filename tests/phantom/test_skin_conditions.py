@@ -146,7 +146,7 @@ def test_highlight_at_each_cameras_mirror_point(tmp_path_factory):
     assert min(d) > 40.0
 
 
-def test_realistic_highlights_differ_between_cameras(realistic, ideal):
+def test_realistic_highlights_differ_between_cameras(realistic):
     """The glints of the wet film: on different skin in each camera, and brighter than the
     dry skin there (a render of the same skin without the conditions)."""
     root, opts = realistic
@@ -203,13 +203,20 @@ def test_distractors_match_masks_and_images(realistic):
     assert set(f["kind"]) <= {"mole", "spot"}
 
 
-def test_hair_and_blood_only_where_the_masks_say(tmp_path_factory):
+PLAIN = dataclasses.replace(SurgeryConditions(), drape_folds=0.1)  # not ideal: masks
+
+
+@pytest.fixture(scope="module")
+def plain(tmp_path_factory):
+    return _render(tmp_path_factory, "plain", 63, PLAIN)[0]
+
+
+def test_hair_and_blood_only_where_the_masks_say(plain, tmp_path_factory):
     """The same skin rendered with and without hair and blood (each condition has its own
     random stream, so the rest is identical): the images differ only under the masks."""
-    base = dataclasses.replace(SurgeryConditions(), detector_light=1.0, drape_folds=0.1)
-    with_marks = dataclasses.replace(base, hair_per_cm2=1.0, blood_drops_per_cm2=0.05,
+    with_marks = dataclasses.replace(PLAIN, hair_per_cm2=1.0, blood_drops_per_cm2=0.05,
                                      blood_smears=3)
-    a, _ = _render(tmp_path_factory, "plain", 63, base)
+    a = plain
     b, _ = _render(tmp_path_factory, "marks", 63, with_marks)
     rig = load_rig(a / "capture" / "rig.yaml")
     for cam in rig.cameras:
@@ -224,19 +231,30 @@ def test_hair_and_blood_only_where_the_masks_say(tmp_path_factory):
         assert np.median((ia - ib)[m & (_mask(b, 0, cam.name) & MASK_BITS["blood"] > 0)]) > 10
 
 
-def test_iodine_covers_and_darkens(realistic, ideal):
-    root, opts = realistic
-    rig = load_rig(root / "capture" / "rig.yaml")
+def test_iodine_darkens_where_the_mask_says(plain, tmp_path_factory):
+    """With iodine (and nothing else changed): the patch is covered as the preset says,
+    darker by about ``iodine_darkening`` under the mask, and unchanged elsewhere."""
+    cond = dataclasses.replace(PLAIN, iodine_coverage=REALISTIC.iodine_coverage,
+                               iodine_darkening=REALISTIC.iodine_darkening)
+    b, opts = _render(tmp_path_factory, "iodine", 63, cond)
+    rig = load_rig(b / "capture" / "rig.yaml")
     surf = surface_at(opts, 0)
-    cam = rig["cam1"]
-    m = _mask(root, 0, "cam1")
-    ys, xs = np.mgrid[0:cam.height, 0:cam.width]
-    uv = _pixels_on_surface(cam, surf, np.ones_like(m, bool)).reshape(cam.height, cam.width, 2)
     u0, u1, v0, v1 = opts.patch_mm
-    inner = (uv[..., 0] > u0 + 10) & (uv[..., 0] < u1 - 10) & (uv[..., 1] > v0 + 10) \
-        & (uv[..., 1] < v1 - 10)
-    share = (m[inner] & MASK_BITS["iodine"] > 0).mean()
-    assert share == pytest.approx(REALISTIC.iodine_coverage, abs=0.12)
+    for cam in rig.cameras:
+        m = _mask(b, 0, cam.name) & MASK_BITS["iodine"] > 0
+        uv = _pixels_on_surface(cam, surf, np.ones_like(m, bool)).reshape(*m.shape, 2)
+        inner = (uv[..., 0] > u0 + 10) & (uv[..., 0] < u1 - 10) & (uv[..., 1] > v0 + 10) \
+            & (uv[..., 1] < v1 - 10)
+        assert m[inner].mean() == pytest.approx(cond.iodine_coverage, abs=0.12)
+        ia = _image(plain, 0, cam.name).astype(float) - 2.0  # black level
+        ib = _image(b, 0, cam.name).astype(float) - 2.0
+        near = cv2.dilate(m.astype(np.uint8), np.ones((5, 5), np.uint8)) > 0
+        assert np.mean(np.abs(ia - ib)[~near] > 6) < 1e-3
+        core = cv2.erode(m.astype(np.uint8), np.ones((5, 5), np.uint8)) > 0
+        core &= ia > 40  # skin (not a dark mole) for a ratio
+        ratio = ib[core] / ia[core]
+        assert np.median(ratio) == pytest.approx(1 - cond.iodine_darkening, abs=0.06)
+        assert np.mean(ratio < 0.97) > 0.95
 
 
 def test_drape_hides_what_visible_leaves_out(ideal, tmp_path_factory):
@@ -322,7 +340,7 @@ def test_lamps_move_and_dim_as_lights_csv_says(realistic):
 def test_cli_conditions(tmp_path):
     out = tmp_path / "ph"
     assert main(["phantom", "skin", str(out), "--seed", "5", "--conditions", "realistic",
-                 "--texture", "pores", "--set", "image_scale=0.05", "--set", "supersample=1",
+                 "--set", "image_scale=0.05", "--set", "supersample=1",
                  "--set", "conditions.hair_per_cm2=0.2"]) == 0
     ph = json.loads((out / "gt" / "phantom.json").read_text())
     assert ph["options"]["conditions"]["hair_per_cm2"] == 0.2

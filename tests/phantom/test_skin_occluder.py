@@ -84,22 +84,35 @@ def clear(tmp_path_factory):
     return root
 
 
-def _occluded(tmp_path_factory, occluder: OccluderOptions, name: str):
-    opts = SkinPhantomOptions(**BASE, occluder=occluder)
-    root = tmp_path_factory.mktemp("occ") / name
-    make_skin_phantom(root, seed=41, options=opts)
-    return root, opts
+TARGETS = {None: OccluderOptions(),  # the default shaft, swept over two frames
+           0.3: OccluderOptions(hidden_fraction=0.3, sweep_mm=(-20.0, 20.0)),
+           0.85: OccluderOptions(hidden_fraction=0.85, sweep_mm=(0.0, 0.0))}
+
+
+@pytest.fixture(scope="module")
+def occluded(tmp_path_factory):
+    """{target: (root, options)}, rendered once; the targets' phantoms have one frame (the
+    clear phantom's frame 0 is the same scene: static, same noise streams)."""
+    cache = {}
+
+    def get(target):
+        if target not in cache:
+            opts = SkinPhantomOptions(**{**BASE, "n_frames": 2 if target is None else 1},
+                                      occluder=TARGETS[target])
+            root = tmp_path_factory.mktemp("occ") / f"occ_{target}"
+            make_skin_phantom(root, seed=41, options=opts)
+            cache[target] = root, opts
+        return cache[target]
+
+    return get
 
 
 @pytest.mark.parametrize("target", [None, 0.3, 0.85])
-def test_hidden_fraction_matches_images(target, clear, tmp_path_factory):
-    occ = (OccluderOptions() if target is None else
-           OccluderOptions(hidden_fraction=target,
-                           sweep_mm=(-20.0, 20.0) if target < 0.5 else (0.0, 0.0)))
-    root, opts = _occluded(tmp_path_factory, occ, f"occ_{target}")
+def test_hidden_fraction_matches_images(target, clear, occluded):
+    root, opts = occluded(target)
     written = _written(root)
     measured = measured_fractions(clear, root, opts)
-    assert set(written) == set(measured) and len(written) == 2 * 4
+    assert set(written) == set(measured) and len(written) == opts.n_frames * 4
     for key, w in written.items():
         m = measured[key]
         assert abs(m[2] - w[2]) < 0.015, (key, m, w)  # hidden
@@ -111,7 +124,7 @@ def test_hidden_fraction_matches_images(target, clear, tmp_path_factory):
     motion = read_table(root / "gt" / "patient_motion.csv", required=("hidden_fraction",),
                         numeric=("frame", "hidden_fraction"))
     per_frame = [np.mean([written[(fr, c)][2] for c in ("cam1", "cam2", "cam3", "cam4")])
-                 for fr in range(2)]
+                 for fr in range(opts.n_frames)]
     assert np.allclose(motion["hidden_fraction"], per_frame)
     summary = json.loads((root / "gt" / "phantom.json").read_text())["summary"]
     if target is not None:
@@ -125,8 +138,8 @@ def test_hidden_fraction_matches_images(target, clear, tmp_path_factory):
     assert header == list(OCCLUDER_HEADER)
 
 
-def test_visible_column_leaves_out_hidden_features(clear, tmp_path_factory):
-    root, opts = _occluded(tmp_path_factory, OccluderOptions(hidden_fraction=0.3), "occ_vis")
+def test_visible_column_leaves_out_hidden_features(clear, occluded):
+    root, opts = occluded(0.3)
     rig = load_rig(root / "capture" / "rig.yaml")
     cols = ("frame", "x_mm", "y_mm", "z_mm", "diameter_mm")
     a = read_table(clear / "gt" / "skin_features.csv", required=cols + ("visible",),

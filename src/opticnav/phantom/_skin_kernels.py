@@ -380,7 +380,6 @@ def _shade_ray(out, ox, oy, oz, dx, dy, dz, stype, geo, alpha, lights, d_ref, k_
     raised = cp[CP_RAISED] > 0.0
     n_hair = int(cp[CP_NHAIR])
     masks = out.shape[0] > 1
-    simple = not (wet or masks)
     muv, mr, stain, su0, sv0, stexel = T[30], T[31], T[26], T[27], T[28], T[29]
     t, u, v, nx, ny, nz = surface_hit(stype, geo, ox, oy, oz, dx, dy, dz)
     drape = 0  # 1: the drape's top, 2: its cut edge
@@ -412,57 +411,41 @@ def _shade_ray(out, ox, oy, oz, dx, dy, dz, stype, geo, alpha, lights, d_ref, k_
     cos_view = abs(dx * nx + dy * ny + dz * nz)
     foot = t * alpha / np.sqrt(max(cos_view, 0.05))
     mu = u / k_stretch
-    if simple:
-        irr = irradiance(px, py, pz, nx, ny, nz, lights, d_ref, occ, has_occ) + ambient
-        if drape == 0:
-            rad = albedo_point(mu, v, u, v, foot, T) * irr
-        elif drape == 1:
-            rad = irr * cp[CP_DRAPE_ALB] * _bilinear(
-                folds, (mu - cp[CP_FOLD_U0]) / cp[CP_FOLD_TEXEL],
-                (v - cp[CP_FOLD_V0]) / cp[CP_FOLD_TEXEL])
-            p = cp[CP_WEAVE_MM]
-            att = np.exp(-(np.pi * foot / p) ** 2)
-            rad *= 1.0 + cp[CP_WEAVE] * att * np.sin(2 * np.pi * mu / p) * np.sin(
-                2 * np.pi * v / p)
-        else:
-            rad = irr * cp[CP_DRAPE_ALB] * DRAPE_WALL_SHADE
-        if n_hair > 0 and drape == 0:
-            cov, th, h = hair_cover(ox, oy, oz, dx, dy, dz, t, mu, v, alpha, cp, hpts, hw,
-                                    hstart, hitems)
-            if cov > 0.0:
-                hx, hy, hz = ox + th * dx, oy + th * dy, oz + th * dz
-                hirr = irradiance(hx, hy, hz, nx, ny, nz, lights, d_ref, occ, has_occ)
-                rad = cov * halb[h] * (hirr + ambient) + (1.0 - cov) * rad
-        out[0] = rad
-        return
-    # wet film and/or masks: the full shading
+    # the wet film: shading normal tilted by its micro-relief; markers stay matte
+    rough = 0.0
     sx, sy, sz = nx, ny, nz
-    if wet and drape == 0:
+    if wet and drape == 0 and not _marker_cover(u, v, muv, mr):
+        rough = cp[CP_ROUGH]
         eux, euy, euz, evx, evy, evz = _tangents(stype, geo, nx, ny, nz)
-        gu = _bilinear(bump_u, (mu - cp[CP_BUMP_U0]) / cp[CP_BUMP_TEXEL],
-                       (v - cp[CP_BUMP_V0]) / cp[CP_BUMP_TEXEL])
-        gv = _bilinear(bump_v, (mu - cp[CP_BUMP_U0]) / cp[CP_BUMP_TEXEL],
-                       (v - cp[CP_BUMP_V0]) / cp[CP_BUMP_TEXEL])
+        bu = (mu - cp[CP_BUMP_U0]) / cp[CP_BUMP_TEXEL]
+        bv = (v - cp[CP_BUMP_V0]) / cp[CP_BUMP_TEXEL]
+        gu = _bilinear(bump_u, bu, bv)
+        gv = _bilinear(bump_v, bu, bv)
         sx, sy, sz = nx - gu * eux - gv * evx, ny - gu * euy - gv * evy, nz - gu * euz \
             - gv * evz
         sn = np.sqrt(sx * sx + sy * sy + sz * sz)
         sx, sy, sz = sx / sn, sy / sn, sz / sn
-    rough = cp[CP_ROUGH] if (wet and drape == 0 and not _marker_cover(u, v, muv, mr)) \
-        else 0.0
-    irr, spec, free = light_terms(px, py, pz, nx, ny, nz, sx, sy, sz, -dx, -dy, -dz,
-                                  lights, d_ref, occ, has_occ, cp[CP_F0], rough)
-    if drape == 1:
+    if rough > 0.0:
+        irr, spec, free = light_terms(px, py, pz, nx, ny, nz, sx, sy, sz, -dx, -dy, -dz,
+                                      lights, d_ref, occ, has_occ, cp[CP_F0], rough)
+    else:
+        irr = irradiance(px, py, pz, nx, ny, nz, lights, d_ref, occ, has_occ)
+        spec = 0.0
+        free = irradiance(px, py, pz, nx, ny, nz, lights, d_ref, occ, False) \
+            if (masks and has_occ) else irr
+    lit = irr + ambient
+    if drape == 1:  # the drape's top: folded, woven cloth
         p = cp[CP_WEAVE_MM]
-        att = np.exp(-(np.pi * foot / p) ** 2)
-        rad = (irr + ambient) * cp[CP_DRAPE_ALB] * _bilinear(
+        att = np.exp(-(np.pi * foot / p) ** 2)  # the weave prefiltered over the footprint
+        rad = lit * cp[CP_DRAPE_ALB] * _bilinear(
             folds, (mu - cp[CP_FOLD_U0]) / cp[CP_FOLD_TEXEL],
             (v - cp[CP_FOLD_V0]) / cp[CP_FOLD_TEXEL]) * (
             1.0 + cp[CP_WEAVE] * att * np.sin(2 * np.pi * mu / p) * np.sin(2 * np.pi * v / p))
-    elif drape == 2:
-        rad = (irr + ambient) * cp[CP_DRAPE_ALB] * DRAPE_WALL_SHADE
+    elif drape == 2:  # its cut edge
+        rad = lit * cp[CP_DRAPE_ALB] * DRAPE_WALL_SHADE
     else:
         film = 1.0 - cp[CP_F0] if rough > 0.0 else 1.0  # what the film reflects away
-        rad = albedo_point(mu, v, u, v, foot, T) * (irr + ambient) * film + spec
+        rad = albedo_point(mu, v, u, v, foot, T) * lit * film + spec
     cov = 0.0
     if n_hair > 0 and drape == 0:
         cov, th, h = hair_cover(ox, oy, oz, dx, dy, dz, t, mu, v, alpha, cp, hpts, hw,

@@ -45,13 +45,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from opticnav.phantom._options import integer, number, pair
 from opticnav.phantom.skin_texture import BLOOD, SkinFeatures, SkinMarkers, irregular, place_clear
 
 PRESETS = ("ideal", "realistic")
-
-
-def _finite(x) -> bool:
-    return isinstance(x, int | float) and not isinstance(x, bool) and math.isfinite(x)
 
 
 @dataclass(frozen=True)
@@ -97,70 +94,54 @@ class SurgeryConditions:
     drape_folds: float = 0.0
 
     def __post_init__(self):
+        own = "SurgeryConditions"
+
         def bad(name, why):
-            raise ValueError(f"SurgeryConditions.{name}: {why}")
+            raise ValueError(f"{own}.{name}: {why}")
 
-        def number(name, lo, hi):
-            v = getattr(self, name)
-            if not _finite(v) or not lo <= v <= hi:
-                bad(name, f"a number in [{lo}, {hi}], got {v!r}")
+        def num(name, lo, hi):
+            object.__setattr__(self, name, number(own, name, getattr(self, name), lo, hi))
 
-        def pair(name, lo, hi):
-            p = getattr(self, name)
-            try:
-                p = tuple(float(x) for x in p)
-            except (TypeError, ValueError):
-                bad(name, f"(min, max), got {p!r}")
-            if len(p) != 2 or not all(math.isfinite(x) for x in p) or \
-                    not lo <= p[0] <= p[1] <= hi:
-                bad(name, f"(min, max) with {lo} <= min <= max <= {hi}, got {p!r}")
-            object.__setattr__(self, name, p)
+        def rng(name, lo, hi):
+            object.__setattr__(self, name, pair(own, name, getattr(self, name), lo, hi))
 
         if not isinstance(self.wet, bool):
             bad("wet", f"True or False, got {self.wet!r}")
-        number("film_f0", 0.0, 0.2)
-        number("film_roughness", 0.002, 0.5)
-        number("bump_slope_deg", 0.0, 20.0)
-        number("detector_light", 0.0, 2.0)
-        number("ambient", 0.0, 1.0)
+        for name, lo, hi in (("film_f0", 0.0, 0.2), ("film_roughness", 0.002, 0.5),
+                             ("bump_slope_deg", 0.0, 20.0), ("detector_light", 0.0, 2.0),
+                             ("ambient", 0.0, 1.0), ("lamp_distance_mm", 300.0, 3000.0),
+                             ("lamp_irradiance", 0.0, 5.0), ("lamp_ring_radius_mm", 0.0, 500.0),
+                             ("lamp_module_radius_mm", 0.0, 300.0), ("lamp_dimming", 0.0, 1.0),
+                             ("hair_per_cm2", 0.0, 20.0), ("iodine_coverage", 0.0, 1.0),
+                             ("iodine_darkening", 0.0, 0.9), ("blood_drops_per_cm2", 0.0, 2.0),
+                             ("mark_clearance_mm", 0.0, 10.0), ("drape_raised_mm", 0.0, 20.0),
+                             ("drape_wave_mm", 0.0, 15.0), ("drape_weave", 0.0, 0.5),
+                             ("drape_weave_mm", 0.2, 5.0), ("drape_folds", 0.0, 0.8)):
+            num(name, lo, hi)
+        for name, lo, hi in (("hair_length_mm", 0.5, 60.0), ("hair_width_mm", 0.005, 0.3),
+                             ("hair_albedo", 0.0, 1.0), ("hair_lift_mm", 0.0, 5.0),
+                             ("blood_drop_diameter_mm", 0.2, 10.0),
+                             ("blood_drop_contrast", 0.0, 0.95)):
+            rng(name, lo, hi)
+        integer(own, "lamp_modules", self.lamp_modules, 1, 12)
+        integer(own, "blood_smears", self.blood_smears, 0, 50)
         try:
-            dirs = tuple((float(a), float(b)) for a, b in self.lamp_directions_deg)
-        except (TypeError, ValueError):
-            bad("lamp_directions_deg", f"((polar, azimuth), ...), got {self.lamp_directions_deg!r}")
-        if any(not 0.0 <= a <= 80.0 or not math.isfinite(b) for a, b in dirs):
+            dirs = tuple(pair(own, "lamp_directions_deg", d, -360.0, 360.0, ordered=False)
+                         for d in self.lamp_directions_deg)
+        except TypeError:
+            bad("lamp_directions_deg", f"((polar, azimuth), ...), got "
+                f"{self.lamp_directions_deg!r}")
+        if any(not 0.0 <= polar <= 80.0 for polar, _ in dirs):
             bad("lamp_directions_deg", "polar angles in [0, 80] degrees")
         object.__setattr__(self, "lamp_directions_deg", dirs)
-        number("lamp_distance_mm", 300.0, 3000.0)
-        number("lamp_irradiance", 0.0, 5.0)
-        if int(self.lamp_modules) != self.lamp_modules or not 1 <= self.lamp_modules <= 12:
-            bad("lamp_modules", "integer in [1, 12]")
-        number("lamp_ring_radius_mm", 0.0, 500.0)
-        number("lamp_module_radius_mm", 0.0, 300.0)
-        drift = tuple(self.lamp_drift_mm)
-        if len(drift) != 3 or not all(_finite(x) and abs(x) <= 1000 for x in drift):
-            bad("lamp_drift_mm", f"(dx, dy, dz) each within +-1000, got {self.lamp_drift_mm!r}")
-        object.__setattr__(self, "lamp_drift_mm", tuple(float(x) for x in drift))
-        number("lamp_dimming", 0.0, 1.0)
-        if (any(drift) and len(dirs) < 1) or (self.lamp_dimming > 0 and len(dirs) < 2):
+        drift = tuple(self.lamp_drift_mm) if isinstance(self.lamp_drift_mm, tuple | list) else ()
+        if len(drift) != 3:
+            bad("lamp_drift_mm", f"(dx, dy, dz), got {self.lamp_drift_mm!r}")
+        object.__setattr__(self, "lamp_drift_mm", tuple(
+            number(own, "lamp_drift_mm", x, -1000.0, 1000.0) for x in drift))
+        if (any(self.lamp_drift_mm) and len(dirs) < 1) or (self.lamp_dimming > 0
+                                                          and len(dirs) < 2):
             bad("lamp_drift_mm/lamp_dimming", "lamp 0 moves and lamp 1 dims: add the lamps")
-        number("hair_per_cm2", 0.0, 20.0)
-        pair("hair_length_mm", 0.5, 60.0)
-        pair("hair_width_mm", 0.005, 0.3)
-        pair("hair_albedo", 0.0, 1.0)
-        pair("hair_lift_mm", 0.0, 5.0)
-        number("iodine_coverage", 0.0, 1.0)
-        number("iodine_darkening", 0.0, 0.9)
-        number("blood_drops_per_cm2", 0.0, 2.0)
-        pair("blood_drop_diameter_mm", 0.2, 10.0)
-        pair("blood_drop_contrast", 0.0, 0.95)
-        if int(self.blood_smears) != self.blood_smears or not 0 <= self.blood_smears <= 50:
-            bad("blood_smears", "integer in [0, 50]")
-        number("mark_clearance_mm", 0.0, 10.0)
-        number("drape_raised_mm", 0.0, 20.0)
-        number("drape_wave_mm", 0.0, 15.0)
-        number("drape_weave", 0.0, 0.5)
-        number("drape_weave_mm", 0.2, 5.0)
-        number("drape_folds", 0.0, 0.8)
 
     # -- presets ----------------------------------------------------------------------
     @staticmethod

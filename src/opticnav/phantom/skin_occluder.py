@@ -36,6 +36,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from opticnav.phantom._options import number, pair
 from opticnav.phantom._skin_kernels import occlusion_kernel
 
 #: a point whose irradiance the shaft lowers below this share of its unshadowed value is
@@ -56,31 +57,17 @@ class OccluderOptions:
     hidden_fraction: float | None = None  # target: solve diameter_mm for it
 
     def __post_init__(self):
-        def bad(name, why):
-            raise ValueError(f"OccluderOptions.{name}: {why}")
-
-        def finite(x):
-            return isinstance(x, int | float) and not isinstance(x, bool) and math.isfinite(x)
-
-        if not finite(self.diameter_mm) or not 1.0 <= self.diameter_mm <= 300.0:
-            bad("diameter_mm", f"in [1, 300], got {self.diameter_mm!r}")
-        h = tuple(self.height_mm)
-        if len(h) != 2 or not all(finite(x) and 20.0 <= x <= 400.0 for x in h):
-            bad("height_mm", f"(end a, end b) each in [20, 400], got {self.height_mm!r}")
-        sw = tuple(self.sweep_mm)
-        if len(sw) != 2 or not all(finite(x) and abs(x) <= 300.0 for x in sw):
-            bad("sweep_mm", f"(first, last) each in [-300, 300], got {self.sweep_mm!r}")
-        if not finite(self.angle_deg) or not -90.0 <= self.angle_deg <= 90.0:
-            bad("angle_deg", f"in [-90, 90], got {self.angle_deg!r}")
-        if not finite(self.length_mm) or not 50.0 <= self.length_mm <= 1000.0:
-            bad("length_mm", f"in [50, 1000], got {self.length_mm!r}")
-        if not finite(self.albedo) or not 0.0 <= self.albedo <= 1.0:
-            bad("albedo", f"in [0, 1], got {self.albedo!r}")
+        own = "OccluderOptions"
+        for name, lo, hi in (("diameter_mm", 1.0, 300.0), ("angle_deg", -90.0, 90.0),
+                             ("length_mm", 50.0, 1000.0), ("albedo", 0.0, 1.0)):
+            object.__setattr__(self, name, number(own, name, getattr(self, name), lo, hi))
+        object.__setattr__(self, "height_mm", pair(own, "height_mm", self.height_mm, 20.0,
+                                                   400.0, ordered=False))
+        object.__setattr__(self, "sweep_mm", pair(own, "sweep_mm", self.sweep_mm, -300.0,
+                                                  300.0, ordered=False))
         f = self.hidden_fraction
-        if f is not None and (not finite(f) or not 0.0 < f < 1.0):
-            bad("hidden_fraction", f"None or in (0, 1), got {f!r}")
-        object.__setattr__(self, "height_mm", (float(h[0]), float(h[1])))
-        object.__setattr__(self, "sweep_mm", (float(sw[0]), float(sw[1])))
+        if f is not None and (number(own, "hidden_fraction", f, 0.0, 1.0) in (0.0, 1.0)):
+            raise ValueError(f"{own}.hidden_fraction: None or in (0, 1), got {f!r}")
 
 
 def reference_frame_of(surface) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:

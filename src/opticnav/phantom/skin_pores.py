@@ -37,6 +37,8 @@ from dataclasses import dataclass
 import numba
 import numpy as np
 
+from opticnav.phantom._options import integer, number, pair
+
 
 @dataclass(frozen=True)
 class PoresModel:
@@ -59,36 +61,17 @@ class PoresModel:
     mole_irregularity: float = 0.12
 
     def __post_init__(self):
-        def bad(name, why):
-            raise ValueError(f"PoresModel.{name}: {why}")
-
-        def rng_pair(name, lo, hi):
-            p = tuple(getattr(self, name))
-            if len(p) != 2 or not lo <= p[0] <= p[1] <= hi:
-                bad(name, f"(min, max) with {lo} <= min <= max <= {hi}, got {p!r}")
-            object.__setattr__(self, name, (float(p[0]), float(p[1])))
-
-        for name, lo, hi in (("pore_spacing_mm", 0.2, 3.0), ("furrow_spacing_mm", 0.2, 5.0)):
-            if not lo <= getattr(self, name) <= hi:
-                bad(name, f"in [{lo}, {hi}]")
-        for name in ("pore_jitter", "pore_probability"):
-            if not 0.0 <= getattr(self, name) <= 1.0:
-                bad(name, "in [0, 1]")
-        rng_pair("pore_radius_mm", 0.01, 0.3)
-        rng_pair("pore_contrast", 0.0, 0.8)
-        rng_pair("freckle_diameter_mm", 0.5, 8.0)
-        rng_pair("freckle_contrast", 0.0, 0.5)
-        if not 0.005 <= self.furrow_width_mm <= 0.2:
-            bad("furrow_width_mm", "in [0.005, 0.2]")
-        for name in ("furrow_contrast", "mottle_std", "tone_std"):
-            if not 0.0 <= getattr(self, name) <= 0.3:
-                bad(name, "in [0, 0.3]")
-        if not 0.0 <= self.freckles_per_cm2 <= 5.0:
-            bad("freckles_per_cm2", "in [0, 5]")
-        if int(self.freckle_clusters) != self.freckle_clusters or self.freckle_clusters < 1:
-            bad("freckle_clusters", "integer >= 1")
-        if not 0.0 <= self.mole_irregularity <= 0.25:
-            bad("mole_irregularity", "in [0, 0.25]")
+        own = "PoresModel"
+        for name, lo, hi in (("pore_spacing_mm", 0.2, 3.0), ("furrow_spacing_mm", 0.2, 5.0),
+                             ("pore_jitter", 0.0, 1.0), ("pore_probability", 0.0, 1.0),
+                             ("furrow_width_mm", 0.005, 0.2), ("furrow_contrast", 0.0, 0.3),
+                             ("mottle_std", 0.0, 0.3), ("tone_std", 0.0, 0.3),
+                             ("freckles_per_cm2", 0.0, 5.0), ("mole_irregularity", 0.0, 0.25)):
+            object.__setattr__(self, name, number(own, name, getattr(self, name), lo, hi))
+        for name, lo, hi in (("pore_radius_mm", 0.01, 0.3), ("pore_contrast", 0.0, 0.8),
+                             ("freckle_diameter_mm", 0.5, 8.0), ("freckle_contrast", 0.0, 0.5)):
+            object.__setattr__(self, name, pair(own, name, getattr(self, name), lo, hi))
+        integer(own, "freckle_clusters", self.freckle_clusters, 1, 100)
 
 
 def _jittered_sites(u0, v0, nu, nv, cell, jitter, probability, rng):
