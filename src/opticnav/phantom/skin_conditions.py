@@ -8,8 +8,8 @@ sensor model, and moves with the patient where it is on the patient:
 * **Wet skin, specular highlights.** Disinfectant leaves a liquid film: a specular lobe
   (GGX microfacets of roughness ``film_roughness``, Schlick Fresnel with ``film_f0`` =
   0.02 for water/alcohol) on shading normals tilted by the film's micro-relief (a random
-  slope field of RMS ``bump_slope_deg`` at 1-6 mm wavelengths, a few hundredths of a mm
-  high, so the surface stays the ground truth's). Each light's lobe is widened by its
+  slope field of RMS ``bump_slope_deg`` at 3-15 mm wavelengths, under 0.1 mm high, so
+  the surface stays the ground truth's). Each light's lobe is widened by its
   angular size (Karis' representative-point normalization), so an extended lamp gives a
   mirror reflection of its own radiance times the Fresnel factor. Each camera sees the
   highlights where the normal bisects its own view and the light: elsewhere than the
@@ -151,7 +151,7 @@ class SurgeryConditions:
             return SurgeryConditions()
         if name == "realistic":
             return SurgeryConditions(
-                wet=True, film_f0=0.02, film_roughness=0.012, bump_slope_deg=4.0,
+                wet=True, film_f0=0.02, film_roughness=0.02, bump_slope_deg=2.0,
                 detector_light=0.55, ambient=0.05,
                 lamp_directions_deg=((35.0, 80.0), (40.0, 250.0)), lamp_distance_mm=1200.0,
                 lamp_irradiance=0.3, lamp_modules=5, lamp_ring_radius_mm=150.0,
@@ -368,8 +368,8 @@ def bump_rasters(conditions: SurgeryConditions, patch_mm, rng, *, band_limited_n
     w = int(np.ceil((u1 - u0 + 2 * pad) / texel_mm)) + 2
     h = int(np.ceil((v1 - v0 + 2 * pad) / texel_mm)) + 2
 
-    def relief(f):  # wavelengths 1-6 mm
-        return np.exp(-0.5 * (np.log(np.maximum(f, 1e-6) / 0.4) / 0.55) ** 2)
+    def relief(f):  # wavelengths 3-15 mm
+        return np.exp(-0.5 * (np.log(np.maximum(f, 1e-6) / 0.15) / 0.55) ** 2)
 
     height = band_limited_noise((h, w), texel_mm, rng, relief).astype(np.float64)
     gv, gu = np.gradient(height, texel_mm)
