@@ -22,7 +22,7 @@ from opticnav.phantom.skin_texture import BLOOD, albedo_point
 INF = np.inf
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, inline="always")
 def surface_hit(stype, geo, ox, oy, oz, dx, dy, dz):
     """(t, u, v, nx, ny, nz): nearest hit of the ray on the plane (stype 0) or the outer
     cylinder (stype 1); t is NaN where it misses. ``geo`` as ``SkinScene.geometry``."""
@@ -165,7 +165,7 @@ def light_blocked(px, py, pz, lx, ly, lz, lradius, occ):
     return max(hi - lo, 0.0) / (2.0 * w)
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, inline="always")
 def irradiance(px, py, pz, nx, ny, nz, lights, d_ref, occ, has_occ):
     """Irradiance at p (normal n) from every light, less what the occluder hides."""
     total = 0.0
@@ -358,117 +358,121 @@ def shade_kernel(origin, dirs, stype, geo, alpha, lights, d_ref, k_stretch, back
                  occ, has_occ, occ_albedo, cp, geo_d, wave, bump_u, bump_v, folds, hpts, hw,
                  halb, hstart, hitems, nch):
     """(M, nch) float32: radiance of the rays (origin (3,), unit dirs (M, 3)) and, with
-    nch = N_CHANNELS, the flags of ``CH_*`` (1 where the ray meets them)."""
+    nch = N_CHANNELS, the flags of ``CH_*`` (1 where the ray meets them). Parallel over
+    chunks of rays, each shaded by the serial ``_shade_rays``."""
     n = dirs.shape[0]
     out = np.zeros((n, nch), np.float32)
-    for i in numba.prange(n):
-        _shade_ray(out[i], origin[0], origin[1], origin[2], dirs[i, 0], dirs[i, 1],
-                   dirs[i, 2], stype, geo, alpha, lights, d_ref, k_stretch, background, T,
-                   occ, has_occ, occ_albedo, cp, geo_d, wave, bump_u, bump_v, folds, hpts, hw,
-                   halb, hstart, hitems)
+    chunk = 1024
+    for c in numba.prange((n + chunk - 1) // chunk):
+        _shade_rays(out, origin, dirs, c * chunk, min(n, (c + 1) * chunk), stype, geo, alpha,
+                    lights, d_ref, k_stretch, background, T, occ, has_occ, occ_albedo, cp,
+                    geo_d, wave, bump_u, bump_v, folds, hpts, hw, halb, hstart, hitems)
     return out
 
 
 @numba.njit(cache=True, fastmath=False)
-def _shade_ray(out, ox, oy, oz, dx, dy, dz, stype, geo, alpha, lights, d_ref, k_stretch,
-               background, T, occ, has_occ, occ_albedo, cp, geo_d, wave, bump_u, bump_v, folds,
-               hpts, hw, halb, hstart, hitems):
-    """One ray of ``shade_kernel``: fills ``out`` (nch,)."""
+def _shade_rays(out, origin, dirs, i0, i1, stype, geo, alpha, lights, d_ref, k_stretch,
+                background, T, occ, has_occ, occ_albedo, cp, geo_d, wave, bump_u, bump_v,
+                folds, hpts, hw, halb, hstart, hitems):
+    """Rays i0..i1 of ``shade_kernel``: fills their rows of ``out``."""
+    ox, oy, oz = origin[0], origin[1], origin[2]
     wet = cp[CP_WET] > 0.0
     ambient = cp[CP_AMBIENT]
     drape_model = cp[CP_DRAPE] > 0.0
     raised = cp[CP_RAISED] > 0.0
     n_hair = int(cp[CP_NHAIR])
-    masks = out.shape[0] > 1
+    masks = out.shape[1] > 1
     muv, mr, stain, su0, sv0, stexel = T[30], T[31], T[26], T[27], T[28], T[29]
-    t, u, v, nx, ny, nz = surface_hit(stype, geo, ox, oy, oz, dx, dy, dz)
-    drape = 0  # 1: the drape's top, 2: its cut edge
-    if drape_model:
-        if raised:
-            t2, u2, v2, nx2, ny2, nz2 = surface_hit(stype, geo_d, ox, oy, oz, dx, dy, dz)
-            u2 *= cp[CP_USCALE]
-            if t2 > 0 and not inside_opening(u2 / k_stretch, v2, cp, wave):
-                drape = 1
-                t, u, v, nx, ny, nz = t2, u2, v2, nx2, ny2, nz2
+    for i in range(i0, i1):
+        dx, dy, dz = dirs[i, 0], dirs[i, 1], dirs[i, 2]
+        t, u, v, nx, ny, nz = surface_hit(stype, geo, ox, oy, oz, dx, dy, dz)
+        drape = 0  # 1: the drape's top, 2: its cut edge
+        if drape_model:
+            if raised:
+                t2, u2, v2, nx2, ny2, nz2 = surface_hit(stype, geo_d, ox, oy, oz, dx, dy, dz)
+                u2 *= cp[CP_USCALE]
+                if t2 > 0 and not inside_opening(u2 / k_stretch, v2, cp, wave):
+                    drape = 1
+                    t, u, v, nx, ny, nz = t2, u2, v2, nx2, ny2, nz2
+                elif t > 0 and not inside_opening(u / k_stretch, v, cp, wave):
+                    drape = 2
             elif t > 0 and not inside_opening(u / k_stretch, v, cp, wave):
-                drape = 2
-        elif t > 0 and not inside_opening(u / k_stretch, v, cp, wave):
-            drape = 1
-    if has_occ:
-        to = capsule_hit(ox, oy, oz, dx, dy, dz, occ)
-        if to < INF and (not t > 0 or to < t):
-            px, py, pz = ox + to * dx, oy + to * dy, oz + to * dz
-            cx, cy, cz = capsule_normal(px, py, pz, occ)
-            out[0] = occ_albedo * (irradiance(px, py, pz, cx, cy, cz, lights, d_ref,
-                                                 occ, False) + ambient)
-            if masks:
-                out[CH_OCCLUDER] = 1.0
-            return
-    if not t > 0:
-        out[0] = background
-        return
-    px, py, pz = ox + t * dx, oy + t * dy, oz + t * dz
-    cos_view = abs(dx * nx + dy * ny + dz * nz)
-    foot = t * alpha / np.sqrt(max(cos_view, 0.05))
-    mu = u / k_stretch
-    # the wet film: shading normal tilted by its micro-relief; markers stay matte
-    rough = 0.0
-    sx, sy, sz = nx, ny, nz
-    if wet and drape == 0 and not _marker_cover(u, v, muv, mr):
-        rough = cp[CP_ROUGH]
-        eux, euy, euz, evx, evy, evz = _tangents(stype, geo, nx, ny, nz)
-        bu = (mu - cp[CP_BUMP_U0]) / cp[CP_BUMP_TEXEL]
-        bv = (v - cp[CP_BUMP_V0]) / cp[CP_BUMP_TEXEL]
-        gu = _bilinear(bump_u, bu, bv)
-        gv = _bilinear(bump_v, bu, bv)
-        sx, sy, sz = nx - gu * eux - gv * evx, ny - gu * euy - gv * evy, nz - gu * euz \
-            - gv * evz
-        sn = np.sqrt(sx * sx + sy * sy + sz * sz)
-        sx, sy, sz = sx / sn, sy / sn, sz / sn
-    if rough > 0.0:
-        irr, spec, free = light_terms(px, py, pz, nx, ny, nz, sx, sy, sz, -dx, -dy, -dz,
-                                      lights, d_ref, occ, has_occ, cp[CP_F0], rough)
-    else:
-        irr = irradiance(px, py, pz, nx, ny, nz, lights, d_ref, occ, has_occ)
-        spec = 0.0
-        free = irradiance(px, py, pz, nx, ny, nz, lights, d_ref, occ, False) \
-            if (masks and has_occ) else irr
-    lit = irr + ambient
-    if drape == 1:  # the drape's top: folded, woven cloth
-        p = cp[CP_WEAVE_MM]
-        att = np.exp(-(np.pi * foot / p) ** 2)  # the weave prefiltered over the footprint
-        rad = lit * cp[CP_DRAPE_ALB] * _bilinear(
-            folds, (mu - cp[CP_FOLD_U0]) / cp[CP_FOLD_TEXEL],
-            (v - cp[CP_FOLD_V0]) / cp[CP_FOLD_TEXEL]) * (
-            1.0 + cp[CP_WEAVE] * att * np.sin(2 * np.pi * mu / p) * np.sin(2 * np.pi * v / p))
-    elif drape == 2:  # its cut edge
-        rad = lit * cp[CP_DRAPE_ALB] * DRAPE_WALL_SHADE
-    else:
-        film = 1.0 - cp[CP_F0] if rough > 0.0 else 1.0  # what the film reflects away
-        rad = albedo_point(mu, v, u, v, foot, T) * lit * film + spec
-    cov = 0.0
-    if n_hair > 0 and drape == 0:
-        cov, th, h = hair_cover(ox, oy, oz, dx, dy, dz, t, mu, v, alpha, cp, hpts, hw,
-                                hstart, hitems)
-        if cov > 0.0:
-            hx, hy, hz = ox + th * dx, oy + th * dy, oz + th * dz
-            hirr = irradiance(hx, hy, hz, nx, ny, nz, lights, d_ref, occ, has_occ)
-            rad = cov * halb[h] * (hirr + ambient) + (1.0 - cov) * rad
-    out[0] = rad
-    if masks:
-        if spec * (1.0 - cov) > HIGHLIGHT_MIN:
-            out[CH_HIGHLIGHT] = 1.0
-        if cov > 0.0:
-            out[CH_HAIR] = 1.0
-        if drape == 0 and _on_kind(mu, v, T, BLOOD):
-            out[CH_BLOOD] = 1.0
-        if drape == 0 and stexel > 0.0 and _bilinear(stain, (mu - su0) / stexel,
-                                                      (v - sv0) / stexel) < 0.97:
-            out[CH_IODINE] = 1.0
-        if free > 0.0 and irr < 0.5 * free:
-            out[CH_SHADOW] = 1.0
-        if drape > 0:
-            out[CH_DRAPE] = 1.0
+                drape = 1
+        if has_occ:
+            to = capsule_hit(ox, oy, oz, dx, dy, dz, occ)
+            if to < INF and (not t > 0 or to < t):
+                px, py, pz = ox + to * dx, oy + to * dy, oz + to * dz
+                cx, cy, cz = capsule_normal(px, py, pz, occ)
+                out[i, 0] = occ_albedo * (irradiance(px, py, pz, cx, cy, cz, lights, d_ref,
+                                                     occ, False) + ambient)
+                if masks:
+                    out[i, CH_OCCLUDER] = 1.0
+                continue
+        if not t > 0:
+            out[i, 0] = background
+            continue
+        px, py, pz = ox + t * dx, oy + t * dy, oz + t * dz
+        cos_view = abs(dx * nx + dy * ny + dz * nz)
+        foot = t * alpha / np.sqrt(max(cos_view, 0.05))
+        mu = u / k_stretch
+        # the wet film: shading normal tilted by its micro-relief; markers stay matte
+        rough = 0.0
+        sx, sy, sz = nx, ny, nz
+        if wet and drape == 0 and not _marker_cover(u, v, muv, mr):
+            rough = cp[CP_ROUGH]
+            eux, euy, euz, evx, evy, evz = _tangents(stype, geo, nx, ny, nz)
+            bu = (mu - cp[CP_BUMP_U0]) / cp[CP_BUMP_TEXEL]
+            bv = (v - cp[CP_BUMP_V0]) / cp[CP_BUMP_TEXEL]
+            gu = _bilinear(bump_u, bu, bv)
+            gv = _bilinear(bump_v, bu, bv)
+            sx, sy, sz = nx - gu * eux - gv * evx, ny - gu * euy - gv * evy, nz - gu * euz \
+                - gv * evz
+            sn = np.sqrt(sx * sx + sy * sy + sz * sz)
+            sx, sy, sz = sx / sn, sy / sn, sz / sn
+        if rough > 0.0:
+            irr, spec, free = light_terms(px, py, pz, nx, ny, nz, sx, sy, sz, -dx, -dy, -dz,
+                                          lights, d_ref, occ, has_occ, cp[CP_F0], rough)
+        else:
+            irr = irradiance(px, py, pz, nx, ny, nz, lights, d_ref, occ, has_occ)
+            spec = 0.0
+            free = irradiance(px, py, pz, nx, ny, nz, lights, d_ref, occ, False) \
+                if (masks and has_occ) else irr
+        lit = irr + ambient
+        if drape == 1:  # the drape's top: folded, woven cloth
+            p = cp[CP_WEAVE_MM]
+            att = np.exp(-(np.pi * foot / p) ** 2)  # the weave prefiltered over the footprint
+            rad = lit * cp[CP_DRAPE_ALB] * _bilinear(
+                folds, (mu - cp[CP_FOLD_U0]) / cp[CP_FOLD_TEXEL],
+                (v - cp[CP_FOLD_V0]) / cp[CP_FOLD_TEXEL]) * (
+                1.0 + cp[CP_WEAVE] * att * np.sin(2 * np.pi * mu / p) * np.sin(2 * np.pi * v / p))
+        elif drape == 2:  # its cut edge
+            rad = lit * cp[CP_DRAPE_ALB] * DRAPE_WALL_SHADE
+        else:
+            film = 1.0 - cp[CP_F0] if rough > 0.0 else 1.0  # what the film reflects away
+            rad = albedo_point(mu, v, u, v, foot, T) * lit * film + spec
+        cov = 0.0
+        if n_hair > 0 and drape == 0:
+            cov, th, h = hair_cover(ox, oy, oz, dx, dy, dz, t, mu, v, alpha, cp, hpts, hw,
+                                    hstart, hitems)
+            if cov > 0.0:
+                hx, hy, hz = ox + th * dx, oy + th * dy, oz + th * dz
+                hirr = irradiance(hx, hy, hz, nx, ny, nz, lights, d_ref, occ, has_occ)
+                rad = cov * halb[h] * (hirr + ambient) + (1.0 - cov) * rad
+        out[i, 0] = rad
+        if masks:
+            if spec * (1.0 - cov) > HIGHLIGHT_MIN:
+                out[i, CH_HIGHLIGHT] = 1.0
+            if cov > 0.0:
+                out[i, CH_HAIR] = 1.0
+            if drape == 0 and _on_kind(mu, v, T, BLOOD):
+                out[i, CH_BLOOD] = 1.0
+            if drape == 0 and stexel > 0.0 and _bilinear(stain, (mu - su0) / stexel,
+                                                          (v - sv0) / stexel) < 0.97:
+                out[i, CH_IODINE] = 1.0
+            if free > 0.0 and irr < 0.5 * free:
+                out[i, CH_SHADOW] = 1.0
+            if drape > 0:
+                out[i, CH_DRAPE] = 1.0
 
 
 @numba.njit(cache=True, parallel=True)
