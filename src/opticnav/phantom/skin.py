@@ -18,6 +18,13 @@ the detector plane and converge on the patch centre, each with its own K, slight
 distortion and small mounting errors. A diffuse light at the detector centre
 illuminates the skin (Lambert, inverse square). Markers are flat white stickers.
 
+Skin texture (``texture``): ``'noise'`` (band-limited fine noise, ``skin_texture``) or
+``'pores'``, a second, independent model (pores 0.5-1 mm apart, furrows, mottling, faint
+freckles, irregular mole outlines: ``skin_pores``). The features to find are exactly the
+rows of ``gt/skin_features.csv``: moles and pigment spots (``kind`` ``mole`` / ``spot``,
+``diameter_mm`` for size cuts). Pores, furrows, freckles, hair, blood and iodine are not
+features and are never listed there.
+
 Breathing (optional): the surface moves along its normal, ``d(k) = A (1 - cos(2 pi k
 dt / T)) / 2`` (frame 0 at rest, towards the cameras). For the plane the texture moves
 rigidly; for the cylinder the radius grows by d(k) about a fixed axis and the skin
@@ -49,7 +56,8 @@ truth: blood drops, freckles and hairs in ``gt/distractors.csv``, and per frame 
 ``gt/masks/NNNNNN/<camera>.png`` (with conditions or an occluder), a uint8 image whose
 bits flag the pixels that any sub-pixel ray of which met: 1 a specular highlight, 2 a hair,
 4 blood, 8 the occluder, 16 its shadow, 32 the drape, 64 iodine (``MASK_BITS``).
-The lamps of every frame are in ``gt/lights.csv``.
+The lamps of every frame are in ``gt/lights.csv``; the ``visible`` column also leaves out
+the cameras in which a feature lies under the drape or behind its raised edge.
 """
 
 from __future__ import annotations

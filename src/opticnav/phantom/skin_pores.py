@@ -52,7 +52,7 @@ class PoresModel:
     furrow_spacing_mm: float = 1.1
     furrow_width_mm: float = 0.03
     furrow_contrast: float = 0.07
-    mottle_std: float = 0.024
+    mottle_std: float = 0.03
     tone_std: float = 0.05
     freckles_per_cm2: float = 0.3
     freckle_diameter_mm: tuple[float, float] = (1.0, 3.5)
