@@ -230,7 +230,10 @@ def test_integral_image_exact():
         ref[1:, 1:] = np.cumsum(np.cumsum(a.astype(np.float64), axis=0), axis=1)
         ii = integral_image(a)
         assert ii.dtype == np.float64 and ii.shape == ref.shape
-        np.testing.assert_array_equal(ii, ref)
+        if dtype == np.float64:  # summed in another order: rounding of the last bits
+            np.testing.assert_allclose(ii, ref, rtol=1e-13, atol=1e-9)
+        else:  # integer images: exact
+            np.testing.assert_array_equal(ii, ref)
     big = np.full((1920, 2592), 255, np.uint8)
     assert integral_image(big)[-1, -1] == 255 * 1920 * 2592
 

@@ -12,37 +12,6 @@ import numpy as np
 from numba import njit, prange
 
 # ---------------------------------------------------------------------------------------------
-# Integral image
-# ---------------------------------------------------------------------------------------------
-
-
-@njit(cache=True)
-def integral(img, out):
-    """First pass of the integral image: ``out[1:, 1:] = img.cumsum(0)``, out[0]=out[:,0]=0.
-
-    ``cumsum_rows(out)`` completes it (same additions, same order as cumsum(0).cumsum(1))."""
-    h, w = img.shape
-    for c in range(w + 1):
-        out[0, c] = 0.0
-    for r in range(h):
-        out[r + 1, 0] = 0.0
-        for c in range(w):
-            out[r + 1, c + 1] = out[r, c + 1] + img[r, c]
-    # the caller then runs cumsum_rows(out) (a cached parallel kernel must not be called from
-    # another jitted function: loaded from the cache, that segfaults)
-
-
-@njit(cache=True, parallel=True)
-def cumsum_rows(out):
-    h1, w1 = out.shape
-    for r in prange(1, h1):
-        acc = out[r, 1]
-        for c in range(2, w1):
-            acc = acc + out[r, c]
-            out[r, c] = acc
-
-
-# ---------------------------------------------------------------------------------------------
 # Fast-Hessian
 # ---------------------------------------------------------------------------------------------
 

@@ -79,7 +79,6 @@ from dataclasses import dataclass
 
 import cv2
 import numpy as np
-from scipy.spatial import cKDTree
 
 from opticnav._checks import as_gray_image
 from opticnav.features import _surf_kernels as _k
@@ -122,7 +121,11 @@ class SurfOptions:
     n_octaves:           number of octaves (octaves whose filters do not fit are skipped).
     n_scales_per_octave: filter sizes per octave (>= 3): 9, 15, 21, 27 in octave 1, 15, 27, 39,
                          51 in octave 2, ...; maxima are searched in the inner ones.
-    initial_step_px:     sampling step of octave 1 in pixels, doubling each octave.
+    initial_step_px:     sampling step of octave 1 in pixels, doubling each octave: the grid
+                         on which maxima are interpolated.
+    search_step_factor:  maxima are searched on a grid this many times coarser (1 or 2; 2
+                         is 4 x fewer det(H) evaluations: Bay's own SURF samples octave 1
+                         every 2 px), then refined on the sampling grid.
     upright:             U-SURF: no orientation, angle 0.
     extended:            128-D descriptors instead of 64-D.
     max_keypoints:       keep only the strongest ``max_keypoints`` (None = all).
@@ -145,6 +148,7 @@ class SurfOptions:
     n_octaves: int = 4
     n_scales_per_octave: int = 4
     initial_step_px: int = 1
+    search_step_factor: int = 1
     upright: bool = False
     extended: bool = False
     max_keypoints: int | None = None
@@ -183,7 +187,7 @@ class SurfOptions:
                 raise ValueError(f"SurfOptions.{name}: expected a finite number >= 0, "
                                  f"got {t!r}")
         for name, lo, hi in (("n_octaves", 1, 10), ("n_scales_per_octave", 3, 16),
-                             ("initial_step_px", 1, 64)):
+                             ("initial_step_px", 1, 64), ("search_step_factor", 1, 2)):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or not lo <= v <= hi:
                 raise ValueError(f"SurfOptions.{name}: expected an integer in [{lo}, {hi}], "
@@ -212,17 +216,15 @@ def integral_image(img) -> np.ndarray:
     """Integral image, float64 of shape (H+1, W+1): ``ii[r, c] = img[:r, :c].sum()``.
 
     The intensities are used as given (no rescaling). Exact for integer images whose total
-    sum stays below 2**53 (any 8-bit image up to ~3.5e13 pixels).
+    sum stays below 2**53 (any 8-bit image up to ~3.5e13 pixels). OpenCV's ``cv2.integral``
+    (5x faster than a numba loop on a 2592 x 1920 image).
     """
     a = as_gray_image(img, "img")
     if a.dtype == np.bool_:
         a = a.view(np.uint8)
     elif not (a.dtype == np.uint8 or a.dtype == np.uint16 or a.dtype == np.float64):
         a = a.astype(np.float64)
-    ii = np.empty((a.shape[0] + 1, a.shape[1] + 1), np.float64)
-    _k.integral(np.ascontiguousarray(a), ii)
-    _k.cumsum_rows(ii)
-    return ii
+    return cv2.integral(np.ascontiguousarray(a), sdepth=cv2.CV_64F)
 
 
 def _to_255(img) -> np.ndarray:
@@ -260,15 +262,19 @@ def _sidelobes(xs, ys, ls, resp, sign, ratio) -> np.ndarray:
     out = np.zeros(n, bool)
     if n < 2:
         return out
-    xy = np.column_stack([xs, ys])
     half = _SIDELOBE_REACH * 0.5 * ls
-    near = cKDTree(xy).query_ball_point(xy, r=half * math.sqrt(2.0) + 1e-9, p=2.0,
-                                        return_sorted=False)
-    cnt = np.fromiter((len(j) for j in near), np.intp, n)
+    # a parent is at least ``ratio`` x the weakest maximum: few; sorted by x, each maximum's
+    # candidate parents are those within its half-size in x (a window search)
+    par = np.flatnonzero(resp >= ratio * resp.min())
+    par = par[np.argsort(xs[par], kind="stable")]
+    px = xs[par]
+    lo = np.searchsorted(px, xs - half, side="left")
+    hi = np.searchsorted(px, xs + half, side="right")
+    cnt = hi - lo
     i = np.repeat(np.arange(n), cnt)
-    j = np.fromiter((k for js in near for k in js), np.intp, int(cnt.sum()))
+    j = par[np.arange(len(i)) - np.repeat(np.cumsum(cnt) - cnt, cnt) + np.repeat(lo, cnt)]
     hit = ((sign[i] != sign[j]) & (resp[j] >= ratio * resp[i])
-           & (np.maximum(np.abs(xs[i] - xs[j]), np.abs(ys[i] - ys[j])) <= half[i]))
+           & (np.abs(ys[i] - ys[j]) <= half[i]))
     out[i[hit]] = True
     return out
 
@@ -280,28 +286,38 @@ def image_levels(image, mask=None) -> tuple[float, float]:
     estimate of the pixel noise's standard deviation (J. Immerkaer, "Fast noise variance
     estimation", CVIU 1996: sqrt(pi / 2) / 6 x the mean |I * N| of the 3 x 3 operator
     N = [[1, -2, 1], [-2, 4, -2], [1, -2, 1]], which cancels linear and quadratic trends).
-    Pixels are subsampled by 2 in each direction for the percentiles.
+    Both are taken at every third pixel in each direction (disjoint 3 x 3 windows).
     """
     a = _to_255(image)
     return _levels(a, _check_mask(mask, a.shape))
 
 
+_LEVELS_STEP = 3
+
+
 def _levels(a: np.ndarray, m) -> tuple[float, float]:
-    f = np.asarray(a, np.float32)
-    r = np.abs(cv2.filter2D(f, cv2.CV_32F, _IMMERKAER, borderType=cv2.BORDER_REPLICATE))
-    inner = np.zeros(a.shape, bool)
-    inner[1:-1, 1:-1] = True
-    if m is not None:
-        inner &= m
-    sub = f[::2, ::2][inner[::2, ::2]]
-    if sub.size == 0:
+    h, w = a.shape
+    if h < 3 or w < 3:
         return 0.0, 0.0
-    lo, hi = np.percentile(sub, [1.0, 99.0])
-    noise = math.sqrt(math.pi / 2.0) / 6.0 * float(r[inner].mean())
+    s = _LEVELS_STEP
+    f = np.asarray(a, np.float32)
+
+    def row(r0):  # the row's [1, -2, 1] response at the window centres' columns
+        rr = f[r0:h - 2 + r0:s]
+        return rr[:, 0:w - 2:s] - 2.0 * rr[:, 1:w - 1:s] + rr[:, 2:w:s]
+
+    resp = np.abs(row(0) - 2.0 * row(1) + row(2))
+    centre = f[1:h - 1:s, 1:w - 1:s]
+    if m is not None:
+        keep = m[1:h - 1:s, 1:w - 1:s]
+        resp, centre = resp[keep], centre[keep]
+    if centre.size == 0:
+        return 0.0, 0.0
+    lo, hi = np.percentile(centre, [1.0, 99.0])
+    noise = math.sqrt(math.pi / 2.0) / 6.0 * float(resp.mean())
     return float(hi - lo), noise
 
 
-_IMMERKAER = np.array([[1, -2, 1], [-2, 4, -2], [1, -2, 1]], np.float32)
 #: det(H) per squared contrast (grey levels) of a Gaussian blob at its own scale (measured:
 #: 0.029 at sigma 1.5 px to 0.032 at 8 px; a sharp-edged disc gives 0.04-0.08)
 DET_PER_CONTRAST2 = 0.03
@@ -348,9 +364,10 @@ def _detect(ii, shape, options: SurfOptions, mask, threshold: float) -> Keypoint
     for o in range(options.n_octaves):
         sizes = filter_sizes(o, options.n_scales_per_octave,
                              extra_fine=options.extra_fine_layer)
-        step = options.initial_step_px * 2 ** o
+        step = options.initial_step_px * 2 ** o  # refinement grid
+        search = step * options.search_step_factor
         # the middle layers need layer k+1 and a 3x3 neighbourhood inside the image
-        if sizes[2] + 2 * step > min(h, w):
+        if sizes[2] + 2 * search > min(h, w):
             break
         # an octave's keypoints have L between its outermost sizes (interpolated from the
         # inner ones): skip the octaves that cannot give one in the scale range
@@ -359,11 +376,11 @@ def _detect(ii, shape, options: SurfOptions, mask, threshold: float) -> Keypoint
         if 0.5 * (sizes[0] + sizes[1]) > hi_l:
             break
         thr = np.full(len(sizes), threshold)
-        n_bands = max(1, min(64, ((h - 1) // step + 1) // 16))
+        n_bands = max(1, min(64, ((h - 1) // search + 1) // 16))
         cap = 256
         while True:
             counts, xs, ys, ls, resp, sign, key = _k.detect_octave(
-                ii, sizes, step, step, thr, n_bands, cap, _MAX_FIT_ITER)
+                ii, sizes, search, step, thr, n_bands, cap, _MAX_FIT_ITER)
             if counts.max() <= cap:
                 break
             cap = int(counts.max())
@@ -407,6 +424,17 @@ def detect_surf(image, *, options: SurfOptions = SurfOptions(), mask=None) -> Ke
     return _detect(integral_image(img), img.shape, options, m, _threshold(img, options, m))
 
 
+def _checked_integral(integral, shape) -> np.ndarray:
+    """``integral`` if it can be the integral image of an image of ``shape``, else
+    ValueError."""
+    integral = np.asarray(integral)
+    if integral.dtype != np.float64 or integral.shape != (shape[0] + 1, shape[1] + 1):
+        raise ValueError(f"integral: expected float64 of shape ({shape[0] + 1}, "
+                         f"{shape[1] + 1}) (integral_image of the image), got "
+                         f"{integral.dtype} {integral.shape}")
+    return integral
+
+
 def _describe(ii, keypoints: Keypoints, upright, orient, extended):
     xy = np.ascontiguousarray(keypoints.xy, np.float64)
     scale = np.ascontiguousarray(keypoints.scale * BAY_S_PER_SIGMA, np.float64)
@@ -446,36 +474,31 @@ def describe_surf(image, keypoints: Keypoints, *, upright: bool = False, orient:
     it (describing several keypoint sets of one image); None = computed here.
     """
     img = _to_255(image)
-    if integral is not None:
-        integral = np.asarray(integral)
-        if integral.dtype != np.float64 or integral.shape != (img.shape[0] + 1,
-                                                               img.shape[1] + 1):
-            raise ValueError(f"integral: expected float64 of shape ({img.shape[0] + 1}, "
-                             f"{img.shape[1] + 1}) (integral_image of the image), got "
-                             f"{integral.dtype} {integral.shape}")
+    ii = _checked_integral(integral, img.shape) if integral is not None else None
     if not isinstance(keypoints, Keypoints):
         raise ValueError(f"keypoints: expected Keypoints, got {type(keypoints).__name__}")
     if len(keypoints) and not (np.all(np.isfinite(keypoints.xy))
                                and np.all(np.isfinite(keypoints.scale))
                                and np.all(keypoints.scale > 0)):
         raise ValueError("keypoints: xy and scale must be finite, scale > 0")
-    ii = integral_image(img) if integral is None else integral
-    return _describe(ii, keypoints, upright, orient, extended)
+    return _describe(integral_image(img) if ii is None else ii, keypoints, upright, orient,
+                     extended)
 
 
 def detect_and_describe_surf(image, *, options: SurfOptions = SurfOptions(),
-                             mask=None) -> tuple[Keypoints, np.ndarray]:
+                             mask=None, integral: np.ndarray | None = None
+                             ) -> tuple[Keypoints, np.ndarray]:
     """Detect SURF keypoints and describe them (``options.upright``, ``options.extended``).
 
     Returns ``(keypoints, descriptors)`` with angles filled in, strongest first; keypoints
     whose descriptor window leaves the image are dropped. ``max_keypoints`` counts the kept
-    keypoints.
+    keypoints. ``integral``: as ``describe_surf``.
     """
     if not isinstance(options, SurfOptions):
         raise ValueError(f"options: expected SurfOptions, got {type(options).__name__}")
     img = _to_255(image)
     m = _check_mask(mask, img.shape)
-    ii = integral_image(img)
+    ii = integral_image(img) if integral is None else _checked_integral(integral, img.shape)
     det_opts = SurfOptions(**{**options.__dict__, "max_keypoints": None})
     kp = _detect(ii, img.shape, det_opts, m, _threshold(img, options, m))
     kp, desc, valid = _describe(ii, kp, options.upright, True, options.extended)

@@ -19,7 +19,8 @@ of c -- three independent matches that agree, almost always correct (97 % inside
 dino's bounding box, 99 % on the skin phantom's surface). With fewer than ``min_loops`` of
 them the median SSD of all the frame's matches stands in.
 
-A match is **confirmed** when some camera that sees it has ``cost_c <= third_view_factor *
+A loop-closed match is confirmed (a third camera's keypoint agrees); any other match is
+**confirmed** when some camera that sees it has ``cost_c <= third_view_factor *
 s2``. A match that no camera confirms -- no other camera sees it, or those that do see
 something else there (because the point is occluded in them, or because the match is
 wrong) -- is kept only when its own SSD is at most ``two_view_factor * s2``: two views

@@ -26,7 +26,7 @@ Per frame:
    (also for ``surface="quadric"``, which then falls back to the plane).
 6. **area**: the distinct features (chains) with an inlier match, at the mean of their
    inlier points, projected onto the plane (for a quadric: the least-squares plane of the
-   inliers, its base plane); Delaunay triangles (scipy) with every 3-D edge <=
+   inliers, its base plane); Delaunay triangles (OpenCV's Subdiv2D) with every 3-D edge <=
    ``max_edge_mm`` (this is the region's boundary: over-long edges bridge gaps and are
    dropped); ``area_cm2`` is the sum of the 3-D triangle areas (the surface area; equal to
    the projected area on a plane), ``features_per_cm2`` the distinct inlier features per cm^2.
@@ -42,10 +42,8 @@ import time
 from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass, field, replace
 
+import cv2
 import numpy as np
-import scipy.sparse
-import scipy.sparse.csgraph
-import scipy.spatial
 
 from opticnav.errors import InputError
 from opticnav.features.keypoints import Keypoints
@@ -145,7 +143,7 @@ class SkinOptions:
     auto_roi_options: AutoRoiOptions = field(default_factory=AutoRoiOptions)
     surf: SurfOptions = field(default_factory=lambda: SurfOptions(
         hessian_threshold=SURF_MIN_RESPONSE, contrast_fraction=SURF_CONTRAST_FRACTION,
-        noise_factor=SURF_NOISE_FACTOR))
+        noise_factor=SURF_NOISE_FACTOR, search_step_factor=2))
     surf_upright: bool = True
     surf_dark_only: bool = False
     surf_max_per_cm2: int | None = 8
@@ -387,6 +385,44 @@ def _rays_ideal(cam: Camera, xy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return np.broadcast_to(cam.center_world, d.shape).copy(), d
 
 
+def _delaunay(uv: np.ndarray) -> np.ndarray:
+    """(T, 3) vertex indices of the Delaunay triangles of 2-D points (OpenCV's Subdiv2D;
+    duplicate points are one vertex; collinear points give no triangle)."""
+    uv = np.asarray(uv, np.float32)
+    lo = np.floor(uv.min(axis=0)) - 1
+    hi = np.ceil(uv.max(axis=0)) + 1
+    sub = cv2.Subdiv2D((int(lo[0]), int(lo[1]), int(hi[0] - lo[0]) + 1,
+                        int(hi[1] - lo[1]) + 1))
+    vertex = {}
+    for k, (x, y) in enumerate(uv.tolist()):
+        vertex.setdefault((x, y), k)
+        sub.insert((x, y))
+    tris = np.asarray(sub.getTriangleList(), np.float32).reshape(-1, 3, 2)
+    if len(tris) == 0:
+        return np.zeros((0, 3), np.int64)
+    idx = np.array([[vertex.get((float(x), float(y)), -1) for x, y in t] for t in tris.tolist()],
+                   np.int64)
+    idx = idx[np.all(idx >= 0, axis=1)]
+    a, b, c = uv[idx[:, 0]], uv[idx[:, 1]], uv[idx[:, 2]]
+    cross = (b[:, 0] - a[:, 0]) * (c[:, 1] - a[:, 1]) - (b[:, 1] - a[:, 1]) * (c[:, 0] - a[:, 0])
+    return idx[cross != 0]
+
+
+def _components(n: int, r: np.ndarray, c: np.ndarray) -> np.ndarray:
+    """Connected-component label (the smallest node index) of each of n nodes of the graph
+    with edges (r, c): minimum-label propagation with pointer jumping."""
+    lab = np.arange(n)
+    while True:
+        m = np.minimum(lab[r], lab[c])
+        new = lab.copy()
+        np.minimum.at(new, r, m)
+        np.minimum.at(new, c, m)
+        new = new[new]
+        if np.array_equal(new, lab):
+            return lab
+        lab = new
+
+
 def skin_area(points, plane: Plane, *, max_edge_mm: float) -> float:
     """Area (cm^2) of the Delaunay triangulation of points projected on ``plane``.
 
@@ -397,12 +433,9 @@ def skin_area(points, plane: Plane, *, max_edge_mm: float) -> float:
     p = p[np.all(np.isfinite(p), axis=1)]
     if len(p) < 3:
         return 0.0
-    uv = plane.to_2d(p)
-    try:
-        tri = scipy.spatial.Delaunay(uv)
-    except scipy.spatial.QhullError:
+    s = _delaunay(plane.to_2d(p))
+    if len(s) == 0:
         return 0.0
-    s = tri.simplices
     a, b, c = p[s[:, 0]], p[s[:, 1]], p[s[:, 2]]
     e = np.stack([np.linalg.norm(b - a, axis=1), np.linalg.norm(c - b, axis=1),
                   np.linalg.norm(a - c, axis=1)], axis=1)
@@ -479,7 +512,7 @@ def _detect_describe(det: str, cam: Camera, img: np.ndarray, mask, options: Skin
     if det == "surf":
         t0 = time.perf_counter()
         sopt = options.surf_options(cam, distance_mm)
-        kp, desc = detect_and_describe_surf(img, options=sopt, mask=mask)
+        kp, desc = detect_and_describe_surf(img, options=sopt, mask=mask, integral=integral)
         if options.surf_dark_only:
             keep = np.flatnonzero(kp.sign > 0)
             kp, desc = kp.subset(keep), desc[keep]
@@ -523,8 +556,7 @@ def _tracks(rig: Rig, cams: list[str], kps: dict[str, Keypoints],
         return empty, [np.zeros(0, np.int64) for _ in pairs]
     r = np.concatenate(rows)
     c = np.concatenate(cols)
-    g = scipy.sparse.coo_matrix((np.ones(len(r)), (r, c)), shape=(total, total))
-    _, lab = scipy.sparse.csgraph.connected_components(g, directed=False)
+    lab = _components(total, r, c)
     used = np.unique(np.concatenate([r, c]))
     tid = np.full(total, -1, np.int64)
     uniq, inv = np.unique(lab[used], return_inverse=True)
@@ -576,18 +608,23 @@ def _check_views(rig: Rig, views: dict[str, View], kps: dict[str, Keypoints],
     closed = loop_closed([(p["a"], p["b"], p["indices"]) for p in pair_data],
                          {c: len(kps[c]) for c in views})
     s2 = ssd_scale([p["ssd"] for p in pair_data], closed, min_loops=mo.min_loops)
-    for p in pair_data:
-        a, b, idx = p["a"], p["b"], p["indices"]
-        if not len(idx):
+    for p, lc in zip(pair_data, closed):
+        a, b = p["a"], p["b"]
+        # loop-closed matches are confirmed by a keypoint of a third camera already
+        todo = np.flatnonzero(~lc)
+        if not len(todo):
             continue
-        costs = third_view_costs(p["points"], cam_a=rig[a], cam_b=rig[b],
+        idx = p["indices"][todo]
+        costs = third_view_costs(p["points"][todo], cam_a=rig[a], cam_b=rig[b],
                                  scale_a=kps[a].scale[idx[:, 0]],
                                  scale_b=kps[b].scale[idx[:, 1]],
                                  desc_a=descs[a][idx[:, 0]], desc_b=descs[b][idx[:, 1]],
                                  views=[v for c, v in views.items() if c not in (a, b)],
                                  upright=options.surf_upright)
-        keep = consistent_matches(
-            costs, p["ssd"], max_cost=min(mo.third_view_factor * s2, mo.third_view_max_ssd),
+        keep = lc.copy()
+        keep[todo] = consistent_matches(
+            costs, p["ssd"][todo],
+            max_cost=min(mo.third_view_factor * s2, mo.third_view_max_ssd),
             two_view_max_ssd=min(mo.two_view_factor * s2, mo.two_view_max_ssd))
         for k in ("indices", "ssd", "points", "error"):
             p[k] = p[k][keep]
