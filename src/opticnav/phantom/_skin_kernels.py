@@ -190,10 +190,8 @@ CP_HAIR_U0, CP_HAIR_V0, CP_HAIR_CELL, CP_HAIR_NCU, CP_HAIR_NCV, CP_NHAIR = 16, 1
 CP_OPENING = 22  # 22..25: the drape opening (u_min, u_max, v_min, v_max), material mm
 N_CP = 26
 
-#: output channels: radiance, then per-ray flags (masks) of what is not a feature
-(CH_RADIANCE, CH_HIGHLIGHT, CH_HAIR, CH_BLOOD, CH_OCCLUDER, CH_SHADOW, CH_DRAPE,
- CH_IODINE) = range(8)
-N_CHANNELS = 8
+#: per-ray flags (the masks' bits) of what is not a feature
+F_HIGHLIGHT, F_HAIR, F_BLOOD, F_OCCLUDER, F_SHADOW, F_DRAPE, F_IODINE = 1, 2, 4, 8, 16, 32, 64
 #: radiance of the specular reflection above which a ray is 'highlight' (~5 DN)
 HIGHLIGHT_MIN = 0.02
 DRAPE_WALL_SHADE = 0.35  # the drape's cut edge, in its own shade
@@ -356,32 +354,33 @@ def hair_cover(ox, oy, oz, dx, dy, dz, t_max, mu, mv, alpha, cp, hpts, hw, hstar
 @numba.njit(cache=True, parallel=True, fastmath=False)
 def shade_kernel(origin, dirs, stype, geo, alpha, lights, d_ref, k_stretch, background, T,
                  occ, has_occ, occ_albedo, cp, geo_d, wave, bump_u, bump_v, folds, hpts, hw,
-                 halb, hstart, hitems, nch):
-    """(M, nch) float32: radiance of the rays (origin (3,), unit dirs (M, 3)) and, with
-    nch = N_CHANNELS, the flags of ``CH_*`` (1 where the ray meets them). Parallel over
+                 halb, hstart, hitems, want_flags):
+    """(radiance (M,) float32, flags (M,) uint8 or (0,)) of the rays (origin (3,), unit
+    dirs (M, 3)); with ``want_flags`` the bits ``F_*`` of what each ray met. Parallel over
     chunks of rays, each shaded by the serial ``_shade_rays``."""
     n = dirs.shape[0]
-    out = np.zeros((n, nch), np.float32)
+    out = np.zeros(n, np.float32)
+    flags = np.zeros(n if want_flags else 0, np.uint8)
     chunk = 1024
     for c in numba.prange((n + chunk - 1) // chunk):
-        _shade_rays(out, origin, dirs, c * chunk, min(n, (c + 1) * chunk), stype, geo, alpha,
-                    lights, d_ref, k_stretch, background, T, occ, has_occ, occ_albedo, cp,
-                    geo_d, wave, bump_u, bump_v, folds, hpts, hw, halb, hstart, hitems)
-    return out
+        _shade_rays(out, flags, origin, dirs, c * chunk, min(n, (c + 1) * chunk), stype, geo,
+                    alpha, lights, d_ref, k_stretch, background, T, occ, has_occ, occ_albedo,
+                    cp, geo_d, wave, bump_u, bump_v, folds, hpts, hw, halb, hstart, hitems)
+    return out, flags
 
 
 @numba.njit(cache=True, fastmath=False)
-def _shade_rays(out, origin, dirs, i0, i1, stype, geo, alpha, lights, d_ref, k_stretch,
+def _shade_rays(out, flags, origin, dirs, i0, i1, stype, geo, alpha, lights, d_ref, k_stretch,
                 background, T, occ, has_occ, occ_albedo, cp, geo_d, wave, bump_u, bump_v,
                 folds, hpts, hw, halb, hstart, hitems):
-    """Rays i0..i1 of ``shade_kernel``: fills their rows of ``out``."""
+    """Rays i0..i1 of ``shade_kernel``: fills their entries of ``out`` (and ``flags``)."""
     ox, oy, oz = origin[0], origin[1], origin[2]
     wet = cp[CP_WET] > 0.0
     ambient = cp[CP_AMBIENT]
     drape_model = cp[CP_DRAPE] > 0.0
     raised = cp[CP_RAISED] > 0.0
     n_hair = int(cp[CP_NHAIR])
-    masks = out.shape[1] > 1
+    masks = flags.shape[0] > 0
     muv, mr, stain, su0, sv0, stexel = T[30], T[31], T[26], T[27], T[28], T[29]
     for i in range(i0, i1):
         dx, dy, dz = dirs[i, 0], dirs[i, 1], dirs[i, 2]
@@ -403,13 +402,13 @@ def _shade_rays(out, origin, dirs, i0, i1, stype, geo, alpha, lights, d_ref, k_s
             if to < INF and (not t > 0 or to < t):
                 px, py, pz = ox + to * dx, oy + to * dy, oz + to * dz
                 cx, cy, cz = capsule_normal(px, py, pz, occ)
-                out[i, 0] = occ_albedo * (irradiance(px, py, pz, cx, cy, cz, lights, d_ref,
+                out[i] = occ_albedo * (irradiance(px, py, pz, cx, cy, cz, lights, d_ref,
                                                      occ, False) + ambient)
                 if masks:
-                    out[i, CH_OCCLUDER] = 1.0
+                    flags[i] |= F_OCCLUDER
                 continue
         if not t > 0:
-            out[i, 0] = background
+            out[i] = background
             continue
         px, py, pz = ox + t * dx, oy + t * dy, oz + t * dz
         cos_view = abs(dx * nx + dy * ny + dz * nz)
@@ -458,21 +457,21 @@ def _shade_rays(out, origin, dirs, i0, i1, stype, geo, alpha, lights, d_ref, k_s
                 hx, hy, hz = ox + th * dx, oy + th * dy, oz + th * dz
                 hirr = irradiance(hx, hy, hz, nx, ny, nz, lights, d_ref, occ, has_occ)
                 rad = cov * halb[h] * (hirr + ambient) + (1.0 - cov) * rad
-        out[i, 0] = rad
+        out[i] = rad
         if masks:
             if spec * (1.0 - cov) > HIGHLIGHT_MIN:
-                out[i, CH_HIGHLIGHT] = 1.0
+                flags[i] |= F_HIGHLIGHT
             if cov > 0.0:
-                out[i, CH_HAIR] = 1.0
+                flags[i] |= F_HAIR
             if drape == 0 and _on_kind(mu, v, T, BLOOD):
-                out[i, CH_BLOOD] = 1.0
+                flags[i] |= F_BLOOD
             if drape == 0 and stexel > 0.0 and _bilinear(stain, (mu - su0) / stexel,
                                                           (v - sv0) / stexel) < 0.97:
-                out[i, CH_IODINE] = 1.0
+                flags[i] |= F_IODINE
             if free > 0.0 and irr < 0.5 * free:
-                out[i, CH_SHADOW] = 1.0
+                flags[i] |= F_SHADOW
             if drape > 0:
-                out[i, CH_DRAPE] = 1.0
+                flags[i] |= F_DRAPE
 
 
 @numba.njit(cache=True, parallel=True)

@@ -76,7 +76,7 @@ from opticnav.geometry.rig import Rig, save_rig
 from opticnav.geometry.rigid import Rigid3
 from opticnav.io.atomic import write_csv, write_image, write_json
 from opticnav.phantom import _skin_kernels as K
-from opticnav.phantom.render import SensorOptions, render, render_radiance, sensor
+from opticnav.phantom.render import SensorOptions, render
 from opticnav.phantom.skin_conditions import (
     HAIR_POINTS,
     PRESETS,
@@ -129,9 +129,10 @@ OCCLUSION_HEADER = ("frame", "camera", "hidden_fraction", "occluded_fraction",
 OCCLUDER_HEADER = ("frame", "a_x_mm", "a_y_mm", "a_z_mm", "b_x_mm", "b_y_mm", "b_z_mm",
                    "diameter_mm")
 LIGHTS_HEADER = ("frame", "light", "x_mm", "y_mm", "z_mm", "intensity", "radius_mm")
-#: gt/masks bits, in the order of the kernel's flag channels (CH_HIGHLIGHT..CH_DRAPE)
-MASK_BITS = {"highlight": 1, "hair": 2, "blood": 4, "occluder": 8, "shadow": 16, "drape": 32,
-             "iodine": 64}
+#: gt/masks bits (the kernel's per-ray flags)
+MASK_BITS = {"highlight": K.F_HIGHLIGHT, "hair": K.F_HAIR, "blood": K.F_BLOOD,
+             "occluder": K.F_OCCLUDER, "shadow": K.F_SHADOW, "drape": K.F_DRAPE,
+             "iodine": K.F_IODINE}
 #: the light at the detector centre: (x, y, z, intensity, radius_mm), a point light
 DETECTOR_LIGHT = (0.0, 0.0, 0.0, 1.0, 0.0)
 #: spacing (mm, material coordinates) of the patch samples of the hidden shares
@@ -564,8 +565,9 @@ class SkinScene:
                 float(_stretch(self.options, self.surface)), cp, wave, bool(cp[K.CP_RAISED] > 0))
 
     def shader(self, camera: Camera):
-        """``shade(origin, dirs, rows)`` for ``camera`` (render.Shade): radiance (M,), or
-        with ``masks`` (M, N_CHANNELS) radiance and flags.
+        """``shade(origin, dirs, rows)`` for ``camera`` (render.Shade): radiance (M,). With
+        ``masks`` it also ORs each ray's flags into ``shade.mask`` (H, W) uint8, per pixel
+        (the rays in ``render.camera_rays_band``'s order: [row, j, column, i]).
 
         One fused numba kernel per band (``_skin_kernels.shade_kernel``): ray-surface,
         ray-drape, ray-shaft and ray-hair intersection, surface coordinates, footprint,
@@ -577,7 +579,8 @@ class SkinScene:
         ex = self.extras_or_none
         targs = self.texture.kernel_args(marker_uv_mm=self.marker_uv_frame(),
                                          no_drape=ex.conditions.has_drape_model)
-        alpha = 1.0 / (camera.focal_px * self.options.supersample)  # sub-pixel ray (rad)
+        s = self.options.supersample
+        alpha = 1.0 / (camera.focal_px * s)  # sub-pixel ray (rad)
         stype, geo = surface_geometry(surf)
         lights = self.light_rows
         d_ref = float(self.options.distance_mm)
@@ -586,15 +589,22 @@ class SkinScene:
                else np.ascontiguousarray(self.occluder, np.float64))
         occ_albedo = self.options.occluder.albedo if has_occ else 0.0
         cargs = self.condition_args()
-        nch = K.N_CHANNELS if self.masks else 1
+        masks = self.masks
+        w = camera.width
 
         def shade(origin, dirs, rows):
-            out = K.shade_kernel(np.ascontiguousarray(origin, np.float64),
-                                 np.ascontiguousarray(dirs, np.float64), stype, geo, alpha,
-                                 lights, d_ref, k, BACKGROUND_RADIANCE, targs, occ, has_occ,
-                                 occ_albedo, *cargs, nch)
-            return out if nch > 1 else out[:, 0]
+            rad, flags = K.shade_kernel(np.ascontiguousarray(origin, np.float64),
+                                        np.ascontiguousarray(dirs, np.float64), stype, geo,
+                                        alpha, lights, d_ref, k, BACKGROUND_RADIANCE, targs, occ,
+                                        has_occ, occ_albedo, *cargs, masks)
+            if masks and len(rows):
+                r0 = int(rows[0])
+                n_rows = len(rows) // (s * w * s)
+                shade.mask[r0:r0 + n_rows] = np.bitwise_or.reduce(
+                    np.bitwise_or.reduce(flags.reshape(n_rows, s, w, s), axis=3), axis=1)
+            return rad
 
+        shade.mask = np.zeros((camera.height, w), np.uint8) if masks else None
         return shade
 
 
@@ -627,15 +637,8 @@ def surface_geometry(surf) -> tuple[int, np.ndarray]:
 def _render_one(args):
     """(8-bit image, uint8 mask or None) of one camera."""
     scene, camera, rng = args
-    opts = scene.options.sensor_options
-    if not scene.masks:
-        return render(camera, scene.shader(camera), options=opts, rng=rng), None
-    rad = render_radiance(camera, scene.shader(camera), supersample=opts.supersample)
-    mask = np.zeros(rad.shape[:2], np.uint8)
-    for ch, bit in zip(range(K.CH_HIGHLIGHT, K.N_CHANNELS), MASK_BITS.values()):
-        mask |= np.where(rad[:, :, ch] > 0, np.uint8(bit), np.uint8(0))
-    return sensor(np.ascontiguousarray(rad[:, :, 0]), options=opts, rng=rng), mask
-
+    shade = scene.shader(camera)
+    return render(camera, shade, options=scene.options.sensor_options, rng=rng), shade.mask
 
 
 # -- ground truth -------------------------------------------------------------------------
