@@ -359,9 +359,9 @@ def shade_kernel(origin, dirs, stype, geo, alpha, lights, d_ref, k_stretch, back
     dirs (M, 3)); with ``want_flags`` the bits ``F_*`` of what each ray met. Parallel over
     chunks of rays, each shaded by the serial ``_shade_rays``."""
     n = dirs.shape[0]
-    out = np.zeros(n, np.float32)
+    out = np.empty(n, np.float32)  # every ray writes its entry
     flags = np.zeros(n if want_flags else 0, np.uint8)
-    chunk = 1024
+    chunk = 4096
     for c in numba.prange((n + chunk - 1) // chunk):
         _shade_rays(out, flags, origin, dirs, c * chunk, min(n, (c + 1) * chunk), stype, geo,
                     alpha, lights, d_ref, k_stretch, background, T, occ, has_occ, occ_albedo,
