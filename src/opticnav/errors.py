@@ -4,6 +4,10 @@
 camera, malformed rig, NaN, wrong size). The CLI turns it into a one-line message
 and exit code 2. Programming errors (wrong array shapes passed to the library)
 raise ``ValueError`` instead.
+
+``InputWarning`` (a ``warnings`` category) is for input that is accepted after a
+correction the user should know of, such as a rig rotation printed with rounding
+and projected to the nearest rotation. The CLI prints it as one line.
 """
 
 from __future__ import annotations
@@ -25,3 +29,7 @@ class InputError(Exception):
             where.append(f"field '{field}'")
         prefix = ": ".join(where)
         super().__init__(f"{prefix}: {message}" if prefix else message)
+
+
+class InputWarning(UserWarning):
+    """Input accepted after a correction (the message names the file and the field)."""

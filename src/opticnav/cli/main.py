@@ -2,7 +2,8 @@
 
 Each sub-command lives in its own module ``opticnav.cli.<name>`` with a module
 docstring (its help), ``add_arguments(parser)`` and ``run(args) -> int``.
-Bad input (``InputError``) prints one line naming the file and field and exits 2.
+Bad input (``InputError``) prints one line naming the file and field and exits 2;
+an ``InputWarning`` (input accepted after a correction) prints one line and goes on.
 """
 
 from __future__ import annotations
@@ -12,9 +13,10 @@ import ast
 import importlib
 import importlib.util
 import sys
+import warnings
 from pathlib import Path
 
-from opticnav.errors import InputError
+from opticnav.errors import InputError, InputWarning
 
 # sub-command name -> module under opticnav.cli
 COMMANDS = {
@@ -83,8 +85,18 @@ def main(argv: list[str] | None = None) -> int:
     if not getattr(args, "_run", None):
         parser.print_help()
         return 2
+    shown = warnings.showwarning
+
+    def show(message, category, filename, lineno, file=None, line=None):
+        if issubclass(category, InputWarning):
+            print(f"opticnav {args.command}: warning: {message}", file=sys.stderr)
+        else:
+            shown(message, category, filename, lineno, file, line)
+
     try:
-        return int(args._run(args) or 0)
+        with warnings.catch_warnings():
+            warnings.showwarning = show
+            return int(args._run(args) or 0)
     except InputError as e:
         print(f"opticnav {args.command}: error: {e}", file=sys.stderr)
         return 2

@@ -18,7 +18,7 @@ from opticnav._checks import as_array, as_points
 from opticnav.geometry._distortion_kernels import undistort_newton
 from opticnav.geometry.rigid import Rigid3
 
-NAME_RE = re.compile(r"^[A-Za-z0-9_-]+$")
+NAME_RE = re.compile(r"^[A-Za-z0-9_-]+\Z")  # \Z: no trailing newline
 
 
 def distort_normalized(xy: np.ndarray, dist: np.ndarray) -> np.ndarray:

@@ -8,16 +8,19 @@ sequence ``cameras`` of maps with ``name, width, height, K (3x3), dist (1x5), R
 from __future__ import annotations
 
 import itertools
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 
 import cv2
 import numpy as np
 
-from opticnav.errors import InputError
+from opticnav.errors import InputError, InputWarning
 from opticnav.geometry.camera import NAME_RE, Camera
 from opticnav.geometry.rigid import Rigid3
+from opticnav.geometry.rotation import ROTATION_TOL, rotation_from_printed
 from opticnav.io.atomic import atomic_path
+from opticnav.io.filestorage import read_storage
 
 
 @dataclass(frozen=True)
@@ -72,85 +75,74 @@ class Rig:
 
 # -- rig.yaml -----------------------------------------------------------------
 
-def _mat(node, shape, path, field):
-    if node.empty() or not node.isMap():
-        raise InputError("missing or not an !!opencv-matrix", path=path, field=field)
-    m = node.mat()
-    if m is None:
-        raise InputError("not a matrix", path=path, field=field)
-    m = np.asarray(m, dtype=np.float64)
-    if m.size != int(np.prod(shape)):
-        raise InputError(f"expected {shape[0]}x{shape[1]} values, got {m.shape}",
-                         path=path, field=field)
-    m = m.reshape(shape)
-    if not np.all(np.isfinite(m)):
-        raise InputError("contains NaN or infinite values", path=path, field=field)
-    return m
-
-
-def _int(node, path, field):
-    if node.empty() or not node.isInt():
-        if node.isReal() and float(node.real()).is_integer():
-            return int(node.real())
-        raise InputError("missing or not an integer", path=path, field=field)
-    return int(node.real())
+_MAX_SIZE_PX = 2**31 - 1  # OpenCV's image sizes are C ints
 
 
 def load_rig(path: str | Path) -> Rig:
-    """Read ``rig.yaml``; ``InputError`` naming the file, camera and field on any problem."""
+    """Read ``rig.yaml``; ``InputError`` naming the file, camera and field on any problem.
+
+    Rotations are read as printed values (``rotation_from_printed``): one that deviates
+    from a rotation by rounding only (max |R^T R - I| <= ``PRINTED_ROTATION_TOL``) is
+    projected to the nearest rotation; where the deviation exceeds what ``Rigid3``
+    accepts (``ROTATION_TOL``), one ``InputWarning`` per load names the file and the
+    cameras. A reflection or a larger deviation is an ``InputError``.
+    """
     path = Path(path)
     if not path.is_file():
         raise InputError("rig file not found", path=path)
-    try:
-        fs = cv2.FileStorage(str(path), cv2.FILE_STORAGE_READ)
-    except (cv2.error, SystemError) as e:
-        # OpenCV 5's binding raises SystemError (caused by cv2.error) on a parse failure
-        err = getattr(e, "err", None) or getattr(e.__cause__, "err", None) or str(e)
-        raise InputError(f"not a readable OpenCV YAML file ({err})", path=path) from None
-    if not fs.isOpened():
-        raise InputError("not a readable OpenCV YAML file", path=path)
-    try:
-        units = fs.getNode("units")
-        if not units.empty() and units.string() != "mm":
-            raise InputError(f"units must be 'mm', got {units.string()!r}", path=path,
-                             field="units")
-        seq = fs.getNode("cameras")
-        if seq.empty() or not seq.isSeq() or seq.size() == 0:
-            raise InputError("missing or empty sequence", path=path, field="cameras")
-        cams = []
-        for i in range(seq.size()):
-            node = seq.at(i)
-            nn = node.getNode("name")
-            if nn.empty() or not nn.isString():
-                raise InputError("missing or not a string", path=path, field=f"cameras[{i}].name")
-            name = nn.string()
-            if not NAME_RE.match(name):
-                raise InputError(f"camera name {name!r} must match [A-Za-z0-9_-]+", path=path,
-                                 field=f"cameras[{i}].name")
-            where = f"cameras[{name}]"
-            w = _int(node.getNode("width"), path, f"{where}.width")
-            h = _int(node.getNode("height"), path, f"{where}.height")
-            if w <= 0 or h <= 0:
-                raise InputError("image size must be positive", path=path,
-                                 field=f"{where}.width/height")
-            K = _mat(node.getNode("K"), (3, 3), path, f"{where}.K")
-            dist = _mat(node.getNode("dist"), (1, 5), path, f"{where}.dist").ravel()
-            R = _mat(node.getNode("R"), (3, 3), path, f"{where}.R")
-            t = _mat(node.getNode("t"), (3, 1), path, f"{where}.t").ravel()
-            try:
-                pose = Rigid3(R, t)
-            except ValueError as e:
-                raise InputError(str(e), path=path, field=f"{where}.R") from None
-            try:
-                cams.append(Camera(name, w, h, K, dist, pose))
-            except ValueError as e:
-                raise InputError(str(e), path=path, field=f"{where}.K") from None
+    root = read_storage(path)
+    units = root.get("units")
+    if not units.missing:
+        if not units.node.isString():
+            raise units.error("units must be the string 'mm'")
+        text = units.string()
+        if text != "mm":
+            raise units.error(f"units must be 'mm', got {text[:40]!r}")
+    seq = root.get("cameras")
+    if not seq.is_seq or seq.node.size() == 0:
+        raise seq.error("missing or empty sequence")
+    cams = []
+    projected: list[tuple[str, float, float]] = []  # (field, deviation, largest change)
+    for node in seq.items():
+        if not node.is_map:
+            raise node.error("expected a map (name, width, height, K, dist, R, t)")
+        name = node.get("name").string()
+        if not NAME_RE.match(name):
+            raise node.get("name").error(f"camera name {name[:40]!r} must match "
+                                         "[A-Za-z0-9_-]+")
+        where = f"cameras[{name}]"
+        w = node.get("width", field=f"{where}.width").integer(lo=1, hi=_MAX_SIZE_PX)
+        h = node.get("height", field=f"{where}.height").integer(lo=1, hi=_MAX_SIZE_PX)
+        K = node.get("K", field=f"{where}.K").matrix((3, 3))
+        dist = node.get("dist", field=f"{where}.dist").matrix((1, 5)).ravel()
+        R_node = node.get("R", field=f"{where}.R")
+        R_file = R_node.matrix((3, 3))
+        t = node.get("t", field=f"{where}.t").matrix((3, 1)).ravel()
         try:
-            return Rig(tuple(cams))
+            R, deviation = rotation_from_printed(R_file, f"{where}.R")
         except ValueError as e:
-            raise InputError(str(e), path=path, field="cameras") from None
-    finally:
-        fs.release()
+            raise R_node.error(str(e).removeprefix(f"{where}.R: ")) from None
+        if deviation > ROTATION_TOL:  # smaller projections are not worth a word
+            projected.append((R_node.field, deviation, float(np.abs(R - R_file).max())))
+        try:
+            cams.append(Camera(name, w, h, K, dist, Rigid3(R, t)))
+        except ValueError as e:
+            raise InputError(str(e), path=path, field=f"{where}.K") from None
+    try:
+        rig = Rig(tuple(cams))
+    except ValueError as e:
+        raise InputError(str(e), path=path, field="cameras") from None
+    if projected:
+        fields = ", ".join(f for f, _, _ in projected[:3])
+        if len(projected) > 3:
+            fields += f" and {len(projected) - 3} more (of {len(cams)} cameras)"
+        dev = max(d for _, d, _ in projected)
+        change = max(c for _, _, c in projected)
+        warnings.warn(InputWarning(
+            f"{path}: {fields}: not exactly orthonormal (max |R^T R - I| = {dev:.1e}, "
+            f"rounding of printed values); projected to the nearest rotation (entries "
+            f"changed by at most {change:.1e})"), stacklevel=2)
+    return rig
 
 
 def save_rig(rig: Rig, path: str | Path) -> None:

@@ -11,16 +11,56 @@ import numpy as np
 
 from opticnav._checks import as_array
 
+# What ``check_rotation`` (and so ``Rigid3``) accepts: computed rotations are orthonormal
+# to rounding error, far below this.
+ROTATION_TOL = 1e-6
+# What ``rotation_from_printed`` accepts: a rotation printed with d decimals deviates by up
+# to about 1.7 * 10**-d (max |R^T R - I|; 1.6e-4 measured over 20 000 random rotations
+# printed with 4 decimals, 1.6e-5 with 5), so 4 or more decimals pass and 3 do not.
+PRINTED_ROTATION_TOL = 2e-4
+_DOUBLE_ROUNDING = 1e-12  # deviation of a rotation computed or written in double precision
 
-def check_rotation(R, name: str = "R", *, tol: float = 1e-6) -> np.ndarray:
+
+def orthonormality_error(R) -> float:
+    """max |R^T R - I| of a (3, 3) matrix."""
+    R = as_array(R, (3, 3), "R")
+    return float(np.abs(R.T @ R - np.eye(3)).max())
+
+
+def check_rotation(R, name: str = "R", *, tol: float = ROTATION_TOL) -> np.ndarray:
     """Return R as float64 (3, 3), raising ValueError unless it is a proper rotation."""
     R = as_array(R, (3, 3), name)
-    err = np.abs(R.T @ R - np.eye(3)).max()
+    err = orthonormality_error(R)
     if err > tol:
         raise ValueError(f"{name}: not orthonormal (max |R^T R - I| = {err:.2e})")
     if np.linalg.det(R) < 0:
         raise ValueError(f"{name}: a reflection (det < 0), not a rotation")
     return R
+
+
+def rotation_from_printed(R, name: str = "R", *,
+                          tol: float = PRINTED_ROTATION_TOL) -> tuple[np.ndarray, float]:
+    """A rotation read from a file, where it was printed with finitely many decimals.
+
+    Returns ``(rotation, deviation)``: ``deviation`` is max |R^T R - I| of the input;
+    ``rotation`` is R itself when it is orthonormal to double rounding (deviation <=
+    1e-12, as a rotation written with 17 digits), else the nearest rotation
+    (``project_to_rotation``, det +1). Projecting even deviations that ``check_rotation``
+    would accept matters: R^T and products of such matrices can exceed ``ROTATION_TOL``.
+    ``ValueError`` naming ``name`` for a reflection (det < 0) or a deviation above
+    ``tol``: such a matrix is not a rotation, rounded or not. Only readers of files
+    use this; computed rotations go through ``check_rotation`` unchanged.
+    """
+    R = as_array(R, (3, 3), name)
+    err = orthonormality_error(R)
+    if np.linalg.det(R) < 0:
+        raise ValueError(f"{name}: a reflection (det < 0), not a rotation")
+    if err > tol:
+        raise ValueError(f"{name}: not a rotation (max |R^T R - I| = {err:.2e}, more than "
+                         f"the {tol:.0e} that printed values' rounding explains)")
+    if err <= _DOUBLE_ROUNDING:
+        return R, err
+    return project_to_rotation(R), err
 
 
 def project_to_rotation(M) -> np.ndarray:
