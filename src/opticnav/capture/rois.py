@@ -49,7 +49,18 @@ class Roi:
 
 
 def _is_number(v) -> bool:
-    return isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v)
+    if not isinstance(v, int | float) or isinstance(v, bool):
+        return False
+    try:
+        return math.isfinite(v)
+    except OverflowError:  # an int too large for a float
+        return False
+
+
+def _shown(value, limit: int = 60) -> str:
+    """``repr`` of a value for a message, cut to ``limit`` characters."""
+    text = repr(value)
+    return text if len(text) <= limit else text[:limit] + "..."
 
 
 def clip_box(box, size: tuple[int, int]) -> Roi | None:
@@ -61,8 +72,9 @@ def clip_box(box, size: tuple[int, int]) -> Roi | None:
     width, height = size
     x0 = max(0, math.floor(x))
     y0 = max(0, math.floor(y))
-    x1 = min(int(width), math.ceil(x + w))
-    y1 = min(int(height), math.ceil(y + h))
+    # x + w may overflow to inf (x = w = 1e308): clip before rounding
+    x1 = min(int(width), math.ceil(min(x + w, float(width))))
+    y1 = min(int(height), math.ceil(min(y + h, float(height))))
     if x1 <= x0 or y1 <= y0:
         return None
     return Roi(x0, y0, x1 - x0, y1 - y0)
@@ -82,25 +94,25 @@ def parse_rois(obj, *, path: str | Path, cameras: Iterable[str],
     out: dict[str, tuple[Roi, ...]] = {}
     for cam, boxes in obj.items():
         if cam not in cameras:
-            raise InputError(f"unknown camera {cam!r} (cameras: {', '.join(cameras)})",
-                             path=path, field=cam)
+            raise InputError(f"unknown camera {_shown(cam)} (cameras: {', '.join(cameras)})",
+                             path=path, field=_shown(cam)[1:-1] if len(cam) > 60 else cam)
         if not isinstance(boxes, list):
             raise InputError("expected a list of [x, y, w, h] boxes", path=path, field=cam)
         rois = []
         for i, box in enumerate(boxes):
             where = f"{cam}[{i}]"
             if not (isinstance(box, list) and len(box) == 4 and all(map(_is_number, box))):
-                raise InputError(f"expected a box [x, y, w, h] of 4 finite numbers, got {box!r}",
-                                 path=path, field=where)
+                raise InputError("expected a box [x, y, w, h] of 4 finite numbers, got "
+                                 f"{_shown(box)}", path=path, field=where)
             if not (box[2] > 0 and box[3] > 0):
-                raise InputError(f"box {box!r}: width and height must be positive",
+                raise InputError(f"box {_shown(box)}: width and height must be positive",
                                  path=path, field=where)
             size = sizes.get(cam)
             # Unknown size: clip at the top-left only.
             roi = clip_box(box, size if size is not None else (2**31 - 1, 2**31 - 1))
             if roi is None:
                 shape = "image" if size is None else f"{size[0]}x{size[1]} image"
-                raise InputError(f"box {box!r} of camera {cam!r} lies wholly outside the "
+                raise InputError(f"box {_shown(box)} of camera {cam!r} lies wholly outside the "
                                  f"{shape}", path=path, field=where)
             rois.append(roi)
         if rois:
@@ -121,6 +133,10 @@ def load_rois(path: str | Path, *, cameras: Iterable[str],
     except json.JSONDecodeError as e:
         raise InputError(f"not valid JSON (line {e.lineno}, column {e.colno}: {e.msg})",
                          path=path) from None
+    except RecursionError:
+        raise InputError("not valid JSON for rois.json (nested too deeply)", path=path) from None
+    except ValueError as e:  # e.g. an integer of more digits than Python converts
+        raise InputError(f"not valid JSON ({e})", path=path) from None
     return parse_rois(obj, path=path, cameras=cameras, sizes=sizes)
 
 
