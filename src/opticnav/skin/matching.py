@@ -151,7 +151,11 @@ def pair_rectification(cam_a: Camera, cam_b: Camera) -> PairRectification:
     if np.linalg.norm(t) < 1e-9:
         raise ValueError(f"cam_a, cam_b: {cam_a.name} and {cam_b.name} share a centre "
                          "(no baseline)")
-    rotate = abs(t[1]) > abs(t[0])
+    # cv2.stereoRectify calls a pair horizontal when |x| > |y| of the baseline turned by
+    # half the relative rotation; decide as it does (the plain t misjudges pairs whose
+    # cameras are turned far from each other)
+    t_half = Rigid3.from_rodrigues(-0.5 * rel.rvec, np.zeros(3)).R @ t
+    rotate = abs(t_half[1]) > abs(t_half[0])
     ia, Ga = _ideal(cam_a, rotate)
     ib, Gb = _ideal(cam_b, rotate)
     r = rectify_calibrated(ia, ib, alpha=-1)

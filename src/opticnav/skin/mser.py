@@ -237,6 +237,8 @@ def detect_mser(image, *, options: MserOptions = MserOptions(), mask=None) -> Ke
         cols = np.flatnonzero(np.any(mask, axis=0))
         y0, y1, x0, x1 = rows[0], rows[-1] + 1, cols[0], cols[-1] + 1
         img, mask = img[y0:y1, x0:x1], mask[y0:y1, x0:x1]
+    if img.shape[0] < 3 or img.shape[1] < 3:  # a tiny ROI: cv2.MSER needs 3x3 pixels
+        return Keypoints.empty()
     img = np.ascontiguousarray(img)
     parts = []
     if options.dark:

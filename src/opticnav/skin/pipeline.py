@@ -691,6 +691,16 @@ def _frame_task(args) -> FrameResult:
                          rng=np.random.default_rng([seed, fid]), frame=fid)
 
 
+def _check_pairs(rig: Rig, options: SkinOptions, rig_path) -> None:
+    """``InputError`` naming the rig file for a pair that cannot be rectified."""
+    for a, b in _pairs_used(rig, rig.names, options, []):
+        try:
+            pair_rectification(rig[a], rig[b])
+        except ValueError as e:
+            raise InputError(f"camera pair {a}|{b}: {str(e).removeprefix('cam_a, cam_b: ')}",
+                             path=rig_path, field=f"cameras[{b}]") from None
+
+
 def process_capture(capture, *, options: SkinOptions = SkinOptions(),
                     frames: Sequence[int] | None = None, jobs: int = 1, seed: int = 0,
                     use_rois: bool = True,
@@ -712,6 +722,7 @@ def process_capture(capture, *, options: SkinOptions = SkinOptions(),
                          f"{len(capture)} frames)", path=capture.root, field="frames")
     if not isinstance(jobs, int) or jobs < 1:
         raise ValueError(f"jobs: expected an integer >= 1, got {jobs!r}")
+    _check_pairs(capture.rig, options, capture.root / "rig.yaml")
     rois = dict(capture.rois) if use_rois else None
     out: list[FrameResult] = []
     if jobs == 1 or len(fids) <= 1:
