@@ -1,14 +1,17 @@
-"""Capture reader: layouts, lazy reading, ROIs, bad input, video sources."""
+"""Capture reader: layouts, lazy reading, ROIs, bad input, video sources; a seeded fuzz of
+the reader and of the commands that read captures (info, skin, markers)."""
 
 from __future__ import annotations
 
 import json
+from collections import Counter
 from pathlib import Path
 
 import cv2
 import numpy as np
 import pytest
 
+from _fuzz import make_base_capture, run_case
 from opticnav.capture.reader import (
     Frame,
     VideoSource,
@@ -18,6 +21,7 @@ from opticnav.capture.reader import (
     validate,
 )
 from opticnav.capture.rois import Roi, roi_mask
+from opticnav.cli.main import main
 from opticnav.errors import InputError
 from opticnav.geometry.camera import Camera
 from opticnav.geometry.rig import Rig, save_rig
@@ -419,3 +423,65 @@ def test_prefetch_raises_a_corrupt_frame_when_it_is_reached(tmp_path):
     assert [next(it).index for _ in range(3)] == [0, 1, 2]
     with pytest.raises(InputError, match="000003"):
         next(it)
+
+
+# -- seeded fuzz (tests/_fuzz.py) -----------------------------------------------------------
+# Mutations of a good capture: every case ends in success or in an InputError / exit 2
+# whose message names a file of the capture; never another exception, a traceback, or
+# output left behind by a command that failed. The bigger run (5000 cases, each worker
+# in its own process so that aborts are caught too) is tests/_fuzz.py's command line.
+
+FUZZ_SEED = 20260  # the mutator was written on other seeds (1, 7, 100-106)
+
+
+@pytest.fixture(scope="module")
+def fuzz_base(tmp_path_factory):
+    return make_base_capture(tmp_path_factory.mktemp("fuzz") / "capture")
+
+
+def _fuzz_report(results) -> str:
+    lines = []
+    for r in results:
+        for check in r.failed:
+            lines.append(f"case {r.case} {r.mutations}: {check} -> {r.outcomes[check]}: "
+                         f"{r.details[check][-1500:]}")
+    return "\n".join(lines[:10])
+
+
+def _fuzz_run(base, tmp_path, cases, **kw):
+    results = [run_case(base, tmp_path, FUZZ_SEED, c, **kw) for c in cases]
+    counts = Counter(o for r in results for o in r.outcomes.values())
+    return results, counts
+
+
+def test_fuzz_base_capture_is_good(fuzz_base, tmp_path, capsys):
+    """The fuzz starts from a capture every command accepts (else it would test nothing)."""
+    assert main(["info", str(fuzz_base)]) == 0
+    for det in ("mser", "surf"):  # as the fuzz runs it
+        assert main(["skin", str(fuzz_base), "--out", str(tmp_path / det), "--quiet",
+                     "--detector", det, "--surface", "plane"]) == 0
+    assert main(["markers", str(fuzz_base), "--out", str(tmp_path / "markers"),
+                 "--no-progress"]) == 0
+    out = capsys.readouterr().out
+    assert "markers found in 100.0% of them" in out  # the tracker gets to work too
+
+
+@pytest.mark.parametrize("block", range(3))
+def test_fuzz_capture_reader_and_info(fuzz_base, tmp_path, block):
+    """60 cases per block: rig, images, frames, rois.json; open_capture/validate/frames, info."""
+    first = 10_000 + block * 60
+    results, counts = _fuzz_run(fuzz_base, tmp_path, range(first, first + 60),
+                                commands=("rig", "library", "info"))
+    assert not any(r.failed for r in results), _fuzz_report(results)
+    assert counts["ok"] >= 10 and counts["input_error"] >= 30, counts
+    kinds = " ".join(m for r in results for m in r.mutations)
+    for what in ("rig:", ".png", "frame", "rois.json"):
+        assert what in kinds
+
+
+def test_fuzz_skin_and_markers(fuzz_base, tmp_path):
+    """The commands that go on to compute: skin (mser/surf/both) and markers, 30 cases."""
+    results, counts = _fuzz_run(fuzz_base, tmp_path, range(20_000, 20_030),
+                                commands=("info", "skin", "markers"))
+    assert not any(r.failed for r in results), _fuzz_report(results)
+    assert counts["ok"] >= 6 and counts["input_error"] >= 6, counts

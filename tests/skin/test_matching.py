@@ -5,6 +5,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from opticnav.geometry.camera import Camera
+from opticnav.geometry.rigid import Rigid3
+from opticnav.geometry.rotation import matrix_from_rodrigues
 from opticnav.phantom.skin import SkinPhantomOptions, make_rig
 from opticnav.skin.matching import MatchOptions, match_rectified, pair_rectification
 
@@ -110,3 +113,36 @@ def test_pair_rectification_all_pairs(rig):
         r.disparity_range(800, 700)
     with pytest.raises(ValueError, match="side"):
         r.to_rectified(np.zeros((1, 2)), "c")
+
+
+def _look_at(centre, target, roll_rad):
+    z = (target - centre) / np.linalg.norm(target - centre)
+    x = np.cross([0.0, 1.0, 0.0], z)
+    x /= np.linalg.norm(x)
+    R = np.stack([x, np.cross(z, x), z])
+    R = matrix_from_rodrigues(np.array([0.0, 0.0, roll_rad])) @ R  # turned about its axis
+    return Rigid3(R, -R @ centre)
+
+
+@pytest.mark.parametrize("roll_deg", [0, 35, 60, 90, 120, 150, 180, 240, 300])
+def test_pair_with_a_turned_camera_rectifies(roll_deg):
+    """Camera b turned about its own axis: rows agree after rectification, whatever the roll.
+
+    The orientation used to be chosen from the plain baseline; cv2.stereoRectify judges
+    it after half the relative rotation, and called 35, 60, 150, 180 and 300 deg vertical
+    (ValueError; found by the fuzz of tests/_fuzz.py).
+    """
+    K = np.array([[800.0, 0, 320], [0, 800, 240], [0, 0, 1]])
+    target = np.array([0.0, 0.0, 650.0])
+    a = Camera("a", 640, 480, K, np.zeros(5), _look_at(np.zeros(3), target, 0.0))
+    b = Camera("b", 640, 480, K, np.zeros(5),
+               _look_at(np.array([200.0, 40.0, 0.0]), target, np.radians(roll_deg)))
+    r = pair_rectification(a, b)
+    rng = np.random.default_rng(roll_deg)
+    pts = np.column_stack([rng.uniform(-60, 60, 40), rng.uniform(-60, 60, 40),
+                           rng.uniform(600, 700, 40)])
+    ra, rb = r.to_rectified(a.project(pts), "a"), r.to_rectified(b.project(pts), "b")
+    np.testing.assert_allclose(ra[:, 1], rb[:, 1], atol=1e-6)
+    lo, hi = r.disparity_range(550, 750)
+    d = ra[:, 0] - rb[:, 0]
+    assert np.all((d >= lo) & (d <= hi))

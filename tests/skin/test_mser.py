@@ -110,3 +110,14 @@ def test_innermost_and_regions_to_keypoints():
     assert np.allclose(kp.xy, [[4, 4], [21.5, 1.5]])
     assert np.allclose(ratio, 1.0)
     assert len(innermost([], (5, 5))) == 0
+
+
+@pytest.mark.parametrize("box", [[0, 0, 1, 1], [5, 5, 2, 2], [63, 47, 1, 1], [0, 0, 64, 2]])
+def test_tiny_roi_finds_nothing(box):
+    """A mask under 3x3 px: cv2.MSER raised "Input image is too small" (found by the fuzz)."""
+    rng = np.random.default_rng(0)
+    img = rng.integers(0, 255, (48, 64), dtype=np.uint8)
+    mask = np.zeros_like(img)
+    x, y, w, h = box
+    mask[y:y + h, x:x + w] = 255
+    assert len(detect_mser(img, mask=mask)) == 0

@@ -7,11 +7,21 @@ import json
 import numpy as np
 import pytest
 
+from _fuzz import base_rig, make_base_capture
+from opticnav.capture.reader import open_capture
 from opticnav.errors import InputError
 from opticnav.evaluation.skin_summary import summarize
+from opticnav.geometry.camera import Camera
+from opticnav.geometry.rig import Rig, save_rig
 from opticnav.geometry.robust import Plane
 from opticnav.phantom.skin import SkinPhantomOptions, make_rig
-from opticnav.skin.pipeline import SkinOptions, facing_pairs, process_frame, skin_area
+from opticnav.skin.pipeline import (
+    SkinOptions,
+    facing_pairs,
+    process_capture,
+    process_frame,
+    skin_area,
+)
 from opticnav.skin.results_io import FEATURES_COLUMNS, read_features, write_features
 
 
@@ -164,3 +174,24 @@ def test_quadric_refit_follows_a_shallow_noisy_skin_patch(seed):
         assert res.params.distance(true, iterations=5).max() < 0.06
         assert res.inliers[~out].mean() > 0.99
         assert not res.inliers[out & (np.abs(pts - true).max(axis=1) > 0.5)].any()
+
+
+def test_capture_whose_rig_has_cameras_sharing_a_centre(tmp_path):
+    """A pair without baseline: an InputError naming rig.yaml and the pair (was ValueError)."""
+    cap_dir = make_base_capture(tmp_path / "capture")
+    cams = list(base_rig().cameras)
+    cams[2] = Camera("cam3", 64, 48, cams[2].K, cams[2].dist, cams[0].cam_from_world)
+    save_rig(Rig(tuple(cams)), cap_dir / "rig.yaml")
+    with pytest.raises(InputError, match=r"pair cam1\|cam3: .*share a centre") as info:
+        process_capture(open_capture(cap_dir), options=SkinOptions(detectors=("mser",)))
+    assert info.value.path == str(cap_dir / "rig.yaml")
+
+
+def test_capture_with_tiny_rois(tmp_path):
+    cap_dir = make_base_capture(tmp_path / "capture")
+    (cap_dir / "rois.json").write_text(json.dumps({"cam1": [[0, 0, 1e-300, 1e-300]],
+                                                   "cam2": [[5, 5, 1, 2]]}))
+    results = process_capture(open_capture(cap_dir), options=SkinOptions())
+    assert len(results) == 2
+    for r in results:
+        assert any("no features found in camera cam1" in m for m in r.messages)

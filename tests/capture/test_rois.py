@@ -1,4 +1,4 @@
-"""rois.json inputs that raised other exceptions than InputError (found by the fuzz)."""
+"""Unit tests of opticnav.capture.rois: inputs that raised other exceptions than InputError."""
 
 from __future__ import annotations
 
