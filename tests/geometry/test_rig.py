@@ -201,6 +201,7 @@ DINO_BOX_M = (np.array([-0.061897, -0.018874, -0.057845]),
 
 
 def _pmat(name, rows, cols, values, indent="      "):
+    """A matrix whose values are the printed tokens, verbatim (``_mat`` formats floats)."""
     return (f"{indent}{name}: !!opencv-matrix\n{indent}   rows: {rows}\n{indent}   cols: {cols}\n"
             f"{indent}   dt: d\n{indent}   data: [ {', '.join(values)} ]\n")
 
@@ -209,6 +210,10 @@ def _pcamera(name, K, R, t, dist=("0.",) * 5, size=(640, 480)):
     return (f"   -\n      name: {name}\n      width: {size[0]}\n      height: {size[1]}\n"
             + _pmat("K", 3, 3, K) + _pmat("dist", 1, 5, dist) + _pmat("R", 3, 3, R)
             + _pmat("t", 3, 1, t))
+
+
+GOOD_K = ["900.", "0.", "320.", "0.", "900.", "240.", "0.", "0.", "1."]
+GOOD_R = ["1.", "0.", "0.", "0.", "1.", "0.", "0.", "0.", "1."]
 
 
 def _prig(cameras):
@@ -284,9 +289,8 @@ def test_rotations_printed_with_rounding_are_projected(tmp_path, decimals):
         R = matrix_from_quaternion(rng.normal(size=4))
         Rp = np.round(R, decimals)
         rounded[f"c{i}"] = (R, Rp)
-        cams.append(_pcamera(f"c{i}", ["900.", "0.", "320.", "0.", "900.", "240.", "0.", "0.",
-                                      "1."], [repr(float(v)) for v in Rp.ravel()],
-                            [repr(float(100 * i)), "0.", "0."]))
+        cams.append(_pcamera(f"c{i}", GOOD_K, [repr(float(v)) for v in Rp.ravel()],
+                             [repr(float(100 * i)), "0.", "0."]))
     path = tmp_path / "rig.yaml"
     path.write_text(_prig(cams))
     rig, warned = _load_recording(path)
@@ -317,9 +321,8 @@ def test_near_tolerance_rotation_is_made_exact(tmp_path):
     with pytest.raises(ValueError):
         Rigid3(Rn).inverse()  # what crashed `opticnav info` on a rig holding Rn
     path = tmp_path / "rig.yaml"
-    path.write_text(_prig([_pcamera("a", ["900.", "0.", "320.", "0.", "900.", "240.", "0.",
-                                             "0.", "1."], [repr(float(v)) for v in Rn.ravel()],
-                                       ["0.", "0.", "0."])]))
+    path.write_text(_prig([_pcamera("a", GOOD_K, [repr(float(v)) for v in Rn.ravel()],
+                                    ["0.", "0.", "0."])]))
     rig, warned = _load_recording(path)
     assert warned == []  # below Rigid3's tolerance: no word about it
     rig["a"].cam_from_world.inverse()
@@ -336,9 +339,8 @@ def test_near_tolerance_rotation_is_made_exact(tmp_path):
 ])
 def test_what_is_not_a_rotation_is_rejected(tmp_path, R, reason):
     path = tmp_path / "rig.yaml"
-    path.write_text(_prig([_pcamera("cam1", ["900.", "0.", "320.", "0.", "900.", "240.", "0.",
-                                                "0.", "1."], [repr(float(v)) for v in R.ravel()],
-                                       ["0.", "0.", "0."])]))
+    path.write_text(_prig([_pcamera("cam1", GOOD_K, [repr(float(v)) for v in R.ravel()],
+                                    ["0.", "0.", "0."])]))
     with pytest.raises(InputError, match=reason) as info:
         load_rig(path)
     assert info.value.path == str(path) and info.value.field == "cameras[cam1].R"
@@ -358,12 +360,19 @@ def test_saved_rig_round_trips_exactly(tmp_path):
 
 # -- malformed rig files: every cv2 crash class, an InputError naming file and field ---------
 
-GOOD_K = ["900.", "0.", "320.", "0.", "900.", "240.", "0.", "0.", "1."]
-GOOD_R = ["1.", "0.", "0.", "0.", "1.", "0.", "0.", "0.", "1."]
-
 
 K_BLOCK = ("      K: !!opencv-matrix\n         rows: 3\n         cols: 3\n         dt: d\n"
            f"         data: [ {', '.join(GOOD_K)} ]\n")
+
+
+def _rejected(path, text: str, field: str | None, reason: str) -> InputError:
+    """Write ``text`` to ``path``; load_rig must raise an InputError naming it and ``field``."""
+    path.write_text(text)
+    with pytest.raises(InputError) as info:
+        load_rig(path)
+    assert (info.value.path, info.value.field) == (str(path), field)
+    assert reason in str(info.value)
+    return info.value
 
 
 @pytest.mark.parametrize(("new_k", "field", "reason"), [
@@ -381,20 +390,15 @@ K_BLOCK = ("      K: !!opencv-matrix\n         rows: 3\n         cols: 3\n      
 ])
 def test_malformed_matrix_in_rig(tmp_path, capsys, new_k, field, reason):
     text = _prig([_pcamera("cam1", GOOD_K, GOOD_R, ["0.", "0.", "0."]),
-                      _pcamera("cam2", GOOD_K, GOOD_R, ["100.", "0.", "0."])])
+                  _pcamera("cam2", GOOD_K, GOOD_R, ["100.", "0.", "0."])])
     assert K_BLOCK in text
-    text = text.replace(K_BLOCK, new_k, 1)
     path = tmp_path / "rig.yaml"
-    path.write_text(text)
-    with pytest.raises(InputError) as info:
-        load_rig(path)
-    assert (info.value.path, info.value.field) == (str(path), field)
-    assert reason in str(info.value)
+    error = _rejected(path, text.replace(K_BLOCK, new_k, 1), field, reason)
     # as a user sees it: exit 2, one line naming the file and the field, no traceback
     assert main(["info", str(path)]) == 2
     err = capsys.readouterr().err
     assert "Traceback" not in err
-    assert err.strip() == f"opticnav info: error: {path}: field '{field}': {info.value.reason}"
+    assert err.strip() == f"opticnav info: error: {path}: field '{field}': {error.reason}"
 
 
 @pytest.mark.parametrize(("text", "field", "reason"), [
@@ -414,12 +418,8 @@ def test_malformed_matrix_in_rig(tmp_path, capsys, new_k, field, reason):
 ])
 def test_malformed_structure(tmp_path, text, field, reason):
     path = tmp_path / "rig.yaml"
-    path.write_text(text)
-    with pytest.raises(InputError) as info:
-        load_rig(path)
-    assert (info.value.path, info.value.field) == (str(path), field)
-    assert reason in str(info.value)
-    assert len(str(info.value)) < 400 + len(str(path))  # a bad value is quoted, not dumped
+    error = _rejected(path, text, field, reason)
+    assert len(str(error)) < 400 + len(str(path))  # a bad value is quoted, not dumped
 
 
 def test_name_that_is_not_utf8(tmp_path):
