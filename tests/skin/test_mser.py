@@ -121,3 +121,14 @@ def test_tiny_roi_finds_nothing(box):
     x, y, w, h = box
     mask[y:y + h, x:x + w] = 255
     assert len(detect_mser(img, mask=mask)) == 0
+
+
+@pytest.mark.parametrize("focal_px", [8.6e7, 1e300])
+def test_for_moles_with_an_absurd_focal_length(focal_px):
+    """A rig file's focal length x 1e6: the areas overflowed cv2's C int (found by the fuzz)."""
+    opts = MserOptions.for_moles(focal_px=focal_px, min_depth_mm=300, max_depth_mm=1500)
+    assert 1 <= opts.min_area_px < opts.max_area_px <= 2**31 - 1
+    img = np.random.default_rng(0).integers(0, 255, (48, 64), dtype=np.uint8)
+    assert len(detect_mser(img, options=opts)) == 0  # no region is that large
+    with pytest.raises(ValueError, match="max_area_px"):
+        MserOptions(max_area_px=2**40)

@@ -40,6 +40,8 @@ from opticnav.features.keypoints import Keypoints
 
 __all__ = ["MserOptions", "detect_mser", "regions_to_keypoints", "innermost"]
 
+_MAX_INT = 2**31 - 1  # cv2.MSER_create's areas are C ints
+
 
 def _num(v) -> bool:
     return isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v)
@@ -75,8 +77,10 @@ class MserOptions:
     def __post_init__(self):
         for f, lo in (("delta", 1), ("min_area_px", 1), ("max_area_px", 2)):
             v = getattr(self, f)
-            if isinstance(v, bool) or not isinstance(v, int | np.integer) or v < lo:
-                raise ValueError(f"MserOptions.{f}: expected an integer >= {lo}, got {v!r}")
+            if (isinstance(v, bool) or not isinstance(v, int | np.integer) or v < lo
+                    or v > _MAX_INT):
+                raise ValueError(f"MserOptions.{f}: expected an integer in [{lo}, {_MAX_INT}] "
+                                 f"(cv2.MSER takes C ints), got {v!r}")
             object.__setattr__(self, f, int(v))
         if self.max_area_px <= self.min_area_px:
             raise ValueError(f"MserOptions.max_area_px: must exceed min_area_px "
@@ -114,8 +118,11 @@ class MserOptions:
             raise ValueError("max_depth_mm/max_diameter_mm must not be below their minimum")
         d_min_px = focal_px * min_diameter_mm / max_depth_mm
         d_max_px = focal_px * max_diameter_mm / min_depth_mm
-        a_min = max(5, int(math.floor(0.6 * math.pi / 4 * d_min_px ** 2)))
-        a_max = max(a_min + 1, int(math.ceil(1.5 * math.pi / 4 * d_max_px ** 2)))
+        # areas beyond a C int (a focal length of millions of px) mean "any size"
+        a_min = min(max(5, int(math.floor(0.6 * math.pi / 4 * min(d_min_px, 1e6) ** 2))),
+                    _MAX_INT - 1)
+        a_max = min(max(a_min + 1, int(math.ceil(1.5 * math.pi / 4 * min(d_max_px, 1e6) ** 2))),
+                    _MAX_INT)
         return MserOptions(min_area_px=a_min, max_area_px=a_max, **kwargs)
 
 
