@@ -110,7 +110,7 @@ class _Reader:
 def run_soak(duration_s: float = 600.0, *, fps: float = FPS, report_every_s: float = 0.0,
              out=sys.stdout) -> dict:
     """Run the soak; returns the figures (see the module docstring)."""
-    opts = ServerOptions(port=0, queue_messages=64, closed_history=4096)
+    opts = ServerOptions(port=0, closed_history=4096)  # default queue: 256 messages
     errors: list[str] = []
     srv = IgtlServer(opts).start()
     stays = _Reader("stays", srv.port)
@@ -172,7 +172,7 @@ def run_soak(duration_s: float = 600.0, *, fps: float = FPS, report_every_s: flo
     except BaseException as e:
         errors.append(f"producer: {type(e).__name__}: {e}")
     produced_total = len(TOOLS) * n_frames
-    time.sleep(0.3)
+    srv.flush(5.0)  # the clients still read: let the queues empty before they stop
     stop.set()
     for t in threads:
         t.join(10.0)
