@@ -72,12 +72,12 @@ class _Reader:
     received: int = 0
     sessions: list[tuple[int, int]] = field(default_factory=list)  # (local port, received)
     errors: list[str] = field(default_factory=list)
-    last_index: int = -1
-    out_of_order: int = 0
+    local_port: int = 0
 
     def _session(self, stop: threading.Event, until_s: float | None) -> IgtlClient:
         c = IgtlClient(port=self.port, recv_buffer_bytes=self.rcvbuf).connect()
         local = c.sock.getsockname()[1]
+        self.local_port = local
         n = 0
         while not stop.is_set() and (until_s is None or time.monotonic() < until_s):
             got = c.receive(1 if self.pause_s else None, timeout_s=0.05,
@@ -172,7 +172,13 @@ def run_soak(duration_s: float = 600.0, *, fps: float = FPS, report_every_s: flo
     except BaseException as e:
         errors.append(f"producer: {type(e).__name__}: {e}")
     produced_total = len(TOOLS) * n_frames
-    srv.flush(5.0)  # the clients still read: let the queues empty before they stop
+    # the clients still read: let the staying one's queue empty before they stop
+    deadline = time.monotonic() + 5.0
+    while time.monotonic() < deadline:
+        peer = f"127.0.0.1:{stays.local_port}"
+        if all(c.sent == c.produced for c in srv.stats().clients if c.peer == peer):
+            break
+        time.sleep(0.01)
     stop.set()
     for t in threads:
         t.join(10.0)

@@ -6,8 +6,8 @@ import time
 
 import numpy as np
 import pytest
-from _fakes import FakeCapture, FakeSource, index_of, not_found
 
+from _live_sources import FakeCapture, FakeSource, index_of, not_found
 from opticnav.errors import InputError
 from opticnav.geometry.camera import Camera
 from opticnav.geometry.rig import Rig

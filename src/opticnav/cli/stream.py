@@ -1,27 +1,36 @@
-"""Track markers and rigid bodies in real time and stream them to 3D Slicer (OpenIGTLink).
+"""Track markers and rigid bodies in real time and serve them over OpenIGTLink (3D Slicer).
 
   opticnav stream --rig rig.yaml --camera left=0 --camera right=1 \\
-      --dictionary DICT_4X4_50 --marker-length-mm 30 \\
+      --dictionary DICT_4X4_50 --marker-length-mm 30 --marker-id 7 \\
       --rigid-body Pointer=pointer.txt --tip Pointer=tip.json --igtl-port 18944
 
 Every --camera NAME=SOURCE (a cv2.VideoCapture index, a stream URL or a video
-file; one per rig camera) is read in lock-step through the same Tracker code path
-as ``opticnav markers``. --rigid-body NAME=FILE adds a body of several tags
-(SciKit-Surgery tag geometry: rows ``id cx cy cz x1 y1 z1 ... x4 y4 z4`` in mm);
---tip NAME=tip.json (from ``opticnav pivot``) gives it a tip.
+file; one per rig camera) is read in a thread of its own and tracked through the
+same Tracker code path as ``opticnav markers``. Video files are read in lock-step
+(every frame); with --realtime they play at their recorded frame rate, as cameras
+deliver them. Frames the tracker cannot keep up with are dropped and counted.
+--rigid-body NAME=FILE adds a body of several tags (SciKit-Surgery tag geometry:
+rows ``id cx cy cz x1 y1 z1 ... x4 y4 z4`` in mm); --tip NAME=tip.json (from
+``opticnav pivot``) gives it a tip.
 
-OpenIGTLink (opticnav is the server, as PLUS is; in Slicer: OpenIGTLinkIF, new
-connector, type client, port --igtl-port): one TRANSFORM per frame for every
-marker seen (``Marker<id>``), every body (its name) and every tip (``<name>Tip``:
-the body's axes, origin at the tip). Matrices are world_from_marker / body in mm,
-the rig's frame taken as LPS (conventions.igtl_matrix; --frames-space RAS flips x
-and y). Messages are dropped while no client is connected (--wait-for-client S
-waits for one before the first frame).
+OpenIGTLink: opticnav is the server, as PLUS is (in Slicer: OpenIGTLinkIF, new
+connector, type client, port --igtl-port), for up to --max-clients clients, each
+with its own bounded queue (a slow client loses its oldest messages, counted). It
+binds 127.0.0.1 unless --igtl-host names another address or interface.
+Declared tools (--marker-id ID, repeatable: ``Marker<ID>``; every --rigid-body and
+``<name>Tip``) are sent in every frame: with --igtl-header-version 2 (default) the
+metadata TransformStatus is OK, or INVALID (identity matrix) when the tool was not
+measured in --min-cameras cameras (default 2) in that frame, never a stale pose.
+Undeclared markers are sent when measured (not with --bodies-only). Timestamps
+are the frames' grab times. Matrices are world_from_marker / body in mm, the rig's
+frame taken as LPS (--frames-space RAS flips x and y).
 
-Prints the achieved frame rate and the latency (from the start of a frame's grab to
-its messages queued) every --report-every-s seconds and at the end. --out DIR
-also writes DIR/poses.csv, DIR/bodies.csv and DIR/stream.json (timing). Live
-cameras run until --max-frames or Ctrl-C.
+A camera that stops delivering (a video that ends early, a camera unplugged) sends
+a STATUS message and its tools INVALID; the stream goes on and re-opens a live
+camera with back-off. Every --report-every-s seconds and at the end it prints the
+rate, the latency (grab to queued for every client: p50 / p95 / p99), the dropped
+frames and the camera faults. --out DIR also writes DIR/poses.csv, DIR/bodies.csv
+and DIR/stream.json. Live cameras run until --max-frames or Ctrl-C.
 """
 
 from __future__ import annotations
@@ -32,7 +41,7 @@ import numpy as np
 
 from opticnav.cli._common import add_marker_arguments
 from opticnav.errors import InputError
-from opticnav.geometry.rig import Rig, load_rig
+from opticnav.geometry.rig import load_rig
 from opticnav.live.igtl import DEFAULT_PORT, check_device_name
 from opticnav.live.tracker import TIP_SUFFIX
 from opticnav.markers.aruco import DetectorOptions, get_dictionary
@@ -54,12 +63,28 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="tip of a rigid body (tip.json of opticnav pivot)")
     parser.add_argument("--min-tags", type=int, default=1,
                         help="tags needed for a rigid body pose (default 1)")
+    parser.add_argument("--marker-id", action="append", type=int, default=[], metavar="ID",
+                        help="declare a marker: sent as Marker<ID> in every frame (repeatable)")
     parser.add_argument("--bodies-only", action="store_true",
-                        help="send rigid bodies and tips only, not single markers")
+                        help="send no undeclared markers (declared tools are always sent)")
+    parser.add_argument("--min-cameras", type=int,
+                        help="cameras that must see a tool for an OK pose (default 2; 1 accepts "
+                             "single-camera poses)")
+    parser.add_argument("--realtime", action="store_true",
+                        help="play video files at their recorded frame rate (drops counted)")
     parser.add_argument("--igtl-port", type=int, default=DEFAULT_PORT,
                         help=f"OpenIGTLink server port (default {DEFAULT_PORT}; 0: any free)")
     parser.add_argument("--igtl-host", default="127.0.0.1",
-                        help="127.0.0.1 (default, this machine only) or an interface name")
+                        help="127.0.0.1 (default, this machine only), an address (0.0.0.0: all) "
+                             "or an interface name")
+    parser.add_argument("--igtl-header-version", type=int, choices=(1, 2), default=2,
+                        help="OpenIGTLink header version (default 2, with TransformStatus; 1 for "
+                             "older clients)")
+    parser.add_argument("--max-clients", type=int, default=4,
+                        help="clients served at once (default 4; more are refused)")
+    parser.add_argument("--client-queue", type=int, default=256, metavar="MESSAGES",
+                        help="messages queued per client before the oldest are dropped "
+                             "(default 256)")
     parser.add_argument("--frames-space", choices=("LPS", "RAS"), default="LPS",
                         help="anatomical space the rig frame is taken to be (default LPS)")
     parser.add_argument("--wait-for-client", type=float, default=0.0, metavar="SECONDS",
@@ -69,7 +94,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--max-frames", type=int, help="stop after this many frames")
     parser.add_argument("--report-every-s", type=float, default=1.0,
                         help="print the frame rate every N seconds (default 1; 0: only at end)")
-    parser.add_argument("--out", metavar="DIR", help="also write poses.csv, bodies.csv here")
+    parser.add_argument("--out", metavar="DIR",
+                        help="also write poses.csv, bodies.csv and stream.json here")
 
 
 def _pairs(specs: list[str], option: str) -> dict[str, str]:
@@ -82,18 +108,6 @@ def _pairs(specs: list[str], option: str) -> dict[str, str]:
             raise InputError(f"{name!r} given twice", field=option)
         out[name] = value
     return out
-
-
-def parse_cameras(specs: list[str], rig: Rig) -> dict[str, str]:
-    cams = _pairs(specs, "camera")
-    for name in cams:
-        if name not in rig:
-            raise InputError(f"camera {name!r} is not in the rig (cameras: "
-                             f"{', '.join(rig.names)})", field="camera")
-    missing = [n for n in rig.names if n not in cams]
-    if missing:
-        raise InputError(f"no --camera for rig camera(s) {', '.join(missing)}", field="camera")
-    return {n: cams[n] for n in rig.names}
 
 
 def parse_bodies(body_specs: list[str], tip_specs: list[str],
@@ -121,39 +135,48 @@ def parse_bodies(body_specs: list[str], tip_specs: list[str],
 
 def _options(args) -> TrackingOptions:
     get_dictionary(args.dictionary)
-    if args.max_frames is not None and args.max_frames <= 0:
-        raise InputError("must be positive", field="max-frames")
-    if not 0 <= args.igtl_port <= 65535:
-        raise InputError("expected 0..65535", field="igtl-port")
-    for f in ("wait_for_client", "linger_s", "report_every_s"):
-        if not getattr(args, f) >= 0:
-            raise InputError("must be >= 0", field=f.replace("_", "-"))
-    if args.min_tags < 1:
-        raise InputError("must be >= 1", field="min-tags")
     return TrackingOptions(marker_length_mm=args.marker_length_mm, method=args.method,
                            detector=DetectorOptions(dictionary=args.dictionary,
                                                     refine=args.refine))
 
 
+def _stream_options(args):
+    from opticnav.live.stream import StreamOptions
+
+    try:
+        return StreamOptions(
+            port=args.igtl_port, host=args.igtl_host, frames_space=args.frames_space,
+            header_version=args.igtl_header_version, max_clients=args.max_clients,
+            client_queue_messages=args.client_queue, wait_for_client_s=args.wait_for_client,
+            linger_s=args.linger_s, report_every_s=args.report_every_s,
+            max_frames=args.max_frames, realtime=args.realtime,
+            marker_ids=tuple(args.marker_id), bodies_only=args.bodies_only,
+            min_tags=args.min_tags, min_cameras=args.min_cameras)
+    except ValueError as e:
+        field, _, msg = str(e).removeprefix("StreamOptions.").partition(": ")
+        raise InputError(msg or str(e), field=_FLAGS.get(field, field.replace("_", "-"))) \
+            from None
+
+
+# StreamOptions fields -> the flags that set them
+_FLAGS = {"port": "igtl-port", "host": "igtl-host", "header_version": "igtl-header-version",
+          "client_queue_messages": "client-queue", "wait_for_client_s": "wait-for-client"}
+
+
 def run(args) -> int:
-    from opticnav.live.stream import StreamOptions, run_stream
+    from opticnav.live.stream import run_stream
 
     tracking = _options(args)
-    try:
-        options = StreamOptions(
-            port=args.igtl_port, host=args.igtl_host, frames_space=args.frames_space,
-            wait_for_client_s=args.wait_for_client, linger_s=args.linger_s,
-            report_every_s=args.report_every_s, max_frames=args.max_frames,
-            bodies_only=args.bodies_only, min_tags=args.min_tags)
-    except ValueError as e:
-        raise InputError(str(e)) from None
+    options = _stream_options(args)
     rig = load_rig(args.rig)
-    specs = parse_cameras(args.camera, rig)
+    specs = _pairs(args.camera, "camera")
     models, tips = parse_bodies(args.rigid_body, args.tip)
     stats = run_stream(rig, specs, tracking=tracking, options=options, bodies=models, tips=tips,
                        out=args.out, say=lambda m: print(m, flush=True))
     print(f"{stats['n_frames']} frames in {stats['wall_s']:.2f} s: {stats['fps']:.1f} fps; "
-          f"latency mean {stats['latency_ms_mean']:.1f} ms, p95 {stats['latency_ms_p95']:.1f} "
-          f"ms; {stats['messages_sent']} messages sent "
+          f"latency p50 {stats['latency_ms_p50']:.1f} / p95 {stats['latency_ms_p95']:.1f} / "
+          f"p99 {stats['latency_ms_p99']:.1f} ms; {stats['frames_dropped']} frames dropped; "
+          f"{stats['faults']} camera faults; {stats['messages_sent']} messages sent to "
+          f"{stats['igtl']['connections']} client(s) "
           f"({', '.join(stats['devices']) or 'nothing tracked'})")
     return 0

@@ -25,7 +25,10 @@ Rates.
 
 Sets. Video files are frame-synchronous: a set holds frame i of every working
 camera (a camera ahead waits for the others). Live cameras are matched by time:
-a set is formed as soon as every working camera has a frame newer than the last set.
+a set is formed as soon as every working camera has a frame newer than the last set;
+a frame older than the newest one of the set by more than 1.5 of its camera's frame
+periods (a camera that stopped, or fell behind) is left out and counted as dropped,
+so that no set pairs images of different moments.
 
 Faults (``CameraEvent``, drained with ``events()``):
 
@@ -133,6 +136,8 @@ class _Camera:
         self.frames = self.used = self.dropped = self.faults = self.recoveries = 0
         self.next_index = 0
         self.end_pending: CameraEvent | None = None  # "ended", reported once a set lacks it
+        self.period_s = 1.0 / fps                    # frame period (live: measured)
+        self.last_t: float | None = None
         self.thread: threading.Thread | None = None
 
 
@@ -282,6 +287,16 @@ class Acquisition:
                     c.dropped += 1
             index = target
         else:
+            newest = max(g.t_s for g in pending.values())
+            for n, g in list(pending.items()):
+                c = self._cams[n]
+                if newest - g.t_s > 1.5 * c.period_s:  # stale: not of this moment
+                    del pending[n]
+                    c.slot = None
+                    c.dropped += 1
+            if any(c.state == "ok" and c.slot is None for c in cams):
+                self._cond.notify_all()
+                return None  # a working camera's fresh frame is yet to come
             index = self._sets
         self._sets += 1
         for n in pending:
@@ -370,6 +385,11 @@ class Acquisition:
                     self._cond.wait(0.1)
             if cam.slot is not None:
                 cam.dropped += 1
+            if cam.live and cam.last_t is not None:  # the frame period, smoothed
+                dt = g.t_s - cam.last_t
+                if 0 < dt < 2.0:
+                    cam.period_s = dt if cam.frames < 2 else 0.9 * cam.period_s + 0.1 * dt
+            cam.last_t = g.t_s
             cam.slot = g
             cam.frames += 1
             self._cond.notify_all()

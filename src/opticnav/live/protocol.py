@@ -54,7 +54,6 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from opticnav._checks import as_array
-from opticnav.live.igtl import check_device_name
 
 HEADER_SIZE = 58
 EXTENDED_HEADER_SIZE = 12
@@ -140,6 +139,19 @@ def decode_timestamp(ts: int) -> float:
 
 
 # -- packing -----------------------------------------------------------------------
+
+def check_device_name(name: str) -> str:
+    """A valid device name: 1..20 ASCII characters (``ValueError`` otherwise)."""
+    if not isinstance(name, str) or not name:
+        raise ValueError(f"device name: expected a non-empty string, got {name!r}")
+    try:
+        n = len(name.encode("ascii"))
+    except UnicodeEncodeError:
+        raise ValueError(f"device name {name!r}: must be ASCII") from None
+    if n > NAME_BYTES:
+        raise ValueError(f"device name {name!r}: at most {NAME_BYTES} characters")
+    return name
+
 
 def _ascii_field(text: str, size: int, what: str, *, allow_empty: bool) -> bytes:
     try:

@@ -42,8 +42,8 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 from opticnav.live import protocol
+from opticnav.live.igtl import DEFAULT_PORT
 
-DEFAULT_PORT = 18944
 CAPABILITIES = ("TRANSFORM", "STATUS", "CAPABILITY")
 _WAKE = object()
 _LISTEN = object()

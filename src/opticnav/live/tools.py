@@ -22,9 +22,9 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 
 from opticnav.conventions import Space
-from opticnav.interop.igtl import check_device_name, device_name, pose_matrix
 from opticnav.live import protocol
-from opticnav.markers.live import TIP_SUFFIX, LiveFrame
+from opticnav.live.igtl import check_device_name, device_name, pose_matrix
+from opticnav.live.tracker import TIP_SUFFIX, LiveFrame
 
 
 @dataclass(frozen=True)

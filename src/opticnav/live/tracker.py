@@ -31,7 +31,7 @@ from opticnav.geometry.rigid import Rigid3
 from opticnav.live.sksurgery import SksTracker
 from opticnav.markers.bodies import BodyResult, BodyTracker, BodyTrackingOptions
 from opticnav.markers.rigid_body import RigidBodyModel
-from opticnav.markers.tracking import FrameResult, Tracker, TrackingOptions
+from opticnav.markers.tracking import FrameResult, Tracker, TrackingOptions, marker_model_mm
 
 TIP_SUFFIX = "Tip"
 
@@ -117,11 +117,49 @@ class LiveTracker:
         else:
             index, images = item
             stamps = {}
+        return self.process(index, images, stamps_s=stamps, t_read_start_s=t0,
+                            read_s=t1 - t0)
+
+    def process(self, index: int, images: Mapping[str, np.ndarray], *,
+                stamps_s: Mapping[str, float] | None = None,
+                t_read_start_s: float | None = None, read_s: float = 0.0) -> LiveFrame:
+        """Track one frame set given by the caller (``images``: the cameras that delivered)."""
+        t1 = self.clock()
         fr = self.tracker.track(index, images)
         bodies = self.body_tracker.track(fr)
         t2 = self.clock()
         self.frames_processed += 1
-        return LiveFrame(int(index), fr, bodies, stamps, t0, t1 - t0, t2 - t1)
+        t0 = t1 if t_read_start_s is None else t_read_start_s
+        return LiveFrame(int(index), fr, bodies, dict(stamps_s or {}), t0, read_s, t2 - t1)
+
+    def warm_up(self) -> None:
+        """Track one synthetic frame with throw-away trackers (numba compilation, caches):
+        the first live frame is then not seconds late. The frame shows the first rigid
+        body's tags (or one marker) about 20 tag sides in front of the first camera."""
+        from opticnav.markers.aruco import render_marker_image
+
+        L = self.tracker.options.marker_length_mm
+        models = self.body_tracker.models
+        quads = ({i: c for i, c in models[0].corners_by_id.items()} if models
+                 else {0: marker_model_mm(L)})
+        side = max(float(np.linalg.norm(q[1] - q[0])) for q in quads.values())
+        first = self.rig.cameras[0]
+        facing = Rigid3.from_rodrigues(np.array([np.pi, 0.0, 0.0]), np.array([0, 0, 20 * side]))
+        world_from_scene = first.cam_from_world.inverse() @ facing
+        images = {}
+        for cam in self.rig.cameras:
+            img = np.full((cam.height, cam.width), 255, np.uint8)
+            for mid, q in quads.items():
+                px = cam.project(world_from_scene.apply(q))
+                inside = np.all(np.isfinite(px)) and np.all(px >= 10) and \
+                    np.all(px < np.array(cam.size) - 10)
+                if inside:
+                    img = np.minimum(img, render_marker_image(px, cam.size, marker_id=mid,
+                                                              pad_px=8))
+            images[cam.name] = img
+        result = Tracker(self.rig, self.tracker.options).track(0, images)
+        BodyTracker(self.rig, models, self.body_tracker.options,
+                    tips=self.body_tracker.tips).track(result)
 
     def __iter__(self) -> Iterator[LiveFrame]:
         while True:

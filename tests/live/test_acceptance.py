@@ -1,4 +1,5 @@
-"""Interoperability: the OpenIGTLink reference library's example clients and pyigtl's client.
+"""The live service end to end: the OpenIGTLink reference library's example clients,
+pyigtl's client, and a short soak (benchmarks/bench_stream_soak.py runs 10 minutes).
 
 The C++ clients are built from Debian's ``openigtlink-examples`` against
 ``libopenigtlink-dev`` (OpenIGTLink 1.11: header version 1) with g++; the tests skip
@@ -18,6 +19,7 @@ from pathlib import Path
 import numpy as np
 import pyigtl
 import pytest
+from benchmarks.bench_stream_soak import MAX_RSS_GROWTH_MB, TOOLS, run_soak
 
 from opticnav.geometry.rigid import Rigid3
 from opticnav.live import protocol as p
@@ -188,3 +190,17 @@ def test_pyigtl_client_gets_header_v2_with_transform_status():
             np.testing.assert_array_equal(hidden.matrix, np.eye(4))
         finally:
             client.stop()
+
+
+@pytest.mark.slow
+def test_short_soak_three_clients():
+    r = run_soak(15.0)
+    assert r["errors"] == []
+    assert r["balance_ok"]  # sent + dropped = produced, every connection
+    assert r["stays"]["produced"] == r["stays"]["sent"] == r["stays"]["received"] \
+        == r["produced_total"] == len(TOOLS) * r["frames"]
+    assert r["stays"]["dropped"] == 0
+    assert r["slow"]["dropped"] > 0 and r["slow"]["received"] == r["slow"]["sent"]
+    assert r["rejoins"]["sessions"] >= 5 and r["rejoins"]["matched"] == r["rejoins"]["sessions"]
+    assert r["rss_growth_mb"] <= MAX_RSS_GROWTH_MB
+    assert r["ok"]
