@@ -21,12 +21,13 @@ class FakeCapture:
 
     ``n``: frames before grab() returns False; ``raise_at``: grab() raises there;
     ``period_s``: a live camera's frame period (grab blocks for it); ``frames``:
-    images to cycle through instead of blank ones (their index is still written).
+    images to cycle through instead of blank ones (their index is still written);
+    ``retrieve_s``: time retrieve() takes (a slow decoder).
     """
 
     def __init__(self, size, *, n=None, raise_at=None, period_s=0.0, fps=30.0, start=0,
-                 frames=None, colour=False):
-        self.size, self.n, self.raise_at = size, n, raise_at
+                 frames=None, colour=False, retrieve_s=0.0):
+        self.size, self.n, self.raise_at, self.retrieve_s = size, n, raise_at, retrieve_s
         self.period_s, self.fps, self.frames, self.colour = period_s, fps, frames, colour
         self.i = start
         self.released = False
@@ -46,6 +47,8 @@ class FakeCapture:
         return True
 
     def retrieve(self):
+        if self.retrieve_s:
+            time.sleep(self.retrieve_s)  # a slow decoder
         w, h = self.size
         k = self.i - 1
         if self.frames is not None:

@@ -70,6 +70,25 @@ def test_realtime_files_keep_their_rate_and_drop_what_the_tracker_cannot_take():
         assert s.frames == n and s.used + s.dropped == n and s.dropped > 0.4 * n
 
 
+def test_realtime_files_decoded_too_slowly_skip_frames_instead_of_lagging():
+    fps, n = 100.0, 80
+    srcs = [FakeSource(nm, [FakeCapture(SIZE, n=n, fps=fps, retrieve_s=0.025)])
+            for nm in ("left", "right")]
+    lags = []
+    with Acquisition(srcs, rig(), AcquisitionOptions(realtime=True)) as acq:
+        deadline = time.monotonic() + 20
+        while not acq.finished and time.monotonic() < deadline:
+            fs = acq.next(timeout_s=0.5)
+            if fs is not None:
+                lags.append(time.perf_counter() - fs.t_s)
+        stats = acq.stats()
+    # decoding at 40 fps a file due at 100 fps: without skipping the last frame would be
+    # n * 15 ms = 1.2 s late; frames more than a period late are skipped (dropped) instead
+    assert len(lags) > 5 and max(lags[len(lags) // 2:]) < 0.4
+    for s in stats:
+        assert s.frames == n and s.used + s.dropped == n and s.dropped > n / 3
+
+
 def test_a_video_that_ends_early_is_a_fault_and_the_others_go_on():
     srcs = [FakeSource("left", [FakeCapture(SIZE, n=10)]),
             FakeSource("right", [FakeCapture(SIZE, n=16)])]

@@ -21,7 +21,9 @@ Rates.
 - ``realtime=True``, and live cameras always: each camera delivers at its own
   rate; a frame that the tracker did not take before the next one arrived is
   replaced by it and counted as dropped (``CameraStats.dropped``). Nothing is
-  queued beyond one frame per camera.
+  queued beyond one frame per camera. A file's frame whose time has passed by more
+  than a frame period before it could be read (decoding too slow) is skipped
+  (``grab`` only) and counted as dropped too, so the delay never accumulates.
 
 Sets. Video files are frame-synchronous: a set holds frame i of every working
 camera (a camera ahead waits for the others). Live cameras are matched by time:
@@ -341,6 +343,8 @@ class Acquisition:
                 wait = due - self.clock()
                 if wait > 0 and self._stop.wait(wait):
                     return
+                if wait < -1.0 / cam.fps and self._skip(cam, i):
+                    continue  # more than a frame late: skipped, as a camera would overwrite it
                 t, wall = due, self._wall0 + (due - self._t0)
             else:
                 t, wall = self.clock(), self.wall()
@@ -360,6 +364,21 @@ class Acquisition:
             image = _convert(img, opt.colour)
             self._deliver(cam, Grab(cam.name, i, image, t, wall))
             cam.next_index = i + 1
+
+    def _skip(self, cam: _Camera, i: int) -> bool:
+        """Pass over frame ``i`` of a file (grab without decoding to an image); False when
+        the file has no frame ``i`` (then read as usual, to end it)."""
+        try:
+            ok = cam.cap.grab()
+        except Exception:  # noqa: BLE001
+            ok = False
+        if not ok:
+            return False
+        with self._cond:
+            cam.frames += 1
+            cam.dropped += 1
+        cam.next_index = i + 1
+        return True
 
     def _read(self, cam: _Camera) -> tuple[np.ndarray | None, str, tuple[float, float]]:
         """(image or None, why not, (clock, wall) when grab() returned)."""
