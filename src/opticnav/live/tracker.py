@@ -156,7 +156,9 @@ class LiveTracker:
                 if inside:
                     img = np.minimum(img, render_marker_image(px, cam.size, marker_id=mid,
                                                               pad_px=8))
-            images[cam.name] = img
+            # a colour mask wants colour images (it then hides the grey scene: no harm)
+            images[cam.name] = (img if self.tracker.options.colour_mask is None
+                                else np.repeat(img[:, :, None], 3, axis=2))
         result = Tracker(self.rig, self.tracker.options).track(0, images)
         BodyTracker(self.rig, models, self.body_tracker.options,
                     tips=self.body_tracker.tips).track(result)
