@@ -155,8 +155,8 @@ def main(argv: list[str] | None = None) -> int:
         if line.startswith("OpenIGTLink server on"):
             threading.Thread(target=read, daemon=True).start()
 
-    print(f"stream: {n_video} stereo 1080p frames at {FPS:g} fps (realtime), {cores} cores",
-          flush=True)
+    print(f"stream: {n_video} stereo 1080p frames at {FPS:g} fps (realtime), {cores} cores, "
+          f"load average {os.getloadavg()[0]:.1f}", flush=True)
     opts = StreamOptions(port=port, realtime=True, marker_ids=(marker_id,), report_every_s=2.0,
                          wait_for_client_s=5.0, linger_s=0.5)
     stats = run_stream(rig, {c: str(p) for c, p in videos.items()}, tracking=tracking,
@@ -187,6 +187,7 @@ def main(argv: list[str] | None = None) -> int:
           f"{np.max(errs) if errs else float('nan'):.2f} mm")
     print(f"baseline (bare Tracker.track, same frames, side by side): p95 {base_p95:.1f} ms; "
           f"stream p95 / tracking p95 = {stats['latency_ms_p95'] / base_p95:.2f}")
+    print(f"load average at the end {os.getloadavg()[0]:.1f} (other processes share the cores)")
     met = (stats["fps_delivered"] >= TARGET_FPS and stats["latency_ms_p95"] <= TARGET_P95_MS
            and stats["frames_dropped"] == 0 and len(mine) == n_video)
     print("stream targets " + ("met" if met else "MISSED"))
