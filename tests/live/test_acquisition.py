@@ -81,10 +81,13 @@ def test_realtime_files_decoded_too_slowly_skip_frames_instead_of_lagging():
             fs = acq.next(timeout_s=0.5)
             if fs is not None:
                 lags.append(time.perf_counter() - fs.t_s)
+                assert fs.missing == ()  # a frame one camera skipped is dropped for all
         stats = acq.stats()
+        events = acq.events()
     # decoding at 40 fps a file due at 100 fps: without skipping the last frame would be
     # n * 15 ms = 1.2 s late; frames more than a period late are skipped (dropped) instead
     assert len(lags) > 5 and max(lags[len(lags) // 2:]) < 0.4
+    assert events == []  # the files ended together: skipping is no fault
     for s in stats:
         assert s.frames == n and s.used + s.dropped == n and s.dropped > n / 3
 

@@ -137,6 +137,7 @@ class _Camera:
         self.slot: Grab | None = None
         self.frames = self.used = self.dropped = self.faults = self.recoveries = 0
         self.next_index = 0
+        self.end_index: int | None = None  # frames a file had (set when it ended)
         self.end_pending: CameraEvent | None = None  # "ended", reported once a set lacks it
         self.period_s = 1.0 / fps                    # frame period (live: measured)
         self.last_t: float | None = None
@@ -282,6 +283,15 @@ class Acquisition:
             target = max(g.index for g in pending.values())
             if any(c.state == "ok" and c.slot.index < target for c in cams):
                 return None  # a camera behind: it will deliver frame ``target``
+            if any(c.slot is None and c.end_index is not None and c.end_index > target
+                   for c in cams):
+                # a file that had frame ``target`` but skipped it (real time, too late):
+                # the set is dropped, not sent without it
+                for n in pending:
+                    self._cams[n].slot = None
+                    self._cams[n].dropped += 1
+                self._cond.notify_all()
+                return None
             pending = {n: g for n, g in pending.items() if g.index == target}
             for c in cams:  # stale frames of cameras that ended behind the others
                 if c.slot is not None and c.slot.index < target:
@@ -416,6 +426,7 @@ class Acquisition:
     def _end(self, cam: _Camera, i: int, detail: str, *, fault: bool) -> None:
         with self._cond:
             cam.state = "ended"
+            cam.end_index = i
             if fault:
                 cam.end_pending = CameraEvent(cam.name, "ended", i, self.wall(),
                                               f"video ended at frame {i} ({detail})")
