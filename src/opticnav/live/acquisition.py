@@ -283,8 +283,8 @@ class Acquisition:
             target = max(g.index for g in pending.values())
             if any(c.state == "ok" and c.slot.index < target for c in cams):
                 return None  # a camera behind: it will deliver frame ``target``
-            if any(c.slot is None and c.end_index is not None and c.end_index > target
-                   for c in cams):
+            if any(c.end_index is not None and c.end_index > target
+                   and (c.slot is None or c.slot.index != target) for c in cams):
                 # a file that had frame ``target`` but skipped it (real time, too late):
                 # the set is dropped, not sent without it
                 for n in pending:
