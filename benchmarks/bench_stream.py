@@ -21,6 +21,7 @@ from __future__ import annotations
 import argparse
 import csv
 import os
+import resource
 import socket
 import subprocess
 import sys
@@ -159,8 +160,11 @@ def main(argv: list[str] | None = None) -> int:
           f"load average {os.getloadavg()[0]:.1f}", flush=True)
     opts = StreamOptions(port=port, realtime=True, marker_ids=(marker_id,), report_every_s=2.0,
                          wait_for_client_s=5.0, linger_s=0.5)
+    cpu0 = resource.getrusage(resource.RUSAGE_SELF)
     stats = run_stream(rig, {c: str(p) for c, p in videos.items()}, tracking=tracking,
                        options=opts, say=connect_when_up)
+    cpu1 = resource.getrusage(resource.RUSAGE_SELF)
+    cpu_s = (cpu1.ru_utime - cpu0.ru_utime) + (cpu1.ru_stime - cpu0.ru_stime)
     stop.set()
     time.sleep(0.2)
     name = f"Marker{marker_id}"
@@ -173,7 +177,10 @@ def main(argv: list[str] | None = None) -> int:
             if m.metadata.get("TransformStatus") == "OK":
                 errs.append(np.linalg.norm(protocol.decode_transform(m.content)[:3, 3]
                                            - gt[order[k]]))
+    cpu0 = resource.getrusage(resource.RUSAGE_SELF)
     base = bare_tracking_ms(rig, videos, tracking, n_video)
+    cpu1 = resource.getrusage(resource.RUSAGE_SELF)
+    base_cpu_s = (cpu1.ru_utime - cpu0.ru_utime) + (cpu1.ru_stime - cpu0.ru_stime)
     base_p95 = float(np.percentile(base[1:], 95)) if len(base) > 1 else float("nan")
     print(f"delivered {stats['n_frames']} frames at {stats['fps_delivered']:.2f} fps "
           f"(target >= {TARGET_FPS:g}); dropped {stats['frames_dropped']}; "
@@ -187,6 +194,10 @@ def main(argv: list[str] | None = None) -> int:
           f"{np.max(errs) if errs else float('nan'):.2f} mm")
     print(f"baseline (bare Tracker.track, same frames, side by side): p95 {base_p95:.1f} ms; "
           f"stream p95 / tracking p95 = {stats['latency_ms_p95'] / base_p95:.2f}")
+    n_used = max(stats["n_frames"], 1)
+    print(f"CPU time: stream {1000 * cpu_s / n_used:.1f} ms per delivered frame (all threads: "
+          f"decoding {n_video} frames x 2 cameras, tracking, serving; warm-up included), "
+          f"baseline decode + track {1000 * base_cpu_s / max(len(base), 1):.1f} ms per frame")
     print(f"load average at the end {os.getloadavg()[0]:.1f} (other processes share the cores)")
     met = (stats["fps_delivered"] >= TARGET_FPS and stats["latency_ms_p95"] <= TARGET_P95_MS
            and stats["frames_dropped"] == 0 and len(mine) == n_video)
