@@ -167,6 +167,11 @@ class Capture:
             return None
         return _load_png(files[camera], camera, self.rig, colour)
 
+    def read_frame(self, frame_index: int, *, colour: bool = False) -> dict[str, np.ndarray]:
+        """The images of one frame, {camera: image}, cameras missing from it left out."""
+        return {c: im for c in self.cameras
+                if (im := self.read(frame_index, c, colour=colour)) is not None}
+
     def image_path(self, frame_index: int, camera: str) -> Path:
         """Where the image of ``camera`` in ``frame_index`` is (or would be), layout frames."""
         if self.layout != "frames":

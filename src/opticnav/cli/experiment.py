@@ -1,6 +1,6 @@
 """Re-run a thesis' evaluation on opticnav's phantoms and tabulate it beside the thesis.
 
-  opticnav experiment markers OUT [--quick] [--seed N] [--jobs 2]
+  opticnav experiment markers OUT [--quick] [--seed N] [--jobs 2 | --scheduler ADDRESS]
 
 markers: the stereo-webcam ArUco thesis (two 1080p webcams 123 mm apart, OpenCV
 ArUco, RGB/HSV/HLS inRange masks, XY platform square, robot arm circle). Sweeps
@@ -13,7 +13,9 @@ Writes OUT/tables.md, tables.json, tables.csv (the thesis' Tables 5.1-5.5, optic
 beside the thesis' published figures, 'n/a' where the thesis gives none),
 OUT/plots/*.png, OUT/records.json, and the renders and tracks of every cell.
 --quick: one size and distance, few frames (about 2 minutes on 2 cores). The full
-run takes about 15-30 minutes on 2 cores.
+run takes about 15-30 minutes on 2 cores. The tasks run on Dask (as `opticnav batch`):
+--jobs N local worker processes (1: in this process), or --scheduler tcp://HOST:PORT on an
+existing cluster whose workers have opticnav and see OUT at the same absolute path.
 """
 
 from __future__ import annotations
@@ -47,8 +49,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     m.add_argument("--quick", action="store_true",
                    help="small sweep: 30 mm at 600 mm, few frames (< 2 min)")
     m.add_argument("--seed", type=int, default=0, help="phantom seed (the rig; default 0)")
-    m.add_argument("--jobs", type=int, default=None,
-                   help="worker processes (default: min(2, CPUs))")
+    where = m.add_mutually_exclusive_group()
+    where.add_argument("--jobs", type=int, default=None,
+                       help="local worker processes (default: min(2, CPUs); 1: inline)")
+    where.add_argument("--scheduler", metavar="ADDRESS",
+                       help="run the tasks on an existing Dask cluster (tcp://HOST:PORT)")
     m.add_argument("--sizes", metavar="MM,...",
                    help="marker sizes, mm, in [15, 40] (default 15,20,30,40)")
     m.add_argument("--distances", metavar="MM,...",
@@ -122,8 +127,16 @@ def run(args) -> int:
                                 description=msg[:60])
         else:
             on_event = progress_printer()
+    if args.scheduler is not None:
+        from opticnav.evaluation.engine import EngineOptions
+
+        try:
+            EngineOptions(scheduler=args.scheduler)
+        except ValueError as e:
+            raise InputError(str(e).partition(": ")[2], field="--scheduler") from None
     try:
-        result = run_experiment(args.out, options, on_event=on_event)
+        result = run_experiment(args.out, options, on_event=on_event,
+                                scheduler=args.scheduler)
     finally:
         if progress is not None:
             progress.stop()

@@ -28,6 +28,7 @@ COMMANDS = {
     "markers": "markers",
     "evaluate": "evaluate",
     "experiment": "experiment",
+    "batch": "batch",
     "stream": "stream",
     "pivot": "pivot",
     "overlay": "overlay",

@@ -51,7 +51,8 @@ def _fmt(v) -> str:
     return "nan" if not math.isfinite(v) else f"{v:.4f}"
 
 
-def _print_tables(tables: dict) -> None:
+def print_tables(tables: dict, *, label: str = "capture") -> None:
+    """Print ``skin_tables.build_tables``' tables (``label``: what a row's ``capture`` is)."""
     out = sys.stdout
     console = Console(file=out, width=None if out.isatty() else 170, highlight=False)
     quantities = [("triangulation_error_mm", "triangulation error of the inliers (mm)")]
@@ -59,7 +60,7 @@ def _print_tables(tables: dict) -> None:
         quantities.append(("distance_to_gt_mm", "distance of the inliers to the GT (mm)"))
     for q, title in quantities:
         t = Table(title=title)
-        for c in ("capture", "region", "detector"):
+        for c in (label, "region", "detector"):
             t.add_column(c)
         for k in STAT_KEYS:
             t.add_column(k, justify="right")
@@ -96,6 +97,6 @@ def run(args: argparse.Namespace) -> int:
     tables, path = write_skin_report(args.results, gt=args.gt, capture=args.capture,
                                      pair=args.pair, frame=args.frame, options=options)
     if not args.quiet:
-        _print_tables(tables)
+        print_tables(tables)
         print(f"wrote {path}", file=sys.stderr)
     return 0

@@ -44,17 +44,13 @@ def _parse_frames(spec: str) -> list[int]:
     return sorted(set(out))
 
 
-def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("capture", metavar="CAPTURE", help="capture folder (with rig.yaml)")
-    parser.add_argument("--out", required=True, metavar="OUT", help="output folder")
+def add_pipeline_arguments(parser: argparse.ArgumentParser) -> None:
+    """The pipeline's options (also those of ``opticnav batch``)."""
     parser.add_argument("--detector", choices=("surf", "mser", "both"), default="both",
                         help="feature detector(s) (default both)")
     parser.add_argument("--auto-roi", action="store_true",
                         help="find the skin region automatically (with rois.json: both apply)")
     parser.add_argument("--no-rois", action="store_true", help="ignore CAPTURE/rois.json")
-    parser.add_argument("--jobs", type=int, default=1, metavar="N",
-                        help="frames processed in parallel (processes; default 1)")
-    parser.add_argument("--frames", metavar="LIST", help="frame indices, e.g. 0,2,5-9")
     parser.add_argument("--surface", choices=("plane", "quadric", "auto"), default="auto",
                         help="outlier-removal surface model (default auto)")
     parser.add_argument("--max-distance-mm", type=float, default=None, metavar="D",
@@ -62,14 +58,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--depth-mm", type=float, nargs=2, default=None,
                         metavar=("MIN", "MAX"), help="working-depth range (mm)")
     parser.add_argument("--seed", type=int, default=0, help="MSAC random seed (default 0)")
-    parser.add_argument("--quiet", action="store_true", help="no progress bar")
 
 
-def run(args) -> int:
-    from opticnav.evaluation.skin_analysis import analyze_capture
+def pipeline_options(args):
+    """``SkinOptions`` from the arguments of ``add_pipeline_arguments`` (InputError on a
+    bad value)."""
     from opticnav.skin.pipeline import SkinOptions
 
-    frames = _parse_frames(args.frames) if args.frames else None
     kw: dict = {"detectors": ("surf", "mser") if args.detector == "both" else (args.detector,),
                 "auto_roi": bool(args.auto_roi), "surface": args.surface}
     if args.max_distance_mm is not None:
@@ -77,9 +72,26 @@ def run(args) -> int:
     if args.depth_mm is not None:
         kw["min_depth_mm"], kw["max_depth_mm"] = args.depth_mm
     try:
-        options = SkinOptions(**kw)
+        return SkinOptions(**kw)
     except ValueError as e:
         raise InputError(str(e)) from None
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("capture", metavar="CAPTURE", help="capture folder (with rig.yaml)")
+    parser.add_argument("--out", required=True, metavar="OUT", help="output folder")
+    add_pipeline_arguments(parser)
+    parser.add_argument("--jobs", type=int, default=1, metavar="N",
+                        help="frames processed in parallel (processes; default 1)")
+    parser.add_argument("--frames", metavar="LIST", help="frame indices, e.g. 0,2,5-9")
+    parser.add_argument("--quiet", action="store_true", help="no progress bar")
+
+
+def run(args) -> int:
+    from opticnav.evaluation.skin_analysis import analyze_capture
+
+    frames = _parse_frames(args.frames) if args.frames else None
+    options = pipeline_options(args)
     run_kw = {"options": options, "frames": frames, "jobs": args.jobs, "seed": args.seed,
               "use_rois": not args.no_rois}
     if args.quiet:

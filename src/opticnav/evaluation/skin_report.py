@@ -44,7 +44,9 @@ from opticnav.evaluation.skin_tables import (  # noqa: E402
 )
 from opticnav.io.atomic import write_json, write_text  # noqa: E402
 
-__all__ = ["build_report", "write_report", "write_skin_report", "figure_png", "FIGURES"]
+__all__ = ["build_report", "write_report", "write_skin_report", "figure_png", "FIGURES",
+           "fig_histogram", "fig_boxplots", "fig_timings", "stats_table", "tests_table",
+           "timings_table", "img_tag", "CSS"]
 
 FIGURES = ("matches", "histogram", "boxplots", "cloud", "timings")
 DET_COLOURS = {"mser": "#1f77b4", "surf": "#ff7f0e"}
@@ -89,7 +91,7 @@ def fig_histogram(folders: Sequence[ResultsFolder]):
     return fig
 
 
-def fig_boxplots(folders: Sequence[ResultsFolder], distances=None):
+def fig_boxplots(folders: Sequence[ResultsFolder], distances=None, *, per: str = "capture"):
     n_rows = 2 if distances is not None else 1
     fig, axes = plt.subplots(n_rows, 1, figsize=(max(6, 1.6 * len(folders) + 3), 3.6 * n_rows),
                              squeeze=False)
@@ -118,7 +120,8 @@ def fig_boxplots(folders: Sequence[ResultsFolder], distances=None):
         handles = [plt.Rectangle((0, 0), 1, 1, color=_colour(d, i), alpha=0.6)
                    for i, d in enumerate(dets)]
         ax.legend(handles, dets, loc="upper right")
-    axes[0, 0].set_title("Inliers per capture and detector (boxes: quartiles, whiskers: 1.5 IQR)")
+    axes[0, 0].set_title(f"Inliers per {per} and detector (boxes: quartiles, whiskers: "
+                         "1.5 IQR)")
     fig.tight_layout()
     return fig
 
@@ -158,7 +161,7 @@ def fig_cloud(folder: ResultsFolder):
     return fig
 
 
-def fig_timings(timings: Sequence[dict]):
+def fig_timings(timings: Sequence[dict], *, title: str = "Time per stage"):
     stages = list(dict.fromkeys(k for t in timings for k in t["stages_s"]))
     fig, ax = plt.subplots(figsize=(max(6, 0.9 * len(stages) + 3), 4))
     w = 0.8 / max(1, len(timings))
@@ -171,7 +174,7 @@ def fig_timings(timings: Sequence[dict]):
     ax.set_xticks(x)
     ax.set_xticklabels(stages, rotation=20)
     ax.set_ylabel("mean time per frame (s)")
-    ax.set_title("Time per stage")
+    ax.set_title(title)
     ax.legend()
     ax.grid(alpha=0.3, axis="y")
     return fig
@@ -215,7 +218,7 @@ def fig_matches(folder: ResultsFolder, images: dict, pair: str, frame: int, *,
 
 # -- HTML ---------------------------------------------------------------------------------------
 
-_CSS = """
+CSS = """
 body{font-family:system-ui,Segoe UI,Helvetica,Arial,sans-serif;margin:24px;color:#222}
 h1{font-size:22px}h2{font-size:18px;margin-top:28px;border-bottom:1px solid #ccc}
 table{border-collapse:collapse;font-size:12px;margin:8px 0}
@@ -238,8 +241,11 @@ def _f(v, digits: int = 4) -> str:
     return "&ndash;" if not math.isfinite(x) else f"{x:.{digits}f}"
 
 
-def _stats_table(rows: Sequence[dict], quantity: str, title: str) -> str:
-    head = ["capture", "region", "detector", *STAT_KEYS, "matches", "inliers", "discarded",
+def stats_table(rows: Sequence[dict], quantity: str, title: str, *,
+                label: str = "capture") -> str:
+    """HTML table of ``skin_tables`` rows (``label`` heads the column of their ``capture``
+    key: a capture, or a patient in a study)."""
+    head = [label, "region", "detector", *STAT_KEYS, "matches", "inliers", "discarded",
             "area cm²", "features/cm²"]
     out = [f"<h3>{html.escape(title)}</h3><table><tr>"]
     out += [f"<th class='l'>{h}</th>" if i < 3 else f"<th>{h}</th>" for i, h in enumerate(head)]
@@ -259,12 +265,13 @@ def _stats_table(rows: Sequence[dict], quantity: str, title: str) -> str:
     return "".join(out)
 
 
-def _tests_table(tests: Sequence[dict]) -> str:
+def tests_table(tests: Sequence[dict], *, label: str = "capture") -> str:
+    """HTML table of the MSER vs SURF tests of ``skin_tables.build_tables``."""
     if not tests:
         return "<p class='note'>No MSER vs SURF test (needs both detectors).</p>"
-    out = ["<table><tr><th class='l'>capture</th><th class='l'>quantity</th><th>Welch t</th>"
-           "<th>df</th><th>p</th><th>F</th><th>df</th><th>p</th><th class='l'>significant "
-           "(means / variances)</th></tr>"]
+    out = [f"<table><tr><th class='l'>{html.escape(label)}</th><th class='l'>quantity</th>"
+           "<th>Welch t</th><th>df</th><th>p</th><th>F</th><th>df</th><th>p</th>"
+           "<th class='l'>significant (means / variances)</th></tr>"]
     for t in tests:
         if "error" in t:
             out.append(f"<tr><td class='l'>{html.escape(t['capture'])}</td><td class='l'>"
@@ -282,9 +289,10 @@ def _tests_table(tests: Sequence[dict]) -> str:
     return "".join(out)
 
 
-def _timings_table(timings: Sequence[dict]) -> str:
+def timings_table(timings: Sequence[dict], *, label: str = "capture") -> str:
+    """HTML table of the mean time per frame of each stage (``build_tables``' timings)."""
     stages = list(dict.fromkeys(k for t in timings for k in t["stages_s"]))
-    out = ["<table><tr><th class='l'>capture</th><th>frames</th>"]
+    out = [f"<table><tr><th class='l'>{html.escape(label)}</th><th>frames</th>"]
     out += [f"<th>{html.escape(s)}</th>" for s in stages]
     out.append("<th>per frame</th></tr>")
     for t in timings:
@@ -295,7 +303,8 @@ def _timings_table(timings: Sequence[dict]) -> str:
     return "".join(out)
 
 
-def _img(png: bytes, alt: str) -> str:
+def img_tag(png: bytes, alt: str) -> str:
+    """An <img> with the PNG embedded (base64)."""
     return (f"<img alt='{html.escape(alt)}' src='data:image/png;base64,"
             f"{base64.b64encode(png).decode('ascii')}'>")
 
@@ -307,34 +316,34 @@ def build_report(folders: Sequence[ResultsFolder], tables: dict, *, images=None,
     detections figure (None: left out, with a note); ``distances``: per folder, the (N,)
     distances to the ground truth (for the box plots)."""
     parts = [f"<!DOCTYPE html><html><head><meta charset='utf-8'><title>{html.escape(title)}"
-             f"</title><style>{_CSS}</style></head><body><h1>{html.escape(title)}</h1>"]
+             f"</title><style>{CSS}</style></head><body><h1>{html.escape(title)}</h1>"]
     parts.append("<p class='note'>Results: " + ", ".join(
         f"{html.escape(f.name)} ({html.escape(str(f.path))})" for f in folders) + "</p>")
     for n in notes:
         parts.append(f"<p class='note'>{html.escape(n)}</p>")
     parts.append("<h2>Statistics</h2>")
-    parts.append(_stats_table([*tables["rows"], *tables["totals"]], "triangulation_error_mm",
+    parts.append(stats_table([*tables["rows"], *tables["totals"]], "triangulation_error_mm",
                               "Triangulation error of the inliers (mm)"))
     if tables.get("has_gt"):
-        parts.append(_stats_table([*tables["rows"], *tables["totals"]], "distance_to_gt_mm",
+        parts.append(stats_table([*tables["rows"], *tables["totals"]], "distance_to_gt_mm",
                                   f"Distance of the inliers to the ground truth (mm, gate "
                                   f"{tables['max_gate_mm']:g} mm)"))
     parts.append(f"<h3>MSER vs SURF (alpha {tables['alpha']:g})</h3>")
-    parts.append(_tests_table(tables["tests"]))
+    parts.append(tests_table(tables["tests"]))
     parts.append("<h3>Time per stage (mean s per frame)</h3>")
-    parts.append(_timings_table(tables["timings"]))
+    parts.append(timings_table(tables["timings"]))
     parts.append("<h2>Figures</h2>")
     if images is not None and pair is not None and frame is not None:
-        parts.append(_img(figure_png(fig_matches(folders[0], images, pair, frame)),
+        parts.append(img_tag(figure_png(fig_matches(folders[0], images, pair, frame)),
                           "detections and matches"))
     else:
         parts.append("<p class='note'>Detections on the images: the capture was not found "
                      "(pass --capture).</p>")
-    parts.append(_img(figure_png(fig_histogram(folders)), "triangulation error histogram"))
-    parts.append(_img(figure_png(fig_boxplots(folders, distances)), "box plots per capture"))
-    parts.append(_img(figure_png(fig_cloud(folders[0])), "3-D point cloud"))
+    parts.append(img_tag(figure_png(fig_histogram(folders)), "triangulation error histogram"))
+    parts.append(img_tag(figure_png(fig_boxplots(folders, distances)), "box plots per capture"))
+    parts.append(img_tag(figure_png(fig_cloud(folders[0])), "3-D point cloud"))
     if any(t["stages_s"] for t in tables["timings"]):
-        parts.append(_img(figure_png(fig_timings(tables["timings"])), "time per stage"))
+        parts.append(img_tag(figure_png(fig_timings(tables["timings"])), "time per stage"))
     parts.append("</body></html>\n")
     return "".join(parts)
 

@@ -27,7 +27,7 @@ import numpy as np
 
 from opticnav.evaluation.stats import describe
 
-__all__ = ["summarize"]
+__all__ = ["summarize", "options_json"]
 
 
 def _timing_stats(values: list[float]) -> dict[str, float]:
@@ -42,7 +42,9 @@ def _mean(values) -> float:
     return float(v.mean()) if v.size else float("nan")
 
 
-def _options_json(options) -> dict | None:
+def options_json(options) -> dict | None:
+    """An options dataclass as plain JSON data (nested dataclasses as dicts, tuples as
+    lists); None stays None."""
     if options is None:
         return None
 
@@ -118,5 +120,5 @@ def summarize(results: Sequence, *, options=None) -> dict:
     timings["total"] = _timing_stats([sum(fr.timings_s.values()) for fr in results])
     out["timings_s"] = timings
     out["messages"] = [m for fr in results for m in fr.messages]
-    out["options"] = _options_json(options)
+    out["options"] = options_json(options)
     return out

@@ -36,8 +36,8 @@ from opticnav.evaluation.stats import STAT_KEYS, describe, f_test, t_test
 from opticnav.io.tables import read_table
 from opticnav.skin.results_io import FeatureTable, read_features
 
-__all__ = ["TableOptions", "ResultsFolder", "load_results", "gt_distances", "build_tables",
-           "STAT_KEYS"]
+__all__ = ["TableOptions", "ResultsFolder", "load_results", "pool_results", "gt_distances",
+           "build_tables", "STAT_KEYS"]
 
 WHOLE = "whole"
 REGION_COLUMNS = ("region", "roi")
@@ -96,6 +96,69 @@ def load_results(path: str | Path, *, name: str | None = None) -> ResultsFolder:
     if "detectors" in summary and not isinstance(summary["detectors"], dict):
         raise InputError("expected an object", path=sp, field="detectors")
     return ResultsFolder(name or p.resolve().name, p, feats, region, summary)
+
+
+def pool_results(folders: Sequence[ResultsFolder], *, name: str, path: str | Path,
+                 gt: Sequence[dict] | None = None) -> tuple[ResultsFolder, dict | None]:
+    """Several results folders (e.g. the captures of one patient) as one, with their ground
+    truths (one per folder) pooled alike.
+
+    Features are concatenated; frame numbers are offset per folder (by the frames of the
+    folders before it) so frames of different captures stay apart, in the ground truth too.
+    The summary holds, per detector, ``area_cm2`` and ``features_per_cm2`` as the means over
+    the folders (as the totals of ``build_tables``), ``timings_s`` as the frame-weighted
+    means of the folders' per-frame means, and ``frames`` (offset).
+    """
+    folders = list(folders)
+    if not folders:
+        raise ValueError("folders: need at least one results folder")
+    if gt is not None and len(gt) != len(folders):
+        raise ValueError(f"gt: expected {len(folders)} ground truths, got {len(gt)}")
+    parts, regions, frames, gts = [], [], [], []
+    offset = 0
+    dets: dict[str, dict[str, list]] = {}
+    weighted: dict[str, list[tuple[float, int]]] = {}
+    for k, f in enumerate(folders):
+        ft = f.features
+        own = [int(x) for x in f.summary.get("frames", [])
+               if isinstance(x, int | float) and not isinstance(x, bool)]
+        top = max([*own, *ft.frame.tolist(), -1])
+        if gt is not None and len(gt[k]["frame"]):
+            top = max(top, int(np.nanmax(gt[k]["frame"])))
+        parts.append(FeatureTable(ft.frame + offset, ft.pair, ft.detector, ft.xyz_mm,
+                                  ft.triangulation_error_mm, ft.inlier, ft.px_a, ft.px_b))
+        regions.append(f.region)
+        frames += [x + offset for x in own]
+        if gt is not None:
+            gts.append({**gt[k], "frame": np.asarray(gt[k]["frame"]) + offset})
+        for det, s in f.summary.get("detectors", {}).items():
+            if isinstance(s, dict):
+                d = dets.setdefault(str(det), {"area_cm2": [], "features_per_cm2": []})
+                for key in d:
+                    d[key].append(_nan(s.get(key)))
+        n = len(own)
+        for stage, t in _timings(f.summary)["stages_s"].items():
+            weighted.setdefault(stage, []).append((t, n))
+        weighted.setdefault("total", []).append((_timings(f.summary)["per_frame_s"], n))
+        offset += top + 1
+    cat = [np.concatenate([getattr(p, a) for p in parts]) for a in (
+        "frame", "pair", "detector", "xyz_mm", "triangulation_error_mm", "inlier", "px_a",
+        "px_b")]
+    timings = {}
+    for stage, vals in weighted.items():
+        ok = [(t, n) for t, n in vals if math.isfinite(t) and n > 0]
+        total = sum(n for _, n in ok)
+        timings[stage] = {"mean": sum(t * n for t, n in ok) / total if total
+                          else float("nan")}
+    summary = {"frames": frames, "timings_s": timings,
+               "detectors": {d: {k: _finite_mean(v) for k, v in s.items()}
+                             for d, s in dets.items()}}
+    pooled_gt = None
+    if gt is not None:
+        pooled_gt = {c: np.concatenate([np.asarray(g[c]) for g in gts])
+                     for c in ("frame", "x_mm", "y_mm", "z_mm")}
+    return ResultsFolder(name, Path(path), FeatureTable(*cat),
+                         np.concatenate(regions), summary), pooled_gt
 
 
 def read_gt_features(gt_dir: str | Path) -> dict[str, np.ndarray]:

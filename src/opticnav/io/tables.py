@@ -82,7 +82,8 @@ def read_records(path: str | Path, *, required: Sequence[str], what: str = "file
     header = [h.strip() for h in lines[0]]
     missing = [c for c in required if c not in header]
     if missing:
-        raise InputError(f"missing column(s) {', '.join(missing)}", path=path)
+        raise InputError(f"missing column(s) {', '.join(missing)}", path=path,
+                         field=missing[0])
     idx: dict[str, int] = {}
     for j, c in enumerate(header):
         idx.setdefault(c, j)

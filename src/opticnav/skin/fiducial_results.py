@@ -37,13 +37,24 @@ def locate_to_files(capture_dir: str | Path, out: str | Path, *, options: Fiduci
         missing = sorted(set(frames) - {r.frame for r in results})
         if missing:
             raise InputError(f"no such frame(s) {missing}", path=cap.root, field="--frames")
+    write_fiducial_files(out, results, options=options, capture_root=cap.root,
+                         total_s=time.perf_counter() - t0)
+    return results
+
+
+def write_fiducial_files(out: str | Path, results: Sequence[FrameFiducials], *,
+                         options: FiducialOptions, capture_root: str | Path,
+                         total_s: float) -> None:
+    """fiducials.csv, fiducials_all.csv and fiducials_summary.json of per-frame results
+    (``locate_frame``'s, in frame order) into OUT; ``total_s`` is the run's wall time."""
+    out = Path(out)
     primary = [e for r in results for e in primary_estimates(r)]
     write_csv(out / "fiducials.csv", FIDUCIAL_COLUMNS, estimate_rows(primary))
     write_csv(out / "fiducials_all.csv", FIDUCIAL_COLUMNS,
               estimate_rows(e for r in results for e in r.estimates))
     stages = sorted({k for r in results for k in r.timings_s})
     summary = {
-        "capture": str(cap.root.resolve()),
+        "capture": str(Path(capture_root).resolve()),
         "options": {"marker_diameter_mm": list(options.marker_diameter_mm),
                     "min_depth_mm": options.min_depth_mm, "max_depth_mm": options.max_depth_mm,
                     "threshold": options.threshold, "methods": list(options.methods)},
@@ -52,7 +63,6 @@ def locate_to_files(capture_dir: str | Path, out: str | Path, *, options: Fiduci
                     "detections": {c: len(d) for c, d in r.detections.items()},
                     "timings_s": r.timings_s} for r in results],
         "timings_s": {k: sum(r.timings_s.get(k, 0.0) for r in results) for k in stages},
-        "total_s": time.perf_counter() - t0,
+        "total_s": float(total_s),
     }
     write_json(out / "fiducials_summary.json", summary)
-    return results

@@ -66,7 +66,8 @@ from opticnav.skin.preprocess import (
 
 __all__ = [
     "DETECTORS", "SURFACES", "SkinOptions", "PairResult", "DetectorResult", "FrameResult",
-    "process_frame", "process_capture", "facing_pairs", "skin_area", "quadric_is_degenerate",
+    "process_frame", "process_capture_frame", "process_capture", "facing_pairs", "skin_area",
+    "quadric_is_degenerate",
 ]
 
 DETECTORS = ("surf", "mser")
@@ -671,6 +672,16 @@ def process_frame(rig: Rig, images: Mapping[str, np.ndarray], *,
 
 # -- captures ------------------------------------------------------------------------------
 
+def process_capture_frame(capture, frame: int, *, options: SkinOptions = SkinOptions(),
+                          rois: Mapping[str, Sequence] | None = None,
+                          seed: int = 0) -> FrameResult:
+    """``process_frame`` on one frame of an opened capture, its MSAC seeded with
+    ``default_rng([seed, frame])``: the unit of work of ``process_capture`` (and of a batch
+    run), so results do not depend on which process runs which frame."""
+    return process_frame(capture.rig, capture.read_frame(frame), options=options, rois=rois,
+                         rng=np.random.default_rng([seed, frame]), frame=frame)
+
+
 _WORKER: dict = {}
 
 
@@ -685,10 +696,8 @@ def _worker_init(root: str):
 
 def _frame_task(args) -> FrameResult:
     fid, options, rois, seed = args
-    cap = _WORKER["capture"]
-    images = {c: im for c in cap.cameras if (im := cap.read(fid, c)) is not None}
-    return process_frame(cap.rig, images, options=options, rois=rois,
-                         rng=np.random.default_rng([seed, fid]), frame=fid)
+    return process_capture_frame(_WORKER["capture"], fid, options=options, rois=rois,
+                                 seed=seed)
 
 
 def process_capture(capture, *, options: SkinOptions = SkinOptions(),
@@ -716,9 +725,8 @@ def process_capture(capture, *, options: SkinOptions = SkinOptions(),
     out: list[FrameResult] = []
     if jobs == 1 or len(fids) <= 1:
         for i, fid in enumerate(fids):
-            images = {c: im for c in capture.cameras if (im := capture.read(fid, c)) is not None}
-            out.append(process_frame(capture.rig, images, options=options, rois=rois,
-                                     rng=np.random.default_rng([seed, fid]), frame=fid))
+            out.append(process_capture_frame(capture, fid, options=options, rois=rois,
+                                             seed=seed))
             if progress:
                 progress(i + 1, len(fids))
         return out

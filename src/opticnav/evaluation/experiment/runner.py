@@ -7,13 +7,14 @@ import os
 import sys
 import time
 from collections.abc import Callable
-from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
+from concurrent.futures import FIRST_COMPLETED, Future, wait
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
 from opticnav.errors import InputError
+from opticnav.evaluation.engine import Engine, EngineOptions
 from opticnav.evaluation.experiment.calibration_task import calibrate_task, calibration_summary
 from opticnav.evaluation.experiment.plots import write_plots
 from opticnav.evaluation.experiment.render_task import render_task
@@ -28,21 +29,6 @@ from opticnav.evaluation.experiment.spec import (
 from opticnav.evaluation.experiment.tables import build_tables, make_record, write_outputs
 from opticnav.evaluation.experiment.tracking_task import track_task
 from opticnav.io.atomic import write_json
-
-
-class _Inline:
-    """An executor that runs each task at submit (jobs = 1; no process start-up)."""
-
-    def submit(self, fn, *args) -> Future:
-        f: Future = Future()
-        try:
-            f.set_result(fn(*args))
-        except BaseException as e:  # noqa: BLE001 - handed to the caller as a future would
-            f.set_exception(e)
-        return f
-
-    def shutdown(self, wait: bool = True, cancel_futures: bool = False) -> None:
-        pass
 
 
 @dataclass(frozen=True)
@@ -63,11 +49,28 @@ def _check_out(out: Path) -> None:
                          "folder); give a new or empty OUT", path=out)
 
 
+def engine_options(options: ExperimentOptions, scheduler: str | None = None
+                   ) -> EngineOptions:
+    """The sweep's engine: ``scheduler``'s cluster if given, else ``options.jobs`` local
+    worker processes (Dask), or inline in this process for one job."""
+    if scheduler is not None:
+        return EngineOptions(scheduler=scheduler)
+    if options.jobs == 1:
+        return EngineOptions(inline=True)
+    return EngineOptions(workers=options.jobs)
+
+
 def run_experiment(out_dir: str | Path, options: ExperimentOptions, *,
                    on_event: Callable[[str, int, int], None] | None = None,
-                   ) -> ExperimentResult:
-    """Run the sweep into ``out_dir``; ``on_event(message, done, total)`` reports progress."""
+                   scheduler: str | None = None) -> ExperimentResult:
+    """Run the sweep into ``out_dir``; ``on_event(message, done, total)`` reports progress.
+
+    The tasks run on ``evaluation.engine`` (``engine_options``); with ``scheduler``
+    (``tcp://HOST:PORT``) on that cluster, whose workers must see ``out_dir`` at the same
+    (absolute) path: they write the renders and tracks there."""
     out = Path(out_dir)
+    if scheduler is not None:
+        out = out.absolute()
     _check_out(out)
     out.mkdir(parents=True, exist_ok=True)
     write_json(out / "experiment.json", {"kind": "markers", "options": options.to_json(),
@@ -84,8 +87,7 @@ def run_experiment(out_dir: str | Path, options: ExperimentOptions, *,
         if on_event is not None:
             on_event(msg, n_done, total)
 
-    executor = (_Inline() if options.jobs == 1 else
-                ProcessPoolExecutor(max_workers=options.jobs))
+    engine = Engine(engine_options(options, scheduler))
     pending: dict[Future, tuple] = {}
     render_done: dict[str, dict] = {}
     calib_state: dict = {}
@@ -96,7 +98,7 @@ def run_experiment(out_dir: str | Path, options: ExperimentOptions, *,
 
     def submit_render(spec, calib_views):
         d = out / "renders" / spec.key
-        f = executor.submit(render_task, spec, options, str(d), calib_views)
+        f = engine.submit(render_task, spec, options, str(d), calib_views)
         pending[f] = ("render", spec)
 
     def submit_track(t: TrackSpec):
@@ -104,9 +106,9 @@ def run_experiment(out_dir: str | Path, options: ExperimentOptions, *,
         rig_path = (true_rig if t.rig == "true" else
                     str(out / "calibration" / "rig.yaml"))
         bounds = render_done[t.render]["thresholds"].get(t.colour_space)
-        f = executor.submit(track_task, t, str(out / "renders" / t.render), rig_path,
-                            spec.marker_mm, spec.trajectory, bounds,
-                            str(out / "tracks" / t.render / t.key))
+        f = engine.submit(track_task, t, str(out / "renders" / t.render), rig_path,
+                          spec.marker_mm, spec.trajectory, bounds,
+                          str(out / "tracks" / t.render / t.key))
         pending[f] = ("track", t)
 
     def release_tracks():
@@ -123,6 +125,7 @@ def run_experiment(out_dir: str | Path, options: ExperimentOptions, *,
             submit_track(t)
 
     try:
+        engine.open()
         if calib is not None:
             submit_render(calib, options.calib_views)
         for spec in renders:
@@ -131,7 +134,7 @@ def run_experiment(out_dir: str | Path, options: ExperimentOptions, *,
             done_set, _ = wait(list(pending), return_when=FIRST_COMPLETED)
             for f in done_set:
                 kind, what = pending.pop(f)
-                result = f.result()  # a worker's exception ends the run (with its traceback)
+                result = f.result().value  # a worker's exception ends the run
                 n_done += 1
                 if kind == "render":
                     timings["render_s"] += 0.0 if result["reused"] else result["render_s"]
@@ -141,8 +144,8 @@ def run_experiment(out_dir: str | Path, options: ExperimentOptions, *,
                     _check_same_rig(rig_file, Path(true_rig))
                     if what.key == "calib":
                         ident = {"render": result["identity"], "corner_refine": "xfit"}
-                        cf = executor.submit(calibrate_task, str(out / "renders" / "calib"),
-                                             str(out / "calibration"), ident)
+                        cf = engine.submit(calibrate_task, str(out / "renders" / "calib"),
+                                           str(out / "calibration"), ident)
                         pending[cf] = ("calibrate", None)
                         event("rendered the calibration recording"
                               + (" (reused)" if result["reused"] else ""))
@@ -160,10 +163,8 @@ def run_experiment(out_dir: str | Path, options: ExperimentOptions, *,
                     records.append(make_record(what, by_key[what.render], result["evaluation"]))
                     event(f"tracked {what.render} {what.key}")
                 release_tracks()
-    except BaseException:
-        executor.shutdown(wait=False, cancel_futures=True)
-        raise
-    executor.shutdown()
+    finally:
+        engine.close()  # cancels what is left after an exception
 
     records.sort(key=lambda r: (r["render"], r["rig"], r["refine"], r["colour_space"]))
     tables = build_tables(records, options)

@@ -1,0 +1,153 @@
+"""Benchmark: ``opticnav batch`` on 1 and 2 local Dask workers, and a projection of a study.
+
+``python -m benchmarks.bench_batch [--frames 4] [--scale 0.5] [--rounds 2] [--no-full-frame]``.
+A small study (2 skin phantoms x ``--frames`` frames at ``--scale`` image size, both
+detectors, default pipeline options) runs on a LocalCluster of 1 worker and one of 2
+workers, alternating, ``--rounds`` times each after a warm-up run on each cluster (numba
+kernels loaded in every worker); ``--force`` every time, so every run does all the tasks.
+
+* speedup = median wall time of the tasks on 1 worker / on 2 workers (target >= 1.8x);
+* scheduling overhead per task, on 1 worker: (wall time of the tasks - sum of the tasks'
+  compute times) / tasks, relative to the mean compute time of a task (target <= 5 %);
+  it holds everything that is not the task's own work: scheduling, transfer of the
+  results, gathering and writing each capture's files on the client.
+
+Then (unless ``--no-full-frame``) the time of one task at full resolution (4 x 2592 x 1920,
+one numba thread as in a worker) and the projected wall time of an 8-patient x 100-frame
+study on N workers: ceil(800 / N) x task time x (1 + overhead) + engine start.
+The load average of the machine is printed: the figures mean little on a busy machine.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import os
+import statistics
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+from opticnav.evaluation.batch.runner import BatchOptions, run_batch
+from opticnav.evaluation.engine import Engine, EngineOptions
+from opticnav.phantom.skin import SkinPhantomOptions, make_skin_phantom
+
+TARGET_SPEEDUP = 1.8
+TARGET_OVERHEAD = 0.05
+STUDY_PATIENTS, STUDY_FRAMES = 8, 100
+
+
+def _load() -> str:
+    return "load average " + ", ".join(f"{x:.2f}" for x in os.getloadavg()) + \
+        f" on {os.cpu_count()} CPUs"
+
+
+def _study(root: Path, frames: int, scale: float) -> Path:
+    rows = []
+    for k, seed in enumerate((31, 32)):
+        ph = root / f"ph{seed}"
+        make_skin_phantom(ph, seed=seed, options=SkinPhantomOptions(
+            n_frames=frames, image_scale=scale, supersample=1, workers=2))
+        rows.append(f"P{k + 1},{ph / 'capture'}")
+    study = root / "study.csv"
+    study.write_text("patient,capture\n" + "\n".join(rows) + "\n")
+    return study
+
+
+def _full_frame_task_s(root: Path) -> float:
+    """One full-resolution frame through the skin pipeline as a worker runs it (best of 2
+    after a warm-up)."""
+    import numba
+
+    from opticnav.evaluation.batch.tasks import skin_frame
+    from opticnav.skin.pipeline import SkinOptions
+
+    ph = root / "full"
+    t0 = time.perf_counter()
+    make_skin_phantom(ph, seed=33, options=SkinPhantomOptions(supersample=1, workers=2))
+    print(f"rendered a full-size frame in {time.perf_counter() - t0:.1f} s")
+    numba.set_num_threads(1)
+    try:
+        best = math.inf
+        for _ in range(3):
+            t0 = time.perf_counter()
+            skin_frame(str(ph / "capture"), "bench", 0, SkinOptions(), True, 0)
+            best = min(best, time.perf_counter() - t0)
+    finally:
+        numba.set_num_threads(numba.config.NUMBA_NUM_THREADS)
+    return best
+
+
+def run(frames: int, scale: float, rounds: int, full_frame: bool) -> int:
+    print(_load())
+    with tempfile.TemporaryDirectory() as tmp:
+        root = Path(tmp)
+        t0 = time.perf_counter()
+        study = _study(root, frames, scale)
+        print(f"study: 2 captures x {frames} frames at scale {scale} "
+              f"({time.perf_counter() - t0:.1f} s to render)")
+        options = BatchOptions(force=True)
+        walls: dict[int, list[float]] = {1: [], 2: []}
+        computes: dict[int, list[float]] = {1: [], 2: []}
+        starts = {}
+        with Engine(EngineOptions(workers=1)) as e1, Engine(EngineOptions(workers=2)) as e2:
+            engines = {1: e1, 2: e2}
+            starts = {n: e.start_s for n, e in engines.items()}
+            for n, e in engines.items():  # warm-up: numba kernels loaded in every worker
+                run_batch(study, root / f"out{n}", options=options, engine=e)
+            n_tasks = 0
+            for _ in range(rounds):
+                for n, e in engines.items():
+                    r = run_batch(study, root / f"out{n}", options=options, engine=e)
+                    assert r.ok and r.tasks_run == 2 * frames, r.errors
+                    n_tasks = r.tasks_run
+                    walls[n].append(r.seconds["tasks_s"])
+                    computes[n].append(r.task_s)
+                    print(f"  {n} worker(s): {r.seconds['tasks_s']:.2f} s wall for "
+                          f"{r.tasks_run} tasks, {r.task_s:.2f} s of compute", flush=True)
+        w1, w2 = statistics.median(walls[1]), statistics.median(walls[2])
+        c1 = statistics.median(computes[1])
+        task_s = c1 / n_tasks
+        speedup = w1 / w2
+        overhead = (w1 - c1) / n_tasks
+        ratio = overhead / task_s
+        over2 = (2 * w2 - statistics.median(computes[2])) / n_tasks
+        failed = 0
+        ok = speedup >= TARGET_SPEEDUP
+        failed += not ok
+        print(f"\nspeedup 1 -> 2 workers: {speedup:.2f}x (target >= {TARGET_SPEEDUP}x: "
+              f"{'PASS' if ok else 'MISSED'})")
+        ok = ratio <= TARGET_OVERHEAD
+        failed += not ok
+        print(f"overhead per task on 1 worker: {overhead * 1000:.0f} ms = {100 * ratio:.1f} % "
+              f"of the mean task time {task_s:.2f} s (target <= {100 * TARGET_OVERHEAD:.0f} "
+              f"%: {'PASS' if ok else 'MISSED'})")
+        print(f"idle + overhead per task on 2 workers: {over2 * 1000:.0f} ms "
+              f"({100 * over2 / task_s:.1f} %)")
+        print(f"engine start: {starts[1]:.1f} s (1 worker), {starts[2]:.1f} s (2 workers)")
+        if full_frame:
+            t_full = _full_frame_task_s(root)
+            n = STUDY_PATIENTS * STUDY_FRAMES
+            print(f"\none full-resolution frame task: {t_full:.2f} s (one numba thread)")
+            print(f"projected wall time of a {STUDY_PATIENTS}-patient x {STUDY_FRAMES}-frame "
+                  f"study ({n} tasks, both detectors, no fiducials):")
+            for workers in (1, 2, 4, 8, 16, 32, 64):
+                wall = math.ceil(n / workers) * t_full * (1 + ratio) + starts[2]
+                print(f"  {workers:3d} workers: {wall / 60:7.1f} min")
+        print(_load())
+    return 1 if failed else 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__)
+    ap.add_argument("--frames", type=int, default=4)
+    ap.add_argument("--scale", type=float, default=0.5)
+    ap.add_argument("--rounds", type=int, default=2)
+    ap.add_argument("--no-full-frame", action="store_true")
+    a = ap.parse_args([] if argv is None else argv)
+    return run(a.frames, a.scale, a.rounds, not a.no_full_frame)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main(sys.argv[1:]))
