@@ -231,7 +231,7 @@ def run_batch(study_file: str | Path, out_dir: str | Path, *,
     for row in study.rows:
         try:
             job = _plan(row, out, options)
-        except (InputError, OSError) as e:
+        except Exception as e:  # noqa: BLE001 - a capture that cannot be planned fails alone
             fail(row, e)
             continue
         if job is None:
@@ -321,7 +321,7 @@ def _run_jobs(engine: Engine, jobs: list[_Job], options: BatchOptions, progress,
                 try:
                     _write(job, options, engine)
                     done.append((job.row.patient, job.row.name))
-                except (InputError, OSError) as e:
+                except Exception as e:  # noqa: BLE001 - e.g. a full disk: this capture fails
                     failed.add(id(job))
                     fail(job.row, e)
                 job.skin.clear()
