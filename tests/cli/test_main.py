@@ -36,7 +36,8 @@ def test_console_entry_point_runs():
     assert r.returncode == 0 and "opticnav" in r.stdout
 
 
-@pytest.mark.parametrize("argv", [["--version"], ["--help"], ["skin", "--help"]])
+@pytest.mark.parametrize("argv", [["--version"], ["--help"], ["skin", "--help"],
+                                  ["batch", "--help"]])
 def test_help_and_version_import_no_heavy_module(argv):
     """--help and --version read the commands' docstrings from source; only the named
     command's module is imported (skin --help needs no OpenCV: its imports are inline)."""

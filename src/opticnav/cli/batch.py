@@ -29,7 +29,6 @@ from __future__ import annotations
 import argparse
 import sys
 
-from opticnav.cli.report import print_tables
 from opticnav.cli.skin import add_pipeline_arguments, pipeline_options
 from opticnav.errors import InputError
 
@@ -87,6 +86,8 @@ def run(args: argparse.Namespace) -> int:
                 progress=lambda done, total: prog.update(bar, completed=done, total=total))
         prog = None
     if not args.quiet and result.tables is not None:
+        from opticnav.cli.report import print_tables
+
         print_tables(result.tables, label="patient")
     s = result.seconds
     workers = len(result.workers)
