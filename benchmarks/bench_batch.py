@@ -56,8 +56,9 @@ def _study(root: Path, frames: int, scale: float) -> Path:
 
 
 def _full_frame_task_s(root: Path) -> float:
-    """One full-resolution frame through the skin pipeline as a worker runs it (best of 2
-    after a warm-up)."""
+    """One full-resolution frame through the skin pipeline as a worker runs it (one numba
+    and OpenCV thread; best of 3, the first one loading the kernels)."""
+    import cv2
     import numba
 
     from opticnav.evaluation.batch.tasks import skin_frame
@@ -67,7 +68,9 @@ def _full_frame_task_s(root: Path) -> float:
     t0 = time.perf_counter()
     make_skin_phantom(ph, seed=33, options=SkinPhantomOptions(supersample=1, workers=2))
     print(f"rendered a full-size frame in {time.perf_counter() - t0:.1f} s")
+    cv_threads = cv2.getNumThreads()
     numba.set_num_threads(1)
+    cv2.setNumThreads(1)
     try:
         best = math.inf
         for _ in range(3):
@@ -76,6 +79,7 @@ def _full_frame_task_s(root: Path) -> float:
             best = min(best, time.perf_counter() - t0)
     finally:
         numba.set_num_threads(numba.config.NUMBA_NUM_THREADS)
+        cv2.setNumThreads(cv_threads)
     return best
 
 
@@ -129,7 +133,7 @@ def run(frames: int, scale: float, rounds: int, full_frame: bool) -> int:
         if full_frame:
             t_full = _full_frame_task_s(root)
             n = STUDY_PATIENTS * STUDY_FRAMES
-            print(f"\none full-resolution frame task: {t_full:.2f} s (one numba thread)")
+            print(f"\none full-resolution frame task: {t_full:.2f} s (one numba and OpenCV thread)")
             print(f"projected wall time of a {STUDY_PATIENTS}-patient x {STUDY_FRAMES}-frame "
                   f"study ({n} tasks, both detectors, no fiducials):")
             for workers in (1, 2, 4, 8, 16, 32, 64):
