@@ -34,14 +34,24 @@ def test_printed_corners_are_scaled_and_warped():
     r2 = np.sum((pts[:, :2] - c) ** 2, axis=1)
     np.testing.assert_allclose(pts[:, 2], 0.5 * r2 / r2[outer[0]])
     assert b.to_json() == Chessboard().to_json()  # board.json keeps the nominal spec
+    wavy = Chessboard(waviness_mm=0.1, waviness_seed=9)
+    x0, y0, x1, y1 = wavy.bounds_xy()
+    g = np.random.default_rng(0)
+    xy = np.column_stack([g.uniform(x0, x1, 40000), g.uniform(y0, y1, 40000)])
+    assert np.sqrt(np.mean(wavy.surface_z(xy) ** 2)) == pytest.approx(0.1, rel=0.25)
+    waves = wavy.truth_json()["waviness_waves"]
+    z = sum(w["amp_mm"] * np.cos(w["kx_rad_per_mm"] * xy[:, 0] + w["ky_rad_per_mm"] * xy[:, 1]
+                                 + w["phase_rad"]) for w in waves)
+    np.testing.assert_allclose(z, wavy.surface_z(xy), atol=1e-12)  # the truth file's model
     t = b.truth_json()
     assert t["print_scale"] == 1.004 and t["warp_mm"] == 0.5
     np.testing.assert_allclose(t["object_points_mm"], pts)
 
 
-@pytest.mark.parametrize("warp", [0.0, 0.5, -2.0])
-def test_rays_hit_the_warped_surface_where_they_aim(warp):
-    b = Chessboard(warp_mm=warp)
+@pytest.mark.parametrize("warp, waviness", [(0.0, 0.0), (0.5, 0.0), (-2.0, 0.0), (0.0, 0.2),
+                                            (0.5, 0.1)])
+def test_rays_hit_the_warped_surface_where_they_aim(warp, waviness):
+    b = Chessboard(warp_mm=warp, waviness_mm=waviness, waviness_seed=4)
     rng = np.random.default_rng(0)
     targets = np.column_stack([rng.uniform(-40, 240, 50), rng.uniform(-40, 160, 50)])
     targets = np.column_stack([targets, b.surface_z(targets)])

@@ -4,7 +4,8 @@
       [--distance-mm 600] [--trajectory square|circle] [--frames N] [--exposure-ms 10]
       [--rolling-shutter-us 0] [--colour] [--calib-views 20] [--jpeg-quality Q]
       [--video-codec mp4v --video-bitrate-mbps 10] [--bayer RGGB|none] [--focus-mm MM]
-      [--no-auto-exposure] [--board-warp-mm MM] [--board-print-scale S]
+      [--no-auto-exposure] [--board-warp-mm MM] [--board-waviness-mm MM]
+      [--board-print-scale S]
   opticnav phantom skin OUT --seed N [--frames N] [--surface plane|cylinder]
       [--conditions ideal|realistic] [--texture noise|pores]
       [--motion breathing|patient] [--occluder] [--hidden-fraction F]
@@ -84,6 +85,8 @@ def add_arguments(parser) -> None:
                    help="fixed exposure and gain (no light change)")
     m.add_argument("--board-warp-mm", type=float, default=None,
                    help="printed board's bowl depth at its outer inner corners")
+    m.add_argument("--board-waviness-mm", type=float, default=None,
+                   help="RMS height of the board's random cockle (not a bowl; default 0)")
     m.add_argument("--board-print-scale", type=float, default=None,
                    help="printed / nominal size of the board (1.001 = 0.1 %% large)")
     m.set_defaults(_phantom=_run_markers)
@@ -150,6 +153,7 @@ def markers_options(args):
               "exposure_ms": args.exposure_ms, "line_time_us": args.rolling_shutter_us,
               "board_warp_mm": args.board_warp_mm,
               "board_print_scale": args.board_print_scale,
+              "board_waviness_mm": args.board_waviness_mm,
               "video_codec": args.video_codec, "video_bitrate_mbps": args.video_bitrate_mbps}
     return options_with_overrides(
         args.conditions, jpeg_quality=args.jpeg_quality, bayer=args.bayer,

@@ -20,6 +20,10 @@ truth by ``truth_json``:
   viewer, a bowl seen from its inside). In-plane positions are those of the flat print
   (the bending's change of arc length, below 2e-3 mm for 0.5 mm over the board, is
   neglected), and the shading keeps the flat board's normal (a tilt below 0.5 degree).
+* ``waviness_mm``: on top of the bowl, the cockle of paper glued on a board: a smooth
+  random height field, the sum of ``WAVES`` plane waves of wavelengths 50-150 mm,
+  random directions and phases (from ``waviness_seed``), of RMS height ``waviness_mm``
+  over the board. Unlike the bowl, no low-order model of the board absorbs it.
 
 ``object_points`` returns the corners as printed and rendered (the truth);
 ``nominal_object_points`` the spec's.
@@ -27,12 +31,15 @@ truth by ``truth_json``:
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
 from opticnav.geometry.rig import Rig
 from opticnav.geometry.rigid import Rigid3
+
+#: plane waves of the board's cockle (``waviness_mm``)
+WAVES = 8
 
 
 @dataclass(frozen=True)
@@ -47,6 +54,9 @@ class Chessboard:
     white_bgr: tuple[float, float, float] = (0.85, 0.86, 0.86)
     print_scale: float = 1.0  # the printed size over the nominal one
     warp_mm: float = 0.0  # bowl depth at the outer inner corners (module docstring)
+    waviness_mm: float = 0.0  # RMS height of the random cockle (module docstring)
+    waviness_seed: int = 0
+    _waves: np.ndarray = field(init=False, repr=False, compare=False)
 
     def __post_init__(self):
         if int(self.cols) != self.cols or int(self.rows) != self.rows or min(self.cols,
@@ -58,6 +68,16 @@ class Chessboard:
             raise ValueError(f"Chessboard.print_scale: in [0.9, 1.1], got {self.print_scale!r}")
         if not (np.isfinite(self.warp_mm) and abs(self.warp_mm) <= 10.0):
             raise ValueError(f"Chessboard.warp_mm: in [-10, 10] mm, got {self.warp_mm!r}")
+        if not (np.isfinite(self.waviness_mm) and 0 <= self.waviness_mm <= 2.0):
+            raise ValueError(f"Chessboard.waviness_mm: in [0, 2] mm, got {self.waviness_mm!r}")
+        g = np.random.default_rng([int(self.waviness_seed), 0x57A7E])
+        lam = g.uniform(50.0, 150.0, WAVES)
+        ang = g.uniform(0, 2 * np.pi, WAVES)
+        # rows: kx, ky (rad/mm), phase, amplitude (mm); RMS of the sum = waviness_mm
+        waves = np.column_stack([2 * np.pi / lam * np.cos(ang), 2 * np.pi / lam * np.sin(ang),
+                                 g.uniform(0, 2 * np.pi, WAVES),
+                                 np.full(WAVES, self.waviness_mm / np.sqrt(WAVES / 2))])
+        object.__setattr__(self, "_waves", waves)
 
     def to_json(self) -> dict:
         """The nominal spec (``calib/board.json``: what the user would type)."""
@@ -82,10 +102,17 @@ class Chessboard:
     def surface_z(self, xy: np.ndarray) -> np.ndarray:
         """Board-frame z (mm) of the printed surface at in-plane points (M, 2)."""
         xy = np.asarray(xy, float)
+        z = self._cockle_z(xy)
         if self.warp_mm == 0:
-            return np.zeros(len(xy))
+            return z
         d = xy - self.grid_centre_xy
-        return self.warp_mm * np.einsum("mi,mi->m", d, d) / self.warp_radius_mm ** 2
+        return z + self.warp_mm * np.einsum("mi,mi->m", d, d) / self.warp_radius_mm ** 2
+
+    def _cockle_z(self, xy: np.ndarray) -> np.ndarray:
+        if self.waviness_mm == 0:
+            return np.zeros(len(xy))
+        kx, ky, ph, amp = self._waves.T
+        return np.cos(xy[:, :1] * kx + xy[:, 1:2] * ky + ph) @ amp
 
     def intersect_local(self, origin: np.ndarray, dirs: np.ndarray) -> np.ndarray:
         """Ray parameter s (M,) of the first hit of rays ``origin + s dirs`` (board frame;
@@ -93,7 +120,7 @@ class Chessboard:
         o = np.broadcast_to(origin, dirs.shape)
         with np.errstate(divide="ignore", invalid="ignore"):
             if self.warp_mm == 0:
-                return -o[:, 2] / dirs[:, 2]
+                return self._refine_cockle(o, dirs, -o[:, 2] / dirs[:, 2])
             a = self.warp_mm / self.warp_radius_mm ** 2
             p = o[:, :2] - self.grid_centre_xy
             A = a * np.einsum("mi,mi->m", dirs[:, :2], dirs[:, :2])
@@ -101,7 +128,26 @@ class Chessboard:
             C = a * np.einsum("mi,mi->m", p, p) - o[:, 2]
             disc = B * B - 4 * A * C
             # the root that tends to the plane's -C / B as the warp vanishes
-            return -2 * C / (B + np.sign(B) * np.sqrt(disc))
+            s = -2 * C / (B + np.sign(B) * np.sqrt(disc))
+        return self._refine_cockle(o, dirs, s)
+
+    def _refine_cockle(self, o: np.ndarray, dirs: np.ndarray, s: np.ndarray) -> np.ndarray:
+        """Newton steps from the bowl's hit to the hit of the full surface (the cockle's
+        slope is below 0.03 and its height below 1 mm: 2 steps reach 1e-9 mm)."""
+        if self.waviness_mm == 0:
+            return s
+        a = self.warp_mm / self.warp_radius_mm ** 2
+        kx, ky, ph, amp = self._waves.T
+        with np.errstate(invalid="ignore"):
+            for _ in range(2):
+                p = o + s[:, None] * dirs
+                arg = p[:, :1] * kx + p[:, 1:2] * ky + ph
+                d = p[:, :2] - self.grid_centre_xy
+                f = p[:, 2] - a * np.einsum("mi,mi->m", d, d) - np.cos(arg) @ amp
+                sin = np.sin(arg) * amp
+                g = 2 * a * d - np.column_stack([sin @ kx, sin @ ky])
+                s = s - f / (dirs[:, 2] - np.einsum("mi,mi->m", g, dirs[:, :2]))
+        return s
 
     def object_points(self) -> np.ndarray:
         """(cols*rows, 3) inner corners as printed (scale and warp), row-major, mm."""
@@ -122,6 +168,11 @@ class Chessboard:
                               "+z away from the viewer of the printed face)",
                 "warp_centre_xy_mm": self.grid_centre_xy.tolist(),
                 "warp_radius_mm": self.warp_radius_mm,
+                "waviness_mm": float(self.waviness_mm),
+                "waviness_model": "z += sum_k amp_k cos(kx_k x + ky_k y + phase_k)",
+                "waviness_waves": [dict(zip(("kx_rad_per_mm", "ky_rad_per_mm", "phase_rad",
+                                             "amp_mm"), map(float, w))) for w in self._waves]
+                if self.waviness_mm else [],
                 "object_points_mm": self.object_points().tolist(),
                 "object_points_order": "row-major, corner (i, j) at index j * cols + i"}
 

@@ -25,8 +25,9 @@ the true cameras (``opticnav.phantom.render``):
   same). Optional colour (BGR) scene with coloured clutter.
 * a calibration recording of a 9 x 6 chessboard (25 mm squares) in ``calib_views``
   poses spread over the image, tilted up to 42 degrees, wholly seen by both cameras;
-  the board as printed may be warped (``board_warp_mm``, a bowl) and scaled
-  (``board_print_scale``) while ``calib/board.json`` keeps the nominal spec.
+  the board as printed may be warped (``board_warp_mm``, a bowl; ``board_waviness_mm``,
+  a random cockle) and scaled (``board_print_scale``) while ``calib/board.json`` keeps
+  the nominal spec.
 * webcam conditions (``webcam``: ``opticnav.phantom.webcam``): MJPEG, a Bayer sensor
   with demosaicing and a tone curve, auto-exposure and gain under a varying room
   light, a fixed-focus lens defocusing with depth; and ``video_codec``: the capture
@@ -331,6 +332,7 @@ class MarkersPhantomOptions:
     webcam: WebcamOptions = field(default_factory=WebcamOptions)
     board_warp_mm: float = 0.0  # printed board's bowl depth at its outer inner corners
     board_print_scale: float = 1.0  # printed size / nominal size of the board
+    board_waviness_mm: float = 0.0  # RMS height of the board's random cockle
     video_codec: str = ""  # "" = frames/ PNGs; else capture/<camera>.mp4 (compression.py)
     video_bitrate_mbps: float = 10.0
 
@@ -380,6 +382,7 @@ class MarkersPhantomOptions:
             bad("webcam", "must be a WebcamOptions")
         num("board_warp_mm", -5, 5)
         num("board_print_scale", 0.95, 1.05)
+        num("board_waviness_mm", 0, 1)
         if self.video_codec not in ("", *VIDEO_CODECS):
             bad("video_codec", f"must be '' (PNG frames) or one of {VIDEO_CODECS}")
         num("video_bitrate_mbps", 0, 200, lo_open=True)
@@ -609,7 +612,8 @@ def make_markers_phantom(out_dir: str | Path, *, seed: int,
     lighting = Lighting(to_light, ambient=float(rng.uniform(0.3, 0.4)))
     lighting = dataclasses.replace(lighting, diffuse=1.0 - lighting.ambient)
     scene = PlanarScene(card, traj, backdrop, lighting, o.colour)
-    board = Chessboard(print_scale=o.board_print_scale, warp_mm=o.board_warp_mm)
+    board = Chessboard(print_scale=o.board_print_scale, warp_mm=o.board_warp_mm,
+                       waviness_mm=o.board_waviness_mm, waviness_seed=seed)
     board_poses = sample_calibration_poses(rig, board, o.calib_views, rng,
                                            max_z_mm=backdrop.plane.point_mm[2] - 20.0)
     calib_scene = PlanarScene(board, StaticPose(np.eye(3), np.zeros(3)), backdrop, lighting,

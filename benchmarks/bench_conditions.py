@@ -1,0 +1,131 @@
+"""Benchmark: calibration under the markers phantom's conditions, against real calibrations.
+
+Run from the repository root: ``python -m benchmarks.bench_conditions [--seeds 301 302]``.
+
+1. The real range: opticnav's calibration (``detect_recording``/``detect_globs`` with the
+   default X-junction corners, then ``calibrate_rig``, as ``opticnav calibrate``) on the
+   real sets of ``../shared/data`` that hold a board: OpenCV's stereo sample (13 pairs,
+   640x480: left and right mono RMS, stereo RMS) and the ChArUco tutorial photos (4
+   views). The RMS values of these calibrations span the real range.
+2. Per seed, the markers phantom's calibration recording (20 views, 1080p) rendered
+   under ``ideal`` and ``realistic`` (``opticnav.phantom.markers_conditions``), then
+   calibrated the same way: per camera and rig RMS, focal and principal point errors,
+   baseline error, and the triangulation RMS of exact projections of points over
+   160 x 120 mm at 550-650 mm with the calibrated rig (``rig_triangulation_error``).
+   The true board is in gt/board_true.json; board.json holds the nominal 25 mm squares.
+
+Target: the realistic rig RMS and every realistic per-camera RMS lie inside the real range.
+Each seed renders 2 x 40 images at 1080p (about 3 min per condition on 2 idle cores).
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from opticnav.calib.boards import parse_board_spec
+from opticnav.calib.calibration import CalibrationOptions, calibrate_rig
+from opticnav.calib.detection import detect_globs, detect_recording
+from opticnav.evaluation.poses import rig_triangulation_error
+from opticnav.geometry.rig import load_rig
+from opticnav.phantom.markers import make_markers_phantom
+from opticnav.phantom.markers_conditions import markers_options
+
+SHARED = Path(os.environ.get("OPTICNAV_SHARED_DATA",
+                             Path(__file__).resolve().parents[2] / "shared" / "data"))
+OPTIONS = CalibrationOptions(holdout_folds=0)
+
+
+def _points_600() -> np.ndarray:
+    x, y, z = np.meshgrid(np.linspace(-80, 80, 9), np.linspace(-60, 60, 7), [550, 600, 650])
+    return np.column_stack([x.ravel(), y.ravel(), z.ravel()])
+
+
+def real_calibrations(shared: Path) -> list[tuple[str, float]]:
+    """(label, RMS px) of opticnav's calibrations of the real sets that are present."""
+    out = []
+    stereo = shared / "opencv_stereo_chessboard_9x6"
+    if stereo.is_dir():
+        spec = parse_board_spec("chessboard:9x6:25")
+        files = {c: sorted(stereo.glob(f"{c}*.jpg")) for c in ("left", "right")}
+        views, ids = detect_globs(files, spec, "classic")
+        _, rep = calibrate_rig(views, board=spec.to_json(), frame_ids=ids, options=OPTIONS)
+        out += [(f"OpenCV stereo sample, {c.name} mono", c.rms_px) for c in rep.cameras]
+        out.append(("OpenCV stereo sample, stereo", rep.pairs[0].rms_final_px))
+    charuco = shared / "opencv_aruco_charuco_tutorial" / "charuco_calibration"
+    if charuco.is_dir():
+        spec = parse_board_spec("charuco:5x7:40:20:DICT_6X6_250")
+        views, ids = detect_globs({"cam": sorted(charuco.glob("img_*.jpg"))}, spec, "classic")
+        _, rep = calibrate_rig(views, board=spec.to_json(), frame_ids=ids, options=OPTIONS)
+        out.append(("ChArUco tutorial photos, mono", rep.cameras[0].rms_px))
+    return out
+
+
+def phantom_calibration(root: Path) -> dict:
+    true = load_rig(root / "gt" / "rig_true.yaml")
+    spec = parse_board_spec("chessboard:9x6:25")  # what calib/board.json says
+    views, ids = detect_recording(root / "calib", spec, "classic")
+    est, rep = calibrate_rig(views, board=spec.to_json(), frame_ids=ids, options=OPTIONS)
+    e = rig_triangulation_error(est, true, _points_600(), a="left", b="right")
+    base = (np.linalg.norm(est.b_from_a("left", "right").t)
+            / np.linalg.norm(true.b_from_a("left", "right").t) - 1)
+    return {
+        "rms": {c.name: c.rms_px for c in rep.cameras} | {"rig": rep.pairs[0].rms_final_px},
+        "focal_err_pct": max(abs(est[c].K[0, 0] / true[c].K[0, 0] - 1) * 100
+                             for c in true.names),
+        "pp_err_px": max(float(np.hypot(*(est[c].K[:2, 2] - true[c].K[:2, 2])))
+                         for c in true.names),
+        "baseline_err_pct": 100 * base,
+        "tri_rms_mm": float(np.sqrt(np.nanmean(e ** 2))),
+    }
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--seeds", type=int, nargs="+", default=[301, 302])
+    ap.add_argument("--views", type=int, default=20)
+    ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--shared-data", type=Path, default=SHARED)
+    args = ap.parse_args(argv if argv is not None else [])
+    real = real_calibrations(args.shared_data)
+    if not real:
+        print(f"no real sets under {args.shared_data}: cannot measure the real range")
+        return 1
+    print("real calibrations (opticnav, X-junction corners):")
+    for label, rms in real:
+        print(f"  {label:<38} RMS {rms:.3f} px")
+    lo, hi = min(r for _, r in real), max(r for _, r in real)
+    print(f"  real range: {lo:.3f} - {hi:.3f} px")
+    rows = []
+    with tempfile.TemporaryDirectory(prefix="bench_conditions_") as tmp:
+        for seed in args.seeds:
+            for cond in ("ideal", "realistic"):
+                root = Path(tmp) / f"{cond}_s{seed}"
+                t0 = time.perf_counter()
+                make_markers_phantom(root, seed=seed, options=markers_options(
+                    cond, n_frames=1, calib_views=args.views, workers=args.workers))
+                rows.append((seed, cond, phantom_calibration(root)))
+                print(f"seed {seed} {cond}: rendered and calibrated in "
+                      f"{time.perf_counter() - t0:.0f} s", flush=True)
+    print(f"\n{'seed':>5} {'conditions':>10} {'left px':>8} {'right px':>9} {'rig px':>7} "
+          f"{'focal err %':>12} {'pp err px':>10} {'baseline %':>11} {'tri RMS mm':>11}")
+    for seed, cond, r in rows:
+        print(f"{seed:>5} {cond:>10} {r['rms']['left']:>8.3f} {r['rms']['right']:>9.3f} "
+              f"{r['rms']['rig']:>7.3f} {r['focal_err_pct']:>12.3f} {r['pp_err_px']:>10.2f} "
+              f"{r['baseline_err_pct']:>+11.3f} {r['tri_rms_mm']:>11.3f}")
+    inside = all(lo <= v <= hi for _, cond, r in rows if cond == "realistic"
+                 for v in r["rms"].values())
+    print(f"  realistic RMS inside the real range {lo:.3f}-{hi:.3f} px on every seed and "
+          f"camera: {inside} -> {'PASS' if inside else 'MISSED'}")
+    return 0 if inside else 1
+
+
+if __name__ == "__main__":
+    import sys
+
+    sys.exit(main(sys.argv[1:]))
