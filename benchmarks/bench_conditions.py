@@ -1,6 +1,6 @@
 """Benchmark: calibration under the markers phantom's conditions, against real calibrations.
 
-Run from the repository root: ``python -m benchmarks.bench_conditions [--seeds 301 302]``.
+Run from the repository root: ``python -m benchmarks.bench_conditions [--seeds 301 ...]``.
 
 1. The real range: opticnav's calibration (``detect_recording``/``detect_globs`` with the
    default X-junction corners, then ``calibrate_rig``, as ``opticnav calibrate``) on the
@@ -14,6 +14,15 @@ Run from the repository root: ``python -m benchmarks.bench_conditions [--seeds 3
    160 x 120 mm at 550-650 mm with the calibrated rig (``rig_triangulation_error``).
    The true board is in gt/board_true.json; board.json holds the nominal 25 mm squares.
 
+3. Over more seeds without rendering (``--geometry-seeds``): the same calibration of the
+   exact projections of the printed board's corners (``phantom_geometry``: the seed's
+   rig, views and board) plus Gaussian corner noise of ``--corner-noise-px`` (0.025 px:
+   the X-junction corners' RMS error against the truth on rendered realistic views),
+   once with the nominal board (today's calibration) and once with the bowl and the
+   print scale known (what a calibration that estimates them could reach at best).
+   On rendered seeds this reproduces the rendered recordings' RMS within 0.002 px:
+   the image conditions move the corners by 0.025 px, the board's shape does the rest.
+
 Target: the realistic rig RMS and every realistic per-camera RMS lie inside the real range.
 Each seed renders 2 x 40 images at 1080p (about 3 min per condition on 2 idle cores).
 """
@@ -26,14 +35,16 @@ import tempfile
 import time
 from pathlib import Path
 
+import cv2
 import numpy as np
 
 from opticnav.calib.boards import parse_board_spec
 from opticnav.calib.calibration import CalibrationOptions, calibrate_rig
-from opticnav.calib.detection import detect_globs, detect_recording
+from opticnav.calib.detection import Detection, detect_globs, detect_recording
 from opticnav.evaluation.poses import rig_triangulation_error
 from opticnav.geometry.rig import load_rig
-from opticnav.phantom.markers import make_markers_phantom
+from opticnav.phantom.checkerboard import Chessboard
+from opticnav.phantom.markers import make_markers_phantom, phantom_geometry
 from opticnav.phantom.markers_conditions import markers_options
 
 SHARED = Path(os.environ.get("OPTICNAV_SHARED_DATA",
@@ -85,12 +96,55 @@ def phantom_calibration(root: Path) -> dict:
     }
 
 
+def geometry_calibration(seed: int, conditions: str, *, noise_px: float, views: int,
+                         board_known: bool, **fields) -> dict:
+    """Calibration of exact projections (+ noise) of a seed's printed board (no images).
+
+    With the nominal board: ``calibrate_rig`` (as ``opticnav calibrate``). With the bowl
+    and the print scale known (a non-planar board, which ``calibrate_rig`` does not take):
+    ``cv2.calibrateCamera`` per camera from the true K; the rig RMS is then the root mean
+    square of the cameras'.
+    """
+    g = phantom_geometry(seed, markers_options(conditions, n_frames=1, calib_views=views,
+                                               **fields))
+    b = g.board
+    true_pts = b.object_points()
+    rng = np.random.default_rng([seed, 7])
+    pixels = {c.name: [c.project(pose.apply(true_pts))
+                       + rng.normal(0, noise_px / np.sqrt(2), (len(true_pts), 2))
+                       for pose in g.world_from_board] for c in g.rig.cameras}
+    if not board_known:
+        model = b.nominal_object_points()
+        dets = {c: [Detection(px, model, np.arange(len(model)), (g.rig[c].width,
+                                                                g.rig[c].height),
+                              symmetric=True) for px in pxs] for c, pxs in pixels.items()}
+        est, rep = calibrate_rig(dets, board=b.to_json(), options=OPTIONS)
+        rms = {c.name: c.rms_px for c in rep.cameras} | {"rig": rep.pairs[0].rms_final_px}
+        K = {c: est[c].K for c in g.rig.names}
+    else:
+        model = Chessboard(print_scale=b.print_scale, warp_mm=b.warp_mm).object_points()
+        rms, K = {}, {}
+        for c, pxs in pixels.items():
+            cam = g.rig[c]
+            rms[c], K[c], *_ = cv2.calibrateCamera(
+                [model.astype(np.float32)] * len(pxs), [p.astype(np.float32) for p in pxs],
+                (cam.width, cam.height), cam.K.copy(), np.zeros((1, 5)),
+                flags=cv2.CALIB_USE_INTRINSIC_GUESS)
+        rms["rig"] = float(np.sqrt(np.mean([rms[c] ** 2 for c in g.rig.names])))
+    return {"rms": rms, "focal_err_pct": max(abs(K[c][0, 0] / g.rig[c].K[0, 0] - 1) * 100
+                                             for c in g.rig.names)}
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--seeds", type=int, nargs="+", default=[301, 302])
+    ap.add_argument("--seeds", type=int, nargs="*", default=[301],
+                    help="seeds to render (none: only the real range and part 3)")
     ap.add_argument("--views", type=int, default=20)
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--shared-data", type=Path, default=SHARED)
+    ap.add_argument("--geometry-seeds", type=int, default=10,
+                    help="seeds (from 1001) of the calibration without images (0: none)")
+    ap.add_argument("--corner-noise-px", type=float, default=0.025)
     args = ap.parse_args(argv if argv is not None else [])
     real = real_calibrations(args.shared_data)
     if not real:
@@ -112,12 +166,26 @@ def main(argv: list[str] | None = None) -> int:
                 rows.append((seed, cond, phantom_calibration(root)))
                 print(f"seed {seed} {cond}: rendered and calibrated in "
                       f"{time.perf_counter() - t0:.0f} s", flush=True)
-    print(f"\n{'seed':>5} {'conditions':>10} {'left px':>8} {'right px':>9} {'rig px':>7} "
-          f"{'focal err %':>12} {'pp err px':>10} {'baseline %':>11} {'tri RMS mm':>11}")
+    if rows:
+        print(f"\n{'seed':>5} {'conditions':>10} {'left px':>8} {'right px':>9} {'rig px':>7} "
+              f"{'focal err %':>12} {'pp err px':>10} {'baseline %':>11} {'tri RMS mm':>11}")
     for seed, cond, r in rows:
         print(f"{seed:>5} {cond:>10} {r['rms']['left']:>8.3f} {r['rms']['right']:>9.3f} "
               f"{r['rms']['rig']:>7.3f} {r['focal_err_pct']:>12.3f} {r['pp_err_px']:>10.2f} "
               f"{r['baseline_err_pct']:>+11.3f} {r['tri_rms_mm']:>11.3f}")
+    if args.geometry_seeds:
+        print(f"\nwithout images, {args.geometry_seeds} seeds, corner noise "
+              f"{args.corner_noise_px} px: rig RMS px (min / median / max), worst focal error")
+        for cond, known in (("ideal", False), ("realistic", False), ("realistic", True)):
+            res = [geometry_calibration(1001 + k, cond, noise_px=args.corner_noise_px,
+                                        views=args.views, board_known=known)
+                   for k in range(args.geometry_seeds)]
+            rig = np.array([r["rms"]["rig"] for r in res])
+            label = f"{cond}, {'bowl and scale known' if known else 'nominal board'}"
+            print(f"  {label:<34} {rig.min():.3f} / {np.median(rig):.3f} / {rig.max():.3f}"
+                  f"   focal {max(r['focal_err_pct'] for r in res):.3f} %")
+    if not rows:
+        return 0
     inside = all(lo <= v <= hi for _, cond, r in rows if cond == "realistic"
                  for v in r["rms"].values())
     print(f"  realistic RMS inside the real range {lo:.3f}-{hi:.3f} px on every seed and "

@@ -584,6 +584,44 @@ def _random_card(rng: np.random.Generator, options: MarkersPhantomOptions) -> Ma
                       card_bgr=card)
 
 
+@dataclass(frozen=True)
+class PhantomGeometry:
+    """What a seed draws before any image is rendered (``phantom_geometry``)."""
+
+    rig: Rig
+    trajectory: object
+    card: MarkerCard
+    backdrop: Backdrop
+    lighting: Lighting
+    board: Chessboard  # as printed
+    world_from_board: tuple[Rigid3, ...]
+    rng: np.random.Generator  # the seed's generator after these draws (the images' noise)
+
+
+def phantom_geometry(seed: int, options: MarkersPhantomOptions) -> PhantomGeometry:
+    """The rig, trajectory, marker card, backdrop, light, printed board and calibration
+    poses of a seed, as ``make_markers_phantom`` renders them (benchmarks use it to
+    study a seed's geometry without rendering)."""
+    o = options
+    rng = np.random.default_rng(seed)
+    rig = make_stereo_rig(rng, render_scale=o.render_scale)
+    traj = make_trajectory(rng, kind=o.trajectory, distance_mm=o.distance_mm,
+                           speed_mm_s=o.speed_mm_s, square_mm=o.square_mm,
+                           circle_radius_mm=o.circle_radius_mm)
+    card = _random_card(rng, o)
+    backdrop = Backdrop.random(rng, depth_mm=max(o.distance_mm + 350.0, 1000.0),
+                               colour=o.colour, card_bgr=card.card_bgr)
+    to_light = np.array([rng.uniform(-0.4, 0.4), rng.uniform(-0.8, -0.3), -1.0])
+    lighting = Lighting(to_light, ambient=float(rng.uniform(0.3, 0.4)))
+    lighting = dataclasses.replace(lighting, diffuse=1.0 - lighting.ambient)
+    board = Chessboard(print_scale=o.board_print_scale, warp_mm=o.board_warp_mm,
+                       waviness_mm=o.board_waviness_mm, waviness_seed=seed)
+    board_poses = sample_calibration_poses(rig, board, o.calib_views, rng,
+                                           max_z_mm=backdrop.plane.point_mm[2] - 20.0)
+    return PhantomGeometry(rig, traj, card, backdrop, lighting, board, tuple(board_poses),
+                           rng)
+
+
 def make_markers_phantom(out_dir: str | Path, *, seed: int,
                          options: MarkersPhantomOptions | None = None,
                          **fields) -> MarkersPhantom:
@@ -598,26 +636,13 @@ def make_markers_phantom(out_dir: str | Path, *, seed: int,
         options = dataclasses.replace(options, **fields)
     o = options
     out = Path(out_dir)
-    rng = np.random.default_rng(seed)
     seconds: dict = {}
-
-    rig = make_stereo_rig(rng, render_scale=o.render_scale)
-    traj = make_trajectory(rng, kind=o.trajectory, distance_mm=o.distance_mm,
-                           speed_mm_s=o.speed_mm_s, square_mm=o.square_mm,
-                           circle_radius_mm=o.circle_radius_mm)
-    card = _random_card(rng, o)
-    backdrop = Backdrop.random(rng, depth_mm=max(o.distance_mm + 350.0, 1000.0),
-                               colour=o.colour, card_bgr=card.card_bgr)
-    to_light = np.array([rng.uniform(-0.4, 0.4), rng.uniform(-0.8, -0.3), -1.0])
-    lighting = Lighting(to_light, ambient=float(rng.uniform(0.3, 0.4)))
-    lighting = dataclasses.replace(lighting, diffuse=1.0 - lighting.ambient)
-    scene = PlanarScene(card, traj, backdrop, lighting, o.colour)
-    board = Chessboard(print_scale=o.board_print_scale, warp_mm=o.board_warp_mm,
-                       waviness_mm=o.board_waviness_mm, waviness_seed=seed)
-    board_poses = sample_calibration_poses(rig, board, o.calib_views, rng,
-                                           max_z_mm=backdrop.plane.point_mm[2] - 20.0)
-    calib_scene = PlanarScene(board, StaticPose(np.eye(3), np.zeros(3)), backdrop, lighting,
-                              o.colour)
+    g = phantom_geometry(seed, o)
+    rng, rig, traj, card, board, board_poses = (g.rng, g.rig, g.trajectory, g.card, g.board,
+                                                g.world_from_board)
+    scene = PlanarScene(card, traj, g.backdrop, g.lighting, o.colour)
+    calib_scene = PlanarScene(board, StaticPose(np.eye(3), np.zeros(3)), g.backdrop,
+                              g.lighting, o.colour)
 
     h_left = rig[CAMERA_NAMES[0]].height
     cond = _exposure_conditions(o, seed, h_left, len(board_poses))
