@@ -14,7 +14,7 @@
 OUT gets capture/ (rig.yaml, frames/), gt/ (poses.csv, rig_true.yaml, ...) and calib/
 (frames/, board.json), as shared/capture-format.md says.
 
---conditions picks a preset of the markers phantom (opticnav.phantom.
+For markers, --conditions picks a preset (opticnav.phantom.
 markers_conditions): ideal (the default: global shutter, no compression, no colour
 filter, in focus, fixed exposure, a flat board printed at scale) or realistic (a 1080p30
 webcam pair: MJPEG 80, Bayer RGGB + demosaicing + 2.2 tone curve, auto-exposure and gain
