@@ -1,20 +1,45 @@
-"""Chessboard of the calibration recording and its random views.
+"""Chessboard of the calibration recording, as printed, and its random views.
 
 Board frame (as ``opticnav.calib.boards``): origin at the first inner corner, x along a
 row of inner corners, y along a column, z = x cross y (away from the viewer of the
-printed face); object point of inner corner (i, j) is ``(i * square_mm, j * square_mm, 0)``,
-row-major (i along a row). The squares are ``(cols + 1) x (rows + 1)``, the top-left
-one (x < 0, y < 0) black, and a white margin surrounds them.
+printed face); the nominal object point of inner corner (i, j) is
+``(i * square_mm, j * square_mm, 0)``, row-major (i along a row). The squares are
+``(cols + 1) x (rows + 1)``, the top-left one (x < 0, y < 0) black, and a white margin
+surrounds them.
+
+The board as printed differs from that nominal spec (what the user types, and what
+``to_json`` writes into ``calib/board.json``) in two ways, both written to the ground
+truth by ``truth_json``:
+
+* ``print_scale``: the printer scaled the whole print (squares and margin) by this
+  factor (1.002 = +0.2 %); the squares measure ``square_mm * print_scale``;
+* ``warp_mm``: the board is not flat but a paraboloid bowl
+  ``z = warp_mm * r^2 / R^2``, r the in-plane distance from the centre of the inner-corner
+  grid and R that distance at the grid's outer corners (so the four outer inner corners
+  lie ``warp_mm`` behind the tangent plane at the centre; positive = away from the
+  viewer, a bowl seen from its inside). In-plane positions are those of the flat print
+  (the bending's change of arc length, below 2e-3 mm for 0.5 mm over the board, is
+  neglected), and the shading keeps the flat board's normal (a tilt below 0.5 degree).
+* ``waviness_mm``: on top of the bowl, the cockle of paper glued on a board: a smooth
+  random height field, the sum of ``WAVES`` plane waves of wavelengths 50-150 mm,
+  random directions and phases (from ``waviness_seed``), of RMS height ``waviness_mm``
+  over the board. Unlike the bowl, no low-order model of the board absorbs it.
+
+``object_points`` returns the corners as printed and rendered (the truth);
+``nominal_object_points`` the spec's.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
 from opticnav.geometry.rig import Rig
 from opticnav.geometry.rigid import Rigid3
+
+#: plane waves of the board's cockle (``waviness_mm``)
+WAVES = 8
 
 
 @dataclass(frozen=True)
@@ -27,6 +52,11 @@ class Chessboard:
     margin_mm: float = 25.0
     black_bgr: tuple[float, float, float] = (0.06, 0.06, 0.06)
     white_bgr: tuple[float, float, float] = (0.85, 0.86, 0.86)
+    print_scale: float = 1.0  # the printed size over the nominal one
+    warp_mm: float = 0.0  # bowl depth at the outer inner corners (module docstring)
+    waviness_mm: float = 0.0  # RMS height of the random cockle (module docstring)
+    waviness_seed: int = 0
+    _waves: np.ndarray = field(init=False, repr=False, compare=False)
 
     def __post_init__(self):
         if int(self.cols) != self.cols or int(self.rows) != self.rows or min(self.cols,
@@ -34,19 +64,120 @@ class Chessboard:
             raise ValueError("Chessboard.cols/rows: integers >= 2")
         if not self.square_mm > 0 or not self.margin_mm >= 0:
             raise ValueError("Chessboard.square_mm > 0, margin_mm >= 0")
+        if not (np.isfinite(self.print_scale) and 0.9 <= self.print_scale <= 1.1):
+            raise ValueError(f"Chessboard.print_scale: in [0.9, 1.1], got {self.print_scale!r}")
+        if not (np.isfinite(self.warp_mm) and abs(self.warp_mm) <= 10.0):
+            raise ValueError(f"Chessboard.warp_mm: in [-10, 10] mm, got {self.warp_mm!r}")
+        if not (np.isfinite(self.waviness_mm) and 0 <= self.waviness_mm <= 2.0):
+            raise ValueError(f"Chessboard.waviness_mm: in [0, 2] mm, got {self.waviness_mm!r}")
+        g = np.random.default_rng([int(self.waviness_seed), 0x57A7E])
+        lam = g.uniform(50.0, 150.0, WAVES)
+        ang = g.uniform(0, 2 * np.pi, WAVES)
+        # rows: kx, ky (rad/mm), phase, amplitude (mm); RMS of the sum = waviness_mm
+        waves = np.column_stack([2 * np.pi / lam * np.cos(ang), 2 * np.pi / lam * np.sin(ang),
+                                 g.uniform(0, 2 * np.pi, WAVES),
+                                 np.full(WAVES, self.waviness_mm / np.sqrt(WAVES / 2))])
+        object.__setattr__(self, "_waves", waves)
 
     def to_json(self) -> dict:
+        """The nominal spec (``calib/board.json``: what the user would type)."""
         return {"type": "chessboard", "inner_corners": [int(self.cols), int(self.rows)],
                 "square_mm": float(self.square_mm)}
 
+    @property
+    def printed_square_mm(self) -> float:
+        return self.square_mm * self.print_scale
+
+    @property
+    def grid_centre_xy(self) -> np.ndarray:
+        """Centre of the inner-corner grid as printed (board frame, mm)."""
+        s = self.printed_square_mm
+        return np.array([(self.cols - 1) * s / 2, (self.rows - 1) * s / 2])
+
+    @property
+    def warp_radius_mm(self) -> float:
+        """R: in-plane distance from the grid centre to its outer corners, as printed."""
+        return float(np.hypot(*self.grid_centre_xy))
+
+    def surface_z(self, xy: np.ndarray) -> np.ndarray:
+        """Board-frame z (mm) of the printed surface at in-plane points (M, 2)."""
+        xy = np.asarray(xy, float)
+        z = self._cockle_z(xy)
+        if self.warp_mm == 0:
+            return z
+        d = xy - self.grid_centre_xy
+        return z + self.warp_mm * np.einsum("mi,mi->m", d, d) / self.warp_radius_mm ** 2
+
+    def _cockle_z(self, xy: np.ndarray) -> np.ndarray:
+        if self.waviness_mm == 0:
+            return np.zeros(len(xy))
+        kx, ky, ph, amp = self._waves.T
+        return np.cos(xy[:, :1] * kx + xy[:, 1:2] * ky + ph) @ amp
+
+    def intersect_local(self, origin: np.ndarray, dirs: np.ndarray) -> np.ndarray:
+        """Ray parameter s (M,) of the first hit of rays ``origin + s dirs`` (board frame;
+        origin (3,) or (M, 3), dirs (M, 3)) with the printed surface; NaN or <= 0 if none."""
+        o = np.broadcast_to(origin, dirs.shape)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            if self.warp_mm == 0:
+                return self._refine_cockle(o, dirs, -o[:, 2] / dirs[:, 2])
+            a = self.warp_mm / self.warp_radius_mm ** 2
+            p = o[:, :2] - self.grid_centre_xy
+            A = a * np.einsum("mi,mi->m", dirs[:, :2], dirs[:, :2])
+            B = 2 * a * np.einsum("mi,mi->m", p, dirs[:, :2]) - dirs[:, 2]
+            C = a * np.einsum("mi,mi->m", p, p) - o[:, 2]
+            disc = B * B - 4 * A * C
+            # the root that tends to the plane's -C / B as the warp vanishes
+            s = -2 * C / (B + np.sign(B) * np.sqrt(disc))
+        return self._refine_cockle(o, dirs, s)
+
+    def _refine_cockle(self, o: np.ndarray, dirs: np.ndarray, s: np.ndarray) -> np.ndarray:
+        """Newton steps from the bowl's hit to the hit of the full surface (the cockle's
+        slope is below 0.03 and its height below 1 mm: 2 steps reach 1e-9 mm)."""
+        if self.waviness_mm == 0:
+            return s
+        a = self.warp_mm / self.warp_radius_mm ** 2
+        kx, ky, ph, amp = self._waves.T
+        with np.errstate(invalid="ignore"):
+            for _ in range(2):
+                p = o + s[:, None] * dirs
+                arg = p[:, :1] * kx + p[:, 1:2] * ky + ph
+                d = p[:, :2] - self.grid_centre_xy
+                f = p[:, 2] - a * np.einsum("mi,mi->m", d, d) - np.cos(arg) @ amp
+                sin = np.sin(arg) * amp
+                g = 2 * a * d - np.column_stack([sin @ kx, sin @ ky])
+                s = s - f / (dirs[:, 2] - np.einsum("mi,mi->m", g, dirs[:, :2]))
+        return s
+
     def object_points(self) -> np.ndarray:
-        """(cols*rows, 3) inner corners, row-major (i along a row), mm."""
+        """(cols*rows, 3) inner corners as printed (scale and warp), row-major, mm."""
+        xy = self.nominal_object_points()[:, :2] * self.print_scale
+        return np.column_stack([xy, self.surface_z(xy)])
+
+    def nominal_object_points(self) -> np.ndarray:
+        """(cols*rows, 3) inner corners of the spec, row-major (i along a row), mm."""
         j, i = np.mgrid[0:self.rows, 0:self.cols]
         return np.column_stack([i.ravel() * self.square_mm, j.ravel() * self.square_mm,
                                 np.zeros(i.size)])
 
+    def truth_json(self) -> dict:
+        """The board as printed (``gt/board_true.json``)."""
+        return {"nominal": self.to_json(), "print_scale": float(self.print_scale),
+                "printed_square_mm": self.printed_square_mm, "warp_mm": float(self.warp_mm),
+                "warp_model": "z = warp_mm * |xy - centre_xy|^2 / radius^2 (board frame, mm; "
+                              "+z away from the viewer of the printed face)",
+                "warp_centre_xy_mm": self.grid_centre_xy.tolist(),
+                "warp_radius_mm": self.warp_radius_mm,
+                "waviness_mm": float(self.waviness_mm),
+                "waviness_model": "z += sum_k amp_k cos(kx_k x + ky_k y + phase_k)",
+                "waviness_waves": [dict(zip(("kx_rad_per_mm", "ky_rad_per_mm", "phase_rad",
+                                             "amp_mm"), map(float, w))) for w in self._waves]
+                if self.waviness_mm else [],
+                "object_points_mm": self.object_points().tolist(),
+                "object_points_order": "row-major, corner (i, j) at index j * cols + i"}
+
     def bounds_xy(self) -> tuple[float, float, float, float]:
-        s, m = self.square_mm, self.margin_mm
+        s, m = self.printed_square_mm, self.margin_mm * self.print_scale
         return (-s - m, -s - m, self.cols * s + m, self.rows * s + m)
 
     def centre_xy(self) -> np.ndarray:
@@ -60,7 +191,7 @@ class Chessboard:
     def albedo(self, xy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         x0, y0, x1, y1 = self.bounds_xy()
         x, y = xy[:, 0], xy[:, 1]
-        s = self.square_mm
+        s = self.printed_square_mm
         with np.errstate(invalid="ignore"):
             inside = (x >= x0) & (x <= x1) & (y >= y0) & (y <= y1)
             a = np.floor(x / s) + 1  # square column 0 .. cols

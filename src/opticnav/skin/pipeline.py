@@ -76,8 +76,8 @@ from opticnav.skin.preprocess import (
 
 __all__ = [
     "DETECTORS", "SURFACES", "SkinOptions", "PairResult", "DetectorResult", "FrameResult",
-    "process_frame", "process_capture", "facing_pairs", "skin_area", "quadric_is_degenerate",
-    "working_distance_mm",
+    "process_frame", "process_capture_frame", "process_capture", "facing_pairs", "skin_area",
+    "quadric_is_degenerate", "working_distance_mm",
 ]
 
 #: SURF's default response floor and adaptive threshold (``SurfOptions``): least blob
@@ -826,6 +826,16 @@ def process_frame(rig: Rig, images: Mapping[str, np.ndarray], *,
 
 # -- captures ------------------------------------------------------------------------------
 
+def process_capture_frame(capture, frame: int, *, options: SkinOptions = SkinOptions(),
+                          rois: Mapping[str, Sequence] | None = None,
+                          seed: int = 0) -> FrameResult:
+    """``process_frame`` on one frame of an opened capture, its MSAC seeded with
+    ``default_rng([seed, frame])``: the unit of work of ``process_capture`` (and of a batch
+    run), so results do not depend on which process runs which frame."""
+    return process_frame(capture.rig, capture.read_frame(frame), options=options, rois=rois,
+                         rng=np.random.default_rng([seed, frame]), frame=frame)
+
+
 _WORKER: dict = {}
 
 
@@ -840,10 +850,18 @@ def _worker_init(root: str):
 
 def _frame_task(args) -> FrameResult:
     fid, options, rois, seed = args
-    cap = _WORKER["capture"]
-    images = {c: im for c in cap.cameras if (im := cap.read(fid, c)) is not None}
-    return process_frame(cap.rig, images, options=options, rois=rois,
-                         rng=np.random.default_rng([seed, fid]), frame=fid)
+    return process_capture_frame(_WORKER["capture"], fid, options=options, rois=rois,
+                                 seed=seed)
+
+
+def _check_pairs(rig: Rig, options: SkinOptions, rig_path) -> None:
+    """``InputError`` naming the rig file for a pair that cannot be rectified."""
+    for a, b in _pairs_used(rig, rig.names, options, []):
+        try:
+            pair_rectification(rig[a], rig[b])
+        except ValueError as e:
+            raise InputError(f"camera pair {a}|{b}: {str(e).removeprefix('cam_a, cam_b: ')}",
+                             path=rig_path, field=f"cameras[{b}]") from None
 
 
 def process_capture(capture, *, options: SkinOptions = SkinOptions(),
@@ -867,13 +885,13 @@ def process_capture(capture, *, options: SkinOptions = SkinOptions(),
                          f"{len(capture)} frames)", path=capture.root, field="frames")
     if not isinstance(jobs, int) or jobs < 1:
         raise ValueError(f"jobs: expected an integer >= 1, got {jobs!r}")
+    _check_pairs(capture.rig, options, capture.root / "rig.yaml")
     rois = dict(capture.rois) if use_rois else None
     out: list[FrameResult] = []
     if jobs == 1 or len(fids) <= 1:
         for i, fid in enumerate(fids):
-            images = {c: im for c in capture.cameras if (im := capture.read(fid, c)) is not None}
-            out.append(process_frame(capture.rig, images, options=options, rois=rois,
-                                     rng=np.random.default_rng([seed, fid]), frame=fid))
+            out.append(process_capture_frame(capture, fid, options=options, rois=rois,
+                                             seed=seed))
             if progress:
                 progress(i + 1, len(fids))
         return out
