@@ -12,8 +12,12 @@ Compared side by side: ``before`` (the matching and detector of main before the
 third-camera check: 1 px rows, ratio 0.9, fixed SURF threshold 12, no scale range or
 density bound, innermost MSER regions), ``default`` (``SkinOptions()``, made for skin:
 mole-sized features, at most 8 SURF keypoints per cm^2 of skin) and ``object`` (the same
-with the plaster object's feature sizes, 0.8-30 mm, and no density bound). Target: >= 97 %
-of all matches inside the box, with at least as many correct matches as before.
+with the plaster object's feature sizes, 0.8-30 mm, and no density bound), and
+``object_fine`` (``object`` with SURF's maxima searched on the full sampling grid,
+``search_step_factor=1``: the skin default searches a 2x coarser grid for speed, which
+on these small textured features finds a third fewer keypoints). ``--variants`` picks
+some. Target: >= 97 % of all matches inside the box, with at least as many correct
+matches as before.
 
 The matching was tuned on views 3-5; 5-7, 12-14 and 13-15 were looked at to diagnose
 failures; the other twelve triples are unseen.
@@ -23,6 +27,7 @@ from __future__ import annotations
 
 import argparse
 import sys
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -40,6 +45,7 @@ import _dino  # noqa: E402
 TUNED = {(3, 4, 5)}
 DIAGNOSED = {(5, 6, 7), (12, 13, 14), (13, 14, 15)}
 TARGET = 0.97
+VARIANTS = ("before", "default", "object", "object_fine")
 
 
 def before_options(rig) -> SkinOptions:
@@ -54,15 +60,18 @@ def before_options(rig) -> SkinOptions:
 
 
 def variants(rig) -> dict[str, SkinOptions]:
-    return {"before": before_options(rig), "default": SkinOptions(),
-            "object": SkinOptions(mole_diameter_mm=(0.8, 30.0), surf_max_per_cm2=None)}
+    obj = SkinOptions(mole_diameter_mm=(0.8, 30.0), surf_max_per_cm2=None)
+    return {"before": before_options(rig), "default": SkinOptions(), "object": obj,
+            "object_fine": obj.with_(surf=replace(obj.surf, search_step_factor=1))}
 
 
-def measure(triple) -> dict:
+def measure(triple, names) -> dict:
     rig = _dino.rig(triple)
     images = _dino.images(triple)
     out = {}
     for name, opts in variants(rig).items():
+        if name not in names:
+            continue
         fr = process_frame(rig, images, options=opts, rng=np.random.default_rng(0))
         for det, dr in fr.detectors.items():
             p = (np.concatenate([pr.points for pr in dr.pairs]) if dr.pairs
@@ -80,19 +89,21 @@ def _pct(n, k) -> str:
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--triples", nargs="*", default=None, metavar="A,B,C")
+    ap.add_argument("--variants", nargs="+", default=list(VARIANTS), choices=VARIANTS,
+                    help="'before' is always run (the reference)")
     a = ap.parse_args([] if argv is None else argv)
     if not _dino.DINO.exists():
         print(f"skipped: {_dino.DINO} not found")
         return 0
     triples = ([tuple(int(x) for x in t.split(",")) for t in a.triples] if a.triples
                else _dino.triples())
-    names = ("before", "default", "object")
+    names = tuple(dict.fromkeys(["before", *a.variants]))
     tot = {(s, n, d): np.zeros(3, int) for s in ("unseen", "all") for n in names
            for d in ("surf", "mser")}
     worst = {n: 1.0 for n in names}
     print("matches / inside the box (share) / inside box and visual hull, per variant")
     for t in triples:
-        r = measure(t)
+        r = measure(t, names)
         tag = "tuned" if t in TUNED else ("diagnosed" if t in DIAGNOSED else "unseen")
         for det in ("surf", "mser"):
             cells = []
@@ -114,7 +125,7 @@ def main(argv: list[str] | None = None) -> int:
                 m, b, h = tot[(s, n, det)]
                 cells.append(f"{n} {m:5d} {b:5d} ({_pct(m, b)}) {h:5d}")
             print(f"TOTAL {s:6s} {det}: " + " | ".join(cells))
-    for n in ("default", "object"):
+    for n in names[1:]:
         m, b, h = tot[("all", n, "surf")]
         mb, bb, hb = tot[("all", "before", "surf")]
         ok = m and b / m >= TARGET and h >= hb

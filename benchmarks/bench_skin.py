@@ -21,6 +21,7 @@
 from __future__ import annotations
 
 import argparse
+import os
 import statistics
 import sys
 import tempfile
@@ -72,13 +73,16 @@ def whole_process(capture_dir: Path, repeats: int) -> bool:
         for _ in range(repeats):
             t_ours.append(time_process(ours))
             t_plain.append(time_process(plain))
+        load = os.getloadavg()
     mo, mp = statistics.median(t_ours), statistics.median(t_plain)
     ratio = mo / mp
     ok = ratio <= WHOLE_TARGET
     print(f"whole processes: opticnav skin --detector surf {mo:.2f} s; plain imread + SIFT "
           f"detectAndCompute script {mp:.2f} s (medians of {repeats}, alternating; rounds: "
           + ", ".join(f"{a:.2f}/{b:.2f}" for a, b in zip(t_ours, t_plain)) + ")")
-    print(f"  ratio = {ratio:.2f}x (target <= {WHOLE_TARGET}) -> {'PASS' if ok else 'MISSED'}")
+    print(f"  ratio = {ratio:.2f}x (target <= {WHOLE_TARGET}) -> {'PASS' if ok else 'MISSED'}; "
+          f"load average {load[0]:.1f} / {load[1]:.1f} / {load[2]:.1f} (1 / 5 / 15 min, "
+          f"{os.cpu_count()} CPUs)")
     return ok
 
 
@@ -88,7 +92,8 @@ def in_process(capture_dir: Path, repeat: int) -> int:
     sift = cv2.SIFT_create()
     t_sift, kp = _best(lambda: [sift.detectAndCompute(im, None) for im in images.values()],
                        repeat)
-    print(f"\nin one process: OpenCV SIFT detectAndCompute, 4 images: {t_sift:.3f} s "
+    print(f"\nin one process (load average {os.getloadavg()[0]:.1f}): OpenCV SIFT "
+          f"detectAndCompute, 4 images: {t_sift:.3f} s "
           f"({sum(len(k[0]) for k in kp)} keypoints)")
     failed = 0
     for det in ("surf", "mser"):

@@ -13,17 +13,16 @@ of the moles >= 1.5 mm across seen by >= 2 cameras have an inlier within 1 mm.
 
 from __future__ import annotations
 
-import csv
 import json
 import shutil
 from pathlib import Path
 
 import numpy as np
 import pytest
-from scipy.spatial import cKDTree
 
 from opticnav.capture.reader import open_capture
 from opticnav.cli.main import main
+from opticnav.evaluation.skin_truth import inliers_of_result, load_truth, score_skin
 from opticnav.phantom.skin import SkinPhantomOptions, make_skin_phantom
 from opticnav.skin.pipeline import SkinOptions, process_capture, process_frame
 from opticnav.skin.preprocess import auto_roi, preprocess_image
@@ -49,46 +48,9 @@ def cylinder_phantom(tmp_path_factory):
     return _render(tmp_path_factory, "cylinder", 8)
 
 
-def _truth(root: Path):
-    rows = list(csv.DictReader(open(root / "gt" / "skin_features.csv")))
-    xyz = np.array([[float(r[k]) for k in ("x_mm", "y_mm", "z_mm")] for r in rows])
-    diam = np.array([float(r["diameter_mm"]) for r in rows])
-    vis = [set(r["visible"].split("|")) if r["visible"] else set() for r in rows]
-    surf = json.loads((root / "gt" / "surface.json").read_text())["frames"][0]
-    return xyz, diam, vis, surf
-
-
-def _surface_distance(surf: dict, p: np.ndarray) -> np.ndarray:
-    if surf["type"] == "plane":
-        n = np.asarray(surf["normal"], float)
-        n /= np.linalg.norm(n)
-        return np.abs((p - np.asarray(surf["point_mm"])) @ n)
-    a = np.asarray(surf["axis_point_mm"], float)
-    u = np.asarray(surf["axis_dir"], float)
-    u /= np.linalg.norm(u)
-    v = p - a
-    v -= (v @ u)[:, None] * u
-    return np.abs(np.linalg.norm(v, axis=1) - surf["radius_mm"])
-
-
 def _scores(root: Path, dr) -> dict[str, float]:
-    xyz, diam, vis, surf = _truth(root)
-    dists, found, inliers = [], np.zeros(len(xyz), bool), []
-    for pr in dr.pairs:
-        p = pr.points[pr.inlier]
-        inliers.append(p)
-        if len(p) == 0:
-            continue
-        d, _ = cKDTree(p).query(xyz)
-        ok = np.array([pr.cam_a in v and pr.cam_b in v for v in vis]) & (d <= 1.0)
-        dists.append(d[ok])
-        found |= ok
-    d = np.concatenate(dists)
-    p = np.concatenate(inliers)
-    big = (diam >= 1.5) & np.array([len(v) >= 2 for v in vis])
-    return {"rms": float(np.sqrt(np.mean(d ** 2))), "n": len(d),
-            "precision": float(np.mean(_surface_distance(surf, p) <= 0.25)),
-            "recall": float(found[big].mean())}
+    s = score_skin(root, inliers_of_result(dr))
+    return {"rms": s.rms_mm, "n": s.n, "precision": s.precision, "recall": s.recall}
 
 
 def _run(root: Path, options: SkinOptions | None = None):
@@ -150,7 +112,7 @@ def test_cylinder_plane_model_loses_points(cylinder_phantom):
 
 
 def test_auto_roi_on_phantom(plane_phantom):
-    xyz, _, vis, _ = _truth(plane_phantom)
+    xyz, _, vis, _ = load_truth(plane_phantom)
     cap = open_capture(plane_phantom / "capture")
     cam = cap.rig["cam1"]
     img = preprocess_image(cam, cap.read(0, "cam1"), options=SkinOptions().preprocess)
