@@ -296,6 +296,8 @@ def _run_jobs(engine: Engine, jobs: list[_Job], options: BatchOptions, progress,
         finished, _ = cf.wait(pending, return_when=cf.FIRST_COMPLETED)
         for fut in finished:
             pending.discard(fut)
+            if fut not in owner:  # a task of a capture that failed earlier in this round
+                continue
             job, kind, frame = owner.pop(fut)
             job.pending.discard(fut)
             n_done += 1
