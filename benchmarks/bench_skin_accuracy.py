@@ -8,7 +8,8 @@ already rendered there) is run as ``opticnav skin`` runs it (``analyze_capture``
 MSER, default options) and as ``opticnav fiducials`` + ``opticnav compare``
 (``locate_to_files``, ``compare_files``). Its features.csv is scored against the ground
 truth (``opticnav.evaluation.skin_truth``): per-mole RMS, precision, recall, inliers on
-highlights / hair / blood / iodine, and summary.json's features/cm^2.
+off every true feature ("off") and, of those, on highlights / hair / blood ("distr."),
+and summary.json's features/cm^2.
 
 Targets (issue 10, ideal): RMS <= 0.10 mm MSER, <= 0.15 mm SURF; precision >= 0.99; recall
 (moles >= 1.5 mm) >= 0.95. (Issue 12, realistic): RMS <= 0.15 mm, precision >= 0.99, recall
@@ -67,7 +68,8 @@ def evaluate(ph: Path, work: Path, conditions: str) -> tuple[list[str], bool]:
                 and s.recall >= RECALL_MIN[conditions])
         ok &= good
         lines.append(f"  {ph.name:<28}{det:<6}{s.rms_mm:8.3f}{s.n:7d}{s.precision:9.4f}"
-                     f"{s.recall:8.3f}{s.n_inliers:8d}{s.n_on_distractors:7d}{dens:9.2f} "
+                     f"{s.recall:8.3f}{s.n_inliers:8d}{s.n_off_features:7d}{s.n_on_distractors:7d}"
+                     f"{dens:9.2f} "
                      f"({dens / STUDY_PER_CM2[det]:.1f}x study)  "
                      f"{'PASS' if good else 'MISSED'}")
     locate_to_files(ph / "capture", out / "fid", options=FiducialOptions())
@@ -83,7 +85,7 @@ def evaluate(ph: Path, work: Path, conditions: str) -> tuple[list[str], bool]:
 
 def run(root: Path, seeds, textures, conditions) -> int:
     print(f"  {'phantom':<28}{'det':<6}{'rms_mm':>8}{'n':>7}{'precis.':>9}{'recall':>8}"
-          f"{'inliers':>8}{'distr.':>7}{'feat/cm2':>9}")
+          f"{'inliers':>8}{'off':>7}{'distr.':>7}{'feat/cm2':>9}")
     failed = 0
     with tempfile.TemporaryDirectory(prefix="bench_skin_acc_") as work:
         for i, seed in enumerate(seeds):

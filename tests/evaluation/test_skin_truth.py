@@ -43,8 +43,8 @@ def test_scores(root):
     assert s.n == 2 and s.rms_mm == pytest.approx(np.sqrt((0.06 ** 2 + 0.08 ** 2) / 2))
     assert s.precision == pytest.approx(4 / 5)
     assert s.recall == 1.0          # only mole 0 is >= 1.5 mm and seen by two cameras
-    assert s.n_inliers == 5 and s.n_on_distractors == 1
-    assert DISTRACTOR_BITS & MASK_BITS["drape"] == 0
+    assert s.n_inliers == 5 and s.n_off_features == 2 and s.n_on_distractors == 1
+    assert DISTRACTOR_BITS & (MASK_BITS["drape"] | MASK_BITS["iodine"]) == 0
 
 
 def test_missed_mole_lowers_recall(root):

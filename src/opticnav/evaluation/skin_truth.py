@@ -10,10 +10,13 @@ their RAW pixels in both cameras, as in ``features.csv`` or ``PairResult``):
   (``gt/surface.json``);
 * **recall**: the share of features of ``min_diameter_mm`` (1.5 mm) or more, seen by >= 2
   cameras, with an inlier within ``match_mm`` in some pair that sees them;
-* **on distractors**: inliers farther than ``match_mm`` from every true feature whose pixel
-  in either camera is flagged in ``gt/masks`` as a highlight, hair, blood or iodine
-  (``DISTRACTOR_BITS``): marks of the surgery conditions that became features. Zero when
-  the phantom has no masks (ideal conditions without an occluder).
+* **off features**: inliers farther than ``match_mm`` from every true feature (skin
+  texture, pores, freckles, iodine brush streaks, ... that became features);
+* **on distractors**: those of them whose pixel in either camera is flagged in
+  ``gt/masks`` as a highlight, hair or blood (``DISTRACTOR_BITS``). Zero when the phantom
+  has no masks (ideal conditions without an occluder). Iodine is not among the bits: it
+  paints most of the patch (85 % in ``realistic``), so its flag says nothing about a
+  feature; its streaks show in ``off features``.
 """
 
 from __future__ import annotations
@@ -34,8 +37,7 @@ __all__ = ["DISTRACTOR_BITS", "InlierSet", "SkinScore", "inliers_of_table", "loa
            "inliers_of_result", "score_skin", "surface_distance_mm"]
 
 #: gt/masks bits of marks that are not features
-DISTRACTOR_BITS = (MASK_BITS["highlight"] | MASK_BITS["hair"] | MASK_BITS["blood"]
-                   | MASK_BITS["iodine"])
+DISTRACTOR_BITS = MASK_BITS["highlight"] | MASK_BITS["hair"] | MASK_BITS["blood"]
 
 
 @dataclass(frozen=True)
@@ -56,6 +58,7 @@ class SkinScore:
     precision: float
     recall: float
     n_inliers: int
+    n_off_features: int
     n_on_distractors: int
 
     def as_dict(self) -> dict:
@@ -134,7 +137,7 @@ def score_skin(root: str | Path, inliers: Iterable[InlierSet], *, frame: int = 0
             masks[cam] = cv2.imread(str(p), cv2.IMREAD_UNCHANGED) if p.exists() else None
         return masks[cam]
 
-    dists, pts, found, n_dis = [], [], np.zeros(len(xyz), bool), 0
+    dists, pts, found, n_off, n_dis = [], [], np.zeros(len(xyz), bool), 0, 0
     for s in inliers:
         p = np.asarray(s.points, float).reshape(-1, 3)
         if len(p) == 0 or tree is None:
@@ -146,6 +149,7 @@ def score_skin(root: str | Path, inliers: Iterable[InlierSet], *, frame: int = 0
         dists.append(d[ok])
         found |= ok
         far = tree.query(p)[0] > match_mm
+        n_off += int(far.sum())
         n_dis += int(np.sum(far & (_flagged(mask(s.cam_a), s.px_a)
                                    | _flagged(mask(s.cam_b), s.px_b))))
     d = np.concatenate(dists) if dists else np.zeros(0)
@@ -156,4 +160,4 @@ def score_skin(root: str | Path, inliers: Iterable[InlierSet], *, frame: int = 0
         precision=float(np.mean(surface_distance_mm(surf, p) <= surface_mm))
         if len(p) else float("nan"),
         recall=float(found[big].mean()) if big.any() else float("nan"),
-        n_inliers=len(p), n_on_distractors=n_dis)
+        n_inliers=len(p), n_off_features=n_off, n_on_distractors=n_dis)
