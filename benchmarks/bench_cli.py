@@ -12,11 +12,17 @@ Run from the repository root: ``python -m benchmarks.bench_cli [--frames N] [--r
    printed (target <= 0.7). Both are whole processes: interpreter start-up, imports and (for
    opticnav) numba's cache load are included. opticnav decodes the PNGs on a thread pool
    while it tracks.
+3. numba's on-disk cache: a SURF run in two fresh processes sharing a new, empty
+   ``NUMBA_CACHE_DIR``. The first compiles; the second must load every kernel it calls from
+   the cache (numba's dispatcher stats: hits, no misses) and so take far less time. Run it
+   in a fresh clone after ``make install`` to check what a new user gets.
 """
 
 from __future__ import annotations
 
 import argparse
+import json
+import os
 import statistics
 import subprocess
 import sys
@@ -43,6 +49,46 @@ for d in sorted(Path(sys.argv[1], "frames").iterdir()):
         n += ids is not None
 print(n)
 """
+
+
+SURF_RUN = r"""
+import json, sys
+import numpy as np
+from numba.core.registry import CPUDispatcher
+from opticnav.features import _surf_kernels as k
+from opticnav.features.surf import detect_and_describe_surf
+rng = np.random.default_rng(3)
+img = (rng.random((160, 200)) * 40 + 100).astype(np.uint8)
+yy, xx = np.mgrid[:160, :200]
+for cy, cx, s in ((40, 50, 3.0), (100, 140, 4.5), (120, 60, 2.5)):
+    img[np.hypot(yy - cy, xx - cx) < s * 1.8] = 30
+kp, desc = detect_and_describe_surf(img)
+stats = {name: [int(sum(f.stats.cache_hits.values())), int(sum(f.stats.cache_misses.values()))]
+         for name, f in vars(k).items() if isinstance(f, CPUDispatcher) and f.signatures}
+print(json.dumps({"n": int(len(kp)), "stats": stats}))
+"""
+
+
+def numba_cache_check(tmp: Path) -> bool:
+    """Part 3: two processes, one empty private numba cache; the second compiles nothing."""
+    env = dict(os.environ, NUMBA_CACHE_DIR=str(tmp / "numba_cache"))
+    runs = []
+    for _ in range(2):
+        t0 = time.perf_counter()
+        r = subprocess.run([sys.executable, "-c", SURF_RUN], env=env, capture_output=True,
+                           text=True)
+        if r.returncode != 0:
+            raise RuntimeError(f"SURF run failed: {r.stderr[-2000:]}")
+        runs.append((time.perf_counter() - t0, json.loads(r.stdout.strip().splitlines()[-1])))
+    (t1, first), (t2, second) = runs
+    compiled = sum(m for _, m in first["stats"].values())
+    misses = {k: m for k, (_, m) in second["stats"].items() if m}
+    hits = sum(h for h, _ in second["stats"].values())
+    good = compiled > 0 and not misses and hits > 0 and first["n"] == second["n"]
+    print(f"numba cache: first process {t1:.1f} s ({compiled} kernels compiled), second "
+          f"{t2:.1f} s ({hits} loaded from the cache, {len(misses)} recompiled"
+          f"{': ' + ', '.join(misses) if misses else ''}) -> {'PASS' if good else 'MISSED'}")
+    return good
 
 
 def _time(cmd: list[str]) -> float:
@@ -98,6 +144,8 @@ def main(argv: list[str] | None = None) -> int:
               f"imread + detectMarkers script: {mp:.2f} s (medians of {args.repeats}, "
               f"alternating)")
         print(f"  ratio = {ratio:.2f}x (target <= 0.7) -> {'PASS' if good else 'MISSED'}")
+    with tempfile.TemporaryDirectory(prefix="bench_cli_numba_") as tmp:
+        ok &= numba_cache_check(Path(tmp))
     return 0 if ok else 1
 
 
