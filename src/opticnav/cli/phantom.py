@@ -1,15 +1,26 @@
 """Render a phantom (synthetic captures with exact ground truth): markers or skin.
 
-  opticnav phantom markers OUT --seed N [--marker-mm 30] [--distance-mm 600]
-      [--trajectory square|circle] [--frames N] [--exposure-ms 10]
-      [--rolling-shutter-us 0] [--colour] [--calib-views 20]
+  opticnav phantom markers OUT --seed N [--conditions ideal|realistic] [--marker-mm 30]
+      [--distance-mm 600] [--trajectory square|circle] [--frames N] [--exposure-ms 10]
+      [--rolling-shutter-us 0] [--colour] [--calib-views 20] [--jpeg-quality Q]
+      [--video-codec mp4v --video-bitrate-mbps 10] [--bayer RGGB|none] [--focus-mm MM]
+      [--no-auto-exposure] [--board-warp-mm MM] [--board-print-scale S]
   opticnav phantom skin OUT --seed N [--frames N] [--surface plane|cylinder]
       [--set KEY=VALUE ...]
 
 OUT gets capture/ (rig.yaml, frames/), gt/ (poses.csv, rig_true.yaml, ...) and calib/
-(frames/, board.json), as shared/capture-format.md says. A non-empty OUT is refused
-unless --force; the phantom is written into OUT.tmp-XXXX and renamed to OUT when
-complete, so an error leaves no half-written output.
+(frames/, board.json), as shared/capture-format.md says.
+
+--conditions picks a preset of the markers phantom (opticnav.phantom.markers.
+conditions_preset): ideal (the default: global shutter, no compression, no colour
+filter, in focus, fixed exposure, a flat board printed at scale) or realistic (a 1080p30
+webcam pair: MJPEG 80, Bayer RGGB + demosaicing + 2.2 tone curve, auto-exposure and gain
+under a varying light, fixed focus at 650 mm, 10 ms rolling-shutter readout, a board
+bent 0.5 mm and printed 0.1 % large). The options after it override the preset; every
+parameter is written to gt/phantom.json, the board as printed to gt/board_true.json.
+
+A non-empty OUT is refused unless --force; the phantom is written into OUT.tmp-XXXX
+and renamed to OUT when complete, so an error leaves no half-written output.
 """
 
 from __future__ import annotations
@@ -40,10 +51,14 @@ def add_arguments(parser) -> None:
     m.add_argument("--speed-mm-s", type=float, default=20.0)
     m.add_argument("--square-mm", type=float, default=100.0, help="platform square side")
     m.add_argument("--circle-radius-mm", type=float, default=60.0)
-    m.add_argument("--exposure-ms", type=float, default=10.0, help="exposure (motion blur)")
-    m.add_argument("--rolling-shutter-us", type=float, default=0.0,
+    m.add_argument("--conditions", choices=("ideal", "realistic"), default="ideal",
+                   help="preset of the image conditions (default ideal)")
+    m.add_argument("--exposure-ms", type=float, default=None,
+                   help="exposure (motion blur; the longest one with auto-exposure); "
+                        "ideal 10, realistic 16")
+    m.add_argument("--rolling-shutter-us", type=float, default=None,
                    help="row time of the 1080-row sensor in us (0 = global shutter; "
-                        "a 1080p30 webcam is about 30)")
+                        "realistic 9.26, a 10 ms readout)")
     m.add_argument("--right-delay-ms", type=float, default=0.0,
                    help="the right camera's frames start this much later (unsynchronized)")
     m.add_argument("--colour", action="store_true", help="colour (BGR) images and scene")
@@ -52,6 +67,23 @@ def add_arguments(parser) -> None:
     m.add_argument("--render-scale", type=float, default=1.0,
                    help="render a scaled rig (0.1-1; the rig.yaml is the scaled one)")
     m.add_argument("--workers", type=int, default=2, help="render processes")
+    m.add_argument("--jpeg-quality", type=int, default=None,
+                   help="MJPEG quality 1-100 of every PNG written (0 = none)")
+    m.add_argument("--video-codec", choices=("mp4v", "vp09"), default=None,
+                   help="write the capture as CAPTURE/<camera>.mp4 with this encoder "
+                        "(this OpenCV build has no H.264 encoder)")
+    m.add_argument("--video-bitrate-mbps", type=float, default=None,
+                   help="target bitrate of --video-codec (default 10)")
+    m.add_argument("--bayer", choices=("RGGB", "BGGR", "GRBG", "GBRG", "none"), default=None,
+                   help="colour filter array of the sensor (none = a grey sensor)")
+    m.add_argument("--focus-mm", type=float, default=None,
+                   help="fixed-focus distance of the lens (0 = everything in focus)")
+    m.add_argument("--no-auto-exposure", action="store_true",
+                   help="fixed exposure and gain (no light change)")
+    m.add_argument("--board-warp-mm", type=float, default=None,
+                   help="printed board's bowl depth at its outer inner corners")
+    m.add_argument("--board-print-scale", type=float, default=None,
+                   help="printed / nominal size of the board (1.001 = 0.1 %% large)")
     m.set_defaults(_phantom=_run_markers)
 
     s = sub.add_parser("skin", help="skin phantom (opticnav.phantom.skin)",
@@ -72,17 +104,10 @@ def _common(p) -> None:
 
 
 def _run_markers(args, tmp: Path) -> str:
-    from opticnav.phantom.markers import MarkersPhantomOptions, make_markers_phantom
+    from opticnav.phantom.markers import make_markers_phantom
 
     try:
-        options = MarkersPhantomOptions(
-            marker_mm=args.marker_mm, dictionary=args.dictionary, marker_id=args.marker_id,
-            distance_mm=args.distance_mm, trajectory=args.trajectory, n_frames=args.frames,
-            fps=args.fps, speed_mm_s=args.speed_mm_s, square_mm=args.square_mm,
-            circle_radius_mm=args.circle_radius_mm, exposure_ms=args.exposure_ms,
-            line_time_us=args.rolling_shutter_us, right_delay_ms=args.right_delay_ms,
-            colour=args.colour, calib_views=args.calib_views,
-            render_scale=args.render_scale, workers=args.workers)
+        options = markers_options(args)
     except ValueError as e:
         raise InputError(str(e)) from None
     ph = make_markers_phantom(tmp, seed=args.seed, options=options)
@@ -91,6 +116,40 @@ def _run_markers(args, tmp: Path) -> str:
             f"backdrop {sec['background_per_camera']:.1f} s per camera, then "
             f"{sec['capture_image_mean']:.2f} s per capture image, "
             f"{sec['calib_image_mean']:.2f} s per calibration image")
+
+
+def markers_options(args):
+    """The markers phantom's options: the preset, then the options given on the line."""
+    import dataclasses
+
+    from opticnav.phantom.defocus import ThinLens
+    from opticnav.phantom.markers import MarkersPhantomOptions
+
+    base = MarkersPhantomOptions.preset(args.conditions)
+    fields = {"marker_mm": args.marker_mm, "dictionary": args.dictionary,
+              "marker_id": args.marker_id, "distance_mm": args.distance_mm,
+              "trajectory": args.trajectory, "n_frames": args.frames, "fps": args.fps,
+              "speed_mm_s": args.speed_mm_s, "square_mm": args.square_mm,
+              "circle_radius_mm": args.circle_radius_mm, "right_delay_ms": args.right_delay_ms,
+              "colour": args.colour, "calib_views": args.calib_views,
+              "render_scale": args.render_scale, "workers": args.workers}
+    optional = {"exposure_ms": args.exposure_ms, "line_time_us": args.rolling_shutter_us,
+                "board_warp_mm": args.board_warp_mm,
+                "board_print_scale": args.board_print_scale,
+                "video_codec": args.video_codec, "video_bitrate_mbps": args.video_bitrate_mbps}
+    fields.update({k: v for k, v in optional.items() if v is not None})
+    webcam = base.webcam
+    if args.jpeg_quality is not None:
+        webcam = dataclasses.replace(webcam, jpeg_quality=args.jpeg_quality)
+    if args.bayer is not None:
+        webcam = dataclasses.replace(webcam, bayer=None if args.bayer == "none" else args.bayer)
+    if args.focus_mm is not None:
+        lens = None if args.focus_mm == 0 else dataclasses.replace(
+            webcam.lens or ThinLens(), focus_mm=args.focus_mm)
+        webcam = dataclasses.replace(webcam, lens=lens)
+    if args.no_auto_exposure:
+        webcam = dataclasses.replace(webcam, auto_exposure=None)
+    return dataclasses.replace(base, webcam=webcam, **fields)
 
 
 def _parse_value(text: str):

@@ -281,9 +281,28 @@ class Exposure:
 
 
 class PlanarObject(Protocol):
+    """A printed object in its local frame: albedo over the z = 0 plane and its outline.
+
+    An object that is not quite flat (a warped board) also has ``surface_z(xy)`` (local
+    z of its surface) and ``intersect_local(origin, dirs)`` (ray parameters of the hits).
+    """
+
     def albedo(self, xy: np.ndarray) -> tuple[np.ndarray, np.ndarray]: ...
 
     def outline_xy(self) -> np.ndarray: ...
+
+
+def _intersect_local(obj, origin: np.ndarray, dirs: np.ndarray) -> np.ndarray:
+    """Ray parameters of the hits with the object's surface (local frame)."""
+    f = getattr(obj, "intersect_local", None)
+    if f is not None:
+        return f(origin, dirs)
+    return -origin[..., 2] / dirs[:, 2]
+
+
+def _surface_z(obj, xy: np.ndarray) -> np.ndarray:
+    f = getattr(obj, "surface_z", None)
+    return np.zeros(len(xy)) if f is None else f(xy)
 
 
 # -- the scene -------------------------------------------------------------------------
@@ -346,7 +365,7 @@ class PlanarScene:
                     d_l = np.einsum("mji,mj->mi", Rr, dirs)
                     n_w = Rr[:, :, 2]
                 with np.errstate(divide="ignore", invalid="ignore"):
-                    s = -o_l[..., 2] / d_l[:, 2]
+                    s = _intersect_local(self.obj, o_l, d_l)
                     hit = (s > 0) & ~(s >= t_bg)  # in front of the camera and of the backdrop
                 idx = np.flatnonzero(hit)
                 if inv is not None:
@@ -378,7 +397,8 @@ class PlanarScene:
         nxt = np.roll(outline, -1, axis=0)
         f = np.linspace(0, 1, 17)[:-1]
         pts = (outline[:, None] * (1 - f)[None, :, None] + nxt[:, None] * f[None, :, None])
-        pts = np.column_stack([pts.reshape(-1, 2), np.zeros(pts.shape[0] * pts.shape[1])])
+        pts = pts.reshape(-1, 2)
+        pts = np.column_stack([pts, _surface_z(self.obj, pts)])
         t0, t1 = exposure.span_s(camera.height)
         times = np.linspace(t0, t1, n_times if t1 > t0 else 1)
         R, t = self.motion.pose_at(times)
@@ -398,6 +418,50 @@ class PlanarScene:
         if x1 <= x0 or y1 <= y0:
             return None
         return (x0, y0, x1, y1)
+
+
+def _pixel_rays(camera: Camera, x0: int, y0: int, x1: int, y1: int):
+    """Origin (3,), unit world dirs (M, 3) and camera-z per unit ray length (M,) of the
+    pixel centres of the box, row-major."""
+    v, u = np.mgrid[y0:y1, x0:x1]
+    px = np.column_stack([u.ravel(), v.ravel()]).astype(float)
+    d_cam = camera.rays_cam(px)
+    dirs = d_cam @ camera.cam_from_world.R  # world directions (R^T d per row)
+    return camera.center_world, dirs, d_cam[:, 2]
+
+
+def backdrop_depth(camera: Camera, scene: PlanarScene) -> np.ndarray:
+    """(H, W) float32 camera z (mm) of the backdrop at each pixel centre (inf: none)."""
+    origin, dirs, dz = _pixel_rays(camera, 0, 0, camera.width, camera.height)
+    t = scene.backdrop.intersect(origin, dirs)
+    depth = np.where(np.isfinite(t), t * dz, np.inf)
+    return depth.reshape(camera.height, camera.width).astype(np.float32)
+
+
+def scene_depth(camera: Camera, scene: PlanarScene, exposure: Exposure, *,
+                background_depth: np.ndarray) -> np.ndarray:
+    """(H, W) float32 camera z (mm) of what each pixel centre sees, the object at its pose
+    at the middle row's mid-exposure (the depth a defocus model needs: its change
+    during one exposure is far below the depth of field)."""
+    depth = background_depth.copy()
+    box = scene.window(camera, exposure)
+    if box is None:
+        return depth
+    x0, y0, x1, y1 = box
+    origin, dirs, dz = _pixel_rays(camera, x0, y0, x1, y1)
+    R, t = scene.motion.pose_at(np.array([exposure.row_mid_s((camera.height - 1) / 2)]))
+    R, t = R[0], t[0]
+    o_l = R.T @ (origin - t)
+    d_l = dirs @ R
+    with np.errstate(divide="ignore", invalid="ignore"):
+        s = _intersect_local(scene.obj, o_l, d_l)
+        hit = s > 0
+    xy = o_l[:2] + np.where(hit, s, 0.0)[:, None] * d_l[:, :2]
+    _, inside = scene.obj.albedo(xy)
+    z = np.where(hit & inside, s * dz, np.inf)
+    sub = depth[y0:y1, x0:x1]
+    depth[y0:y1, x0:x1] = np.minimum(sub, z.reshape(sub.shape)).astype(np.float32)
+    return depth
 
 
 def window_camera(camera: Camera, x0: int, y0: int, x1: int, y1: int) -> Camera:

@@ -1,10 +1,28 @@
-"""Chessboard of the calibration recording and its random views.
+"""Chessboard of the calibration recording, as printed, and its random views.
 
 Board frame (as ``opticnav.calib.boards``): origin at the first inner corner, x along a
 row of inner corners, y along a column, z = x cross y (away from the viewer of the
-printed face); object point of inner corner (i, j) is ``(i * square_mm, j * square_mm, 0)``,
-row-major (i along a row). The squares are ``(cols + 1) x (rows + 1)``, the top-left
-one (x < 0, y < 0) black, and a white margin surrounds them.
+printed face); the nominal object point of inner corner (i, j) is
+``(i * square_mm, j * square_mm, 0)``, row-major (i along a row). The squares are
+``(cols + 1) x (rows + 1)``, the top-left one (x < 0, y < 0) black, and a white margin
+surrounds them.
+
+The board as printed differs from that nominal spec (what the user types, and what
+``to_json`` writes into ``calib/board.json``) in two ways, both written to the ground
+truth by ``truth_json``:
+
+* ``print_scale``: the printer scaled the whole print (squares and margin) by this
+  factor (1.002 = +0.2 %); the squares measure ``square_mm * print_scale``;
+* ``warp_mm``: the board is not flat but a paraboloid bowl
+  ``z = warp_mm * r^2 / R^2``, r the in-plane distance from the centre of the inner-corner
+  grid and R that distance at the grid's outer corners (so the four outer inner corners
+  lie ``warp_mm`` behind the tangent plane at the centre; positive = away from the
+  viewer, a bowl seen from its inside). In-plane positions are those of the flat print
+  (the bending's change of arc length, below 2e-3 mm for 0.5 mm over the board, is
+  neglected), and the shading keeps the flat board's normal (a tilt below 0.5 degree).
+
+``object_points`` returns the corners as printed and rendered (the truth);
+``nominal_object_points`` the spec's.
 """
 
 from __future__ import annotations
@@ -27,6 +45,8 @@ class Chessboard:
     margin_mm: float = 25.0
     black_bgr: tuple[float, float, float] = (0.06, 0.06, 0.06)
     white_bgr: tuple[float, float, float] = (0.85, 0.86, 0.86)
+    print_scale: float = 1.0  # the printed size over the nominal one
+    warp_mm: float = 0.0  # bowl depth at the outer inner corners (module docstring)
 
     def __post_init__(self):
         if int(self.cols) != self.cols or int(self.rows) != self.rows or min(self.cols,
@@ -34,19 +54,79 @@ class Chessboard:
             raise ValueError("Chessboard.cols/rows: integers >= 2")
         if not self.square_mm > 0 or not self.margin_mm >= 0:
             raise ValueError("Chessboard.square_mm > 0, margin_mm >= 0")
+        if not (np.isfinite(self.print_scale) and 0.9 <= self.print_scale <= 1.1):
+            raise ValueError(f"Chessboard.print_scale: in [0.9, 1.1], got {self.print_scale!r}")
+        if not (np.isfinite(self.warp_mm) and abs(self.warp_mm) <= 10.0):
+            raise ValueError(f"Chessboard.warp_mm: in [-10, 10] mm, got {self.warp_mm!r}")
 
     def to_json(self) -> dict:
+        """The nominal spec (``calib/board.json``: what the user would type)."""
         return {"type": "chessboard", "inner_corners": [int(self.cols), int(self.rows)],
                 "square_mm": float(self.square_mm)}
 
+    @property
+    def printed_square_mm(self) -> float:
+        return self.square_mm * self.print_scale
+
+    @property
+    def grid_centre_xy(self) -> np.ndarray:
+        """Centre of the inner-corner grid as printed (board frame, mm)."""
+        s = self.printed_square_mm
+        return np.array([(self.cols - 1) * s / 2, (self.rows - 1) * s / 2])
+
+    @property
+    def warp_radius_mm(self) -> float:
+        """R: in-plane distance from the grid centre to its outer corners, as printed."""
+        return float(np.hypot(*self.grid_centre_xy))
+
+    def surface_z(self, xy: np.ndarray) -> np.ndarray:
+        """Board-frame z (mm) of the printed surface at in-plane points (M, 2)."""
+        xy = np.asarray(xy, float)
+        if self.warp_mm == 0:
+            return np.zeros(len(xy))
+        d = xy - self.grid_centre_xy
+        return self.warp_mm * np.einsum("mi,mi->m", d, d) / self.warp_radius_mm ** 2
+
+    def intersect_local(self, origin: np.ndarray, dirs: np.ndarray) -> np.ndarray:
+        """Ray parameter s (M,) of the first hit of rays ``origin + s dirs`` (board frame;
+        origin (3,) or (M, 3), dirs (M, 3)) with the printed surface; NaN or <= 0 if none."""
+        o = np.broadcast_to(origin, dirs.shape)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            if self.warp_mm == 0:
+                return -o[:, 2] / dirs[:, 2]
+            a = self.warp_mm / self.warp_radius_mm ** 2
+            p = o[:, :2] - self.grid_centre_xy
+            A = a * np.einsum("mi,mi->m", dirs[:, :2], dirs[:, :2])
+            B = 2 * a * np.einsum("mi,mi->m", p, dirs[:, :2]) - dirs[:, 2]
+            C = a * np.einsum("mi,mi->m", p, p) - o[:, 2]
+            disc = B * B - 4 * A * C
+            # the root that tends to the plane's -C / B as the warp vanishes
+            return -2 * C / (B + np.sign(B) * np.sqrt(disc))
+
     def object_points(self) -> np.ndarray:
-        """(cols*rows, 3) inner corners, row-major (i along a row), mm."""
+        """(cols*rows, 3) inner corners as printed (scale and warp), row-major, mm."""
+        xy = self.nominal_object_points()[:, :2] * self.print_scale
+        return np.column_stack([xy, self.surface_z(xy)])
+
+    def nominal_object_points(self) -> np.ndarray:
+        """(cols*rows, 3) inner corners of the spec, row-major (i along a row), mm."""
         j, i = np.mgrid[0:self.rows, 0:self.cols]
         return np.column_stack([i.ravel() * self.square_mm, j.ravel() * self.square_mm,
                                 np.zeros(i.size)])
 
+    def truth_json(self) -> dict:
+        """The board as printed (``gt/board_true.json``)."""
+        return {"nominal": self.to_json(), "print_scale": float(self.print_scale),
+                "printed_square_mm": self.printed_square_mm, "warp_mm": float(self.warp_mm),
+                "warp_model": "z = warp_mm * |xy - centre_xy|^2 / radius^2 (board frame, mm; "
+                              "+z away from the viewer of the printed face)",
+                "warp_centre_xy_mm": self.grid_centre_xy.tolist(),
+                "warp_radius_mm": self.warp_radius_mm,
+                "object_points_mm": self.object_points().tolist(),
+                "object_points_order": "row-major, corner (i, j) at index j * cols + i"}
+
     def bounds_xy(self) -> tuple[float, float, float, float]:
-        s, m = self.square_mm, self.margin_mm
+        s, m = self.printed_square_mm, self.margin_mm * self.print_scale
         return (-s - m, -s - m, self.cols * s + m, self.rows * s + m)
 
     def centre_xy(self) -> np.ndarray:
@@ -60,7 +140,7 @@ class Chessboard:
     def albedo(self, xy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         x0, y0, x1, y1 = self.bounds_xy()
         x, y = xy[:, 0], xy[:, 1]
-        s = self.square_mm
+        s = self.printed_square_mm
         with np.errstate(invalid="ignore"):
             inside = (x >= x0) & (x <= x1) & (y >= y0) & (y <= y1)
             a = np.floor(x / s) + 1  # square column 0 .. cols

@@ -58,12 +58,14 @@ from __future__ import annotations
 import dataclasses
 import math
 import multiprocessing
+import shutil
 import tempfile
 import time
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import cv2
 import numpy as np
 
 from opticnav.geometry.camera import Camera
@@ -78,16 +80,28 @@ from opticnav.phantom.aruco_scene import (
     PlanarScene,
     StaticPose,
     aruco_dictionary,
+    backdrop_depth,
     marker_cells,
     render_background,
-    render_scene,
+    render_scene_radiance,
+    scene_depth,
+)
+from opticnav.phantom.auto_exposure import (
+    AutoExposure,
+    exposure_schedule,
+    light_curve,
+    sensor_scaling,
 )
 from opticnav.phantom.checkerboard import Chessboard, sample_calibration_poses
+from opticnav.phantom.compression import VIDEO_CODECS, write_video
+from opticnav.phantom.defocus import ThinLens
 from opticnav.phantom.render import RENDERER_VERSION, SensorOptions
+from opticnav.phantom.webcam import WebcamOptions, webcam_image
 
 CAMERA_NAMES = ("left", "right")
 FULL_SIZE = (1920, 1080)
 TRAJECTORIES = ("square", "circle")
+CONDITIONS = ("ideal", "realistic")
 
 
 def _rot(axis: str, a: float) -> np.ndarray:
@@ -303,6 +317,12 @@ class MarkersPhantomOptions:
     sensor: SensorOptions = field(default_factory=SensorOptions)
     object_supersample: int = 6  # supersampling of the marker's window (board: the sensor's)
     workers: int = 1  # > 1: spawned processes (a calling script needs the __main__ guard)
+    conditions: str = "ideal"  # the preset these options started from (a label)
+    webcam: WebcamOptions = field(default_factory=WebcamOptions)
+    board_warp_mm: float = 0.0  # printed board's bowl depth at its outer inner corners
+    board_print_scale: float = 1.0  # printed size / nominal size of the board
+    video_codec: str = ""  # "" = frames/ PNGs; else capture/<camera>.mp4 (compression.py)
+    video_bitrate_mbps: float = 10.0
 
     def __post_init__(self):
         def bad(name, why):
@@ -344,8 +364,23 @@ class MarkersPhantomOptions:
             bad("colour", "must be a bool")
         if not isinstance(self.sensor, SensorOptions):
             bad("sensor", "must be a SensorOptions")
+        if self.conditions not in CONDITIONS:
+            bad("conditions", f"must be one of {CONDITIONS}")
+        if not isinstance(self.webcam, WebcamOptions):
+            bad("webcam", "must be a WebcamOptions")
+        num("board_warp_mm", -5, 5)
+        num("board_print_scale", 0.95, 1.05)
+        if self.video_codec not in ("", *VIDEO_CODECS):
+            bad("video_codec", f"must be '' (PNG frames) or one of {VIDEO_CODECS}")
+        num("video_bitrate_mbps", 0, 200, lo_open=True)
+        if self.video_codec and any(int(round(n * self.render_scale)) % 2
+                                    for n in FULL_SIZE):
+            bad("render_scale", "with video_codec the image sides must be even (FFmpeg "
+                "drops an odd last row or column)")
         if self.line_time_us * 1e-3 * FULL_SIZE[1] + self.exposure_ms > 1000.0 / self.fps:
             bad("line_time_us", "readout plus exposure must fit in one frame period")
+        if self.webcam.auto_exposure is not None and self.exposure_ms == 0:
+            bad("exposure_ms", "must be > 0 with auto-exposure (it is the longest exposure)")
         if 0 < self.calib_views < 3:
             bad("calib_views", "must be 0 (no calibration recording) or >= 3")
         try:
@@ -371,7 +406,51 @@ class MarkersPhantomOptions:
     def to_json(self) -> dict:
         d = dataclasses.asdict(self)
         d["sensor"] = dataclasses.asdict(self.sensor)
+        d["webcam"] = self.webcam.to_json()
         return d
+
+    @staticmethod
+    def preset(conditions: str, **fields) -> MarkersPhantomOptions:
+        """The options of a named preset (``conditions_preset``), then ``fields`` over them."""
+        return MarkersPhantomOptions(**{**conditions_preset(conditions), **fields})
+
+
+def conditions_preset(name: str) -> dict:
+    """Fields of ``MarkersPhantomOptions`` for the named conditions.
+
+    ``ideal``: the defaults (global shutter, no compression, grey sensor without colour
+    filter, everything in focus, fixed exposure, a flat board printed at scale).
+
+    ``realistic``: a 1080p30 USB webcam pair indoors, filming a printed board:
+
+    * MJPEG at quality 80, 4:2:0 (the real MJPEG webcam clip in ``../shared/data``,
+      SciKit-Surgery's ``output.avi``, streams 4:2:0 with quantizers as coarse as IJG
+      quality 79's, ``compression.estimate_jpeg_quality``);
+    * an RGGB Bayer sensor (B and R 0.55 and 0.7 of G's sensitivity), 10-bit ADC,
+      edge-aware demosaicing, white balance and a 2.2 tone curve (sRGB-like);
+    * auto-exposure under a room light varying by +-15 % over 2-10 s: the exposure
+      pinned at 16 ms (the motion-blur budget), analog gain about 2.5 (x 2.5 shot
+      noise variance at the ideal's brightness), cameras' gains 8 % apart;
+    * a fixed-focus lens, f = 3.7 mm at f/2.0, focused at 650 mm (circle of
+      confusion 1.2 px at 450 mm, 0.5 px at 800 mm for f_px = 1400);
+    * a rolling shutter of 10 ms readout (9.26 us per row of 1080);
+    * the board bent into a 0.5 mm bowl (at its outer inner corners) and printed
+      0.1 % large (25.025 mm squares; board.json keeps 25 mm).
+    """
+    if name == "ideal":
+        return {"conditions": "ideal"}
+    if name == "realistic":
+        webcam = WebcamOptions(
+            bayer="RGGB", sensitivity_bgr=(0.55, 1.0, 0.7), demosaic="ea", adc_bits=10,
+            gamma=2.2, jpeg_quality=80, jpeg_chroma="420",
+            lens=ThinLens(focus_mm=650.0, f_number=2.0, focal_length_mm=3.7),
+            auto_exposure=AutoExposure(light_variation=0.15, light_period_s=(2.0, 10.0),
+                                       time_constant_s=0.25, gain_nominal=2.5,
+                                       gain_max=16.0, camera_spread=0.08))
+        return {"conditions": "realistic", "webcam": webcam, "exposure_ms": 16.0,
+                "line_time_us": 10000.0 / FULL_SIZE[1], "board_warp_mm": 0.5,
+                "board_print_scale": 1.001}
+    raise ValueError(f"conditions: one of {CONDITIONS}, got {name!r}")
 
 
 @dataclass(frozen=True)
@@ -387,6 +466,7 @@ class MarkersPhantom:
     card: MarkerCard
     trajectory: object
     seconds: dict
+    board: Chessboard = field(default_factory=Chessboard)  # as printed (the truth)
 
 
 # -- workers ---------------------------------------------------------------------------
@@ -400,40 +480,68 @@ def _init_worker(state: dict) -> None:
 
 
 def _background_task(task) -> float:
-    """Render one camera's static backdrop into ``path`` (.npy); returns seconds."""
+    """Render one camera's static backdrop into ``path`` (.npy), and its depth map when
+    the lens defocuses (``path`` with ``-depth``); returns seconds."""
     name, path = task
     s = _STATE
     t0 = time.perf_counter()
     bg = render_background(s["rig"][name], s["scene"], supersample=s["sensor"].supersample)
     np.save(path, bg)
+    if s["webcam"].lens is not None:
+        np.save(_depth_path(path), backdrop_depth(s["rig"][name], s["scene"]))
     return time.perf_counter() - t0
 
 
-def _background(name: str) -> np.ndarray:
+def _depth_path(path: str) -> str:
+    return path.removesuffix(".npy") + "-depth.npy"
+
+
+def _background(name: str, *, depth: bool = False) -> np.ndarray:
     cache = _STATE.setdefault("backgrounds", {})
-    if name not in cache:
-        cache[name] = np.load(_STATE["background_paths"][name])
-    return cache[name]
+    key = (name, depth)
+    if key not in cache:
+        path = _STATE["background_paths"][name]
+        cache[key] = np.load(_depth_path(path) if depth else path)
+    return cache[key]
 
 
 def _image_task(task) -> float:
-    """Render and write one image; returns its render time in seconds."""
-    kind, index, name, path, rng = task
+    """Render and write one image; returns its render time in seconds.
+
+    ``cond`` is the frame's (light, exposure_ms, gain) of the auto-exposure (None: the
+    fixed exposure of ``exposure_ms`` and the sensor's own gain).
+    """
+    kind, index, name, path, cond, rng = task
     s = _STATE
     t0 = time.perf_counter()
     cam = s["rig"][name]
+    sensor_options = s["sensor"]
+    webcam = s["webcam"]
     if kind == "frame":
         scene = s["scene"]
         delay = s["right_delay_s"] if name != CAMERA_NAMES[0] else 0.0
-        exposure = Exposure(index / s["fps"] + delay, s["line_s"], s["exposure_s"],
-                            s["samples"])
+        exposure_s = s["exposure_s"] if cond is None else cond[1] * 1e-3
+        exposure = Exposure(index / s["fps"] + delay, s["line_s"], exposure_s, s["samples"])
         ss = s["object_supersample"]
+        if s["video_codec"]:  # the video's encoder compresses these frames, not MJPEG
+            webcam = dataclasses.replace(webcam, jpeg_quality=0)
     else:  # the board's X-corners do not need the marker's finer supersampling
         scene = dataclasses.replace(s["calib_scene"], motion=s["calib_motions"][index])
         exposure = Exposure()
-        ss = s["sensor"].supersample
-    img = render_scene(cam, scene, exposure, background=_background(name),
-                       options=s["sensor"], rng=rng, supersample=ss)
+        ss = sensor_options.supersample
+    if cond is not None:
+        mult, gain = sensor_scaling(cond[0], cond[1], cond[2], exposure_max_ms=s["exposure_ms"],
+                                    gain_nominal=webcam.auto_exposure.gain_nominal)
+        sensor_options = dataclasses.replace(sensor_options,
+                                             exposure=sensor_options.exposure * mult, gain=gain)
+    rad = render_scene_radiance(cam, scene, exposure, background=_background(name),
+                                supersample=ss)
+    coc = None
+    if webcam.lens is not None:
+        depth = scene_depth(cam, scene, exposure, background_depth=_background(name, depth=True))
+        coc = webcam.lens.coc_px(depth, cam.focal_px).astype(np.float32)
+    img = webcam_image(rad, options=webcam, sensor_options=sensor_options, rng=rng,
+                       colour=s["colour"], coc_px=coc)
     write_image(path, img)
     return time.perf_counter() - t0
 
@@ -455,6 +563,43 @@ def _run_all(background_tasks, image_tasks, state, workers):
 
 
 # -- the phantom -----------------------------------------------------------------------
+
+def _exposure_conditions(o: MarkersPhantomOptions, seed: int, height: int,
+                         n_views: int) -> dict:
+    """Per image (light, exposure_ms, gain) of the auto-exposure, or None without it.
+
+    Drawn from their own generator (``default_rng([seed, 12])``), so that the other
+    conditions leave the scene, the rig and the noise of a seed unchanged. The light of
+    a capture frame is taken at the middle row's mid-exposure; each calibration view is
+    a still at a light drawn in the light's range, the loop converged on it.
+    """
+    ae = o.webcam.auto_exposure
+    none = {"frame": {c: [None] * o.n_frames for c in CAMERA_NAMES},
+            "calib": {c: [None] * n_views for c in CAMERA_NAMES}, "light": None}
+    if ae is None:
+        return none
+    g = np.random.default_rng([seed, 12])
+    curve = light_curve(ae, g)
+    gain0 = {c: float(ae.gain_nominal * (1 + g.uniform(-ae.camera_spread, ae.camera_spread)))
+             for c in CAMERA_NAMES}
+    calib_light = 1 + ae.light_variation * g.uniform(-1, 1, n_views)
+    out = {"frame": {}, "calib": {}, "light": curve, "gain_nominal": gain0}
+    for c in CAMERA_NAMES:
+        delay = o.right_delay_ms * 1e-3 if c != CAMERA_NAMES[0] else 0.0
+        t = (np.arange(o.n_frames) / o.fps + delay + (height - 1) / 2 * o.line_s
+             + o.exposure_ms / 2e3)
+        light = curve(t)
+        e, gain = exposure_schedule(light, fps=o.fps, ae=ae, exposure_max_ms=o.exposure_ms,
+                                    gain_nominal=gain0[c])
+        out["frame"][c] = list(zip(light.tolist(), e.tolist(), gain.tolist()))
+        views = []
+        for v in calib_light:
+            e1, g1 = exposure_schedule(np.array([v]), fps=o.fps, ae=ae,
+                                       exposure_max_ms=o.exposure_ms, gain_nominal=gain0[c])
+            views.append((float(v), float(e1[0]), float(g1[0])))
+        out["calib"][c] = views
+    return out
+
 
 def _random_card(rng: np.random.Generator, options: MarkersPhantomOptions) -> MarkerCard:
     if options.colour:
@@ -497,38 +642,60 @@ def make_markers_phantom(out_dir: str | Path, *, seed: int,
     lighting = Lighting(to_light, ambient=float(rng.uniform(0.3, 0.4)))
     lighting = dataclasses.replace(lighting, diffuse=1.0 - lighting.ambient)
     scene = PlanarScene(card, traj, backdrop, lighting, o.colour)
-    board = Chessboard()
+    board = Chessboard(print_scale=o.board_print_scale, warp_mm=o.board_warp_mm)
     board_poses = sample_calibration_poses(rig, board, o.calib_views, rng,
                                            max_z_mm=backdrop.plane.point_mm[2] - 20.0)
     calib_scene = PlanarScene(board, StaticPose(np.eye(3), np.zeros(3)), backdrop, lighting,
                               o.colour)
 
     h_left = rig[CAMERA_NAMES[0]].height
-    t_gt = np.arange(o.n_frames) / o.fps + (h_left - 1) / 2 * o.line_s + o.exposure_ms / 2e3
+    cond = _exposure_conditions(o, seed, h_left, len(board_poses))
+    exposure_left_ms = (np.full(o.n_frames, o.exposure_ms) if cond["light"] is None
+                        else np.array([c[1] for c in cond["frame"][CAMERA_NAMES[0]]]))
+    t_gt = np.arange(o.n_frames) / o.fps + (h_left - 1) / 2 * o.line_s + exposure_left_ms / 2e3
     R_gt, t_true = traj.pose_at(t_gt)
     poses = tuple(Rigid3(R, t) for R, t in zip(R_gt, t_true))
 
     state = {"rig": rig, "scene": scene, "calib_scene": calib_scene,
              "calib_motions": [StaticPose(p.R, p.t) for p in board_poses],
              "sensor": o.sensor, "object_supersample": o.object_supersample, "fps": o.fps,
-             "line_s": o.line_s,
+             "line_s": o.line_s, "exposure_ms": o.exposure_ms,
              "exposure_s": o.exposure_ms * 1e-3, "samples": o.n_time_samples,
-             "right_delay_s": o.right_delay_ms * 1e-3}
+             "right_delay_s": o.right_delay_ms * 1e-3, "webcam": o.webcam,
+             "colour": o.colour, "video_codec": o.video_codec}
 
+    out.mkdir(parents=True, exist_ok=True)
+    frames_dir = out / "capture" / "frames"
+    video_tmp = None
+    if o.video_codec:  # lossless frames first, then one encoder pass per camera
+        video_tmp = Path(tempfile.mkdtemp(prefix=".video-frames-", dir=out))
+        frames_dir = video_tmp
     tasks = []
-    for kind, n, folder in (("frame", o.n_frames, out / "capture" / "frames"),
+    for kind, n, folder in (("frame", o.n_frames, frames_dir),
                             ("calib", len(board_poses), out / "calib" / "frames")):
         for i in range(n):
             for name in CAMERA_NAMES:
-                tasks.append((kind, i, name, folder / f"{i:06d}" / f"{name}.png"))
+                tasks.append((kind, i, name, folder / f"{i:06d}" / f"{name}.png",
+                              cond[kind][name][i]))
     children = rng.spawn(len(tasks))
     tasks = [(*t, g) for t, g in zip(tasks, children)]
-    out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
-    with tempfile.TemporaryDirectory(prefix=".backgrounds-", dir=out) as cache:
-        paths = {name: str(Path(cache) / f"{name}.npy") for name in CAMERA_NAMES}
-        state["background_paths"] = paths
-        bg_times, times = _run_all(list(paths.items()), tasks, state, o.workers)
+    try:
+        with tempfile.TemporaryDirectory(prefix=".backgrounds-", dir=out) as cache:
+            paths = {name: str(Path(cache) / f"{name}.npy") for name in CAMERA_NAMES}
+            state["background_paths"] = paths
+            bg_times, times = _run_all(list(paths.items()), tasks, state, o.workers)
+        video_mbps = {}
+        if video_tmp is not None:
+            for name in CAMERA_NAMES:
+                frames = (cv2.imread(str(video_tmp / f"{i:06d}" / f"{name}.png"),
+                                     cv2.IMREAD_UNCHANGED) for i in range(o.n_frames))
+                video_mbps[name] = write_video(out / "capture" / f"{name}.mp4", frames,
+                                               fps=o.fps, codec=o.video_codec,
+                                               bitrate_mbps=o.video_bitrate_mbps)
+    finally:
+        if video_tmp is not None:
+            shutil.rmtree(video_tmp, ignore_errors=True)
     wall = time.perf_counter() - t0
     n_cap = 2 * o.n_frames
     seconds["background_per_camera"] = float(np.mean(bg_times))
@@ -564,17 +731,31 @@ def make_markers_phantom(out_dir: str | Path, *, seed: int,
                           "corners_mm": model.tolist(),
                           "corner_order": ["TL", "TR", "BR", "BL"]}})
     write_json(out / "gt" / "trajectory.json", tj)
-    write_json(out / "gt" / "phantom.json", {"kind": "markers", "seed": int(seed),
-                                             "renderer": RENDERER_VERSION,
-                                             "options": o.to_json(),
-                                             "aruco_dictionary_size":
-                                             int(aruco_dictionary(o.dictionary)
-                                                 .bytesList.shape[0])})
+    meta = {"kind": "markers", "seed": int(seed), "renderer": RENDERER_VERSION,
+            "conditions": o.conditions, "options": o.to_json(),
+            "aruco_dictionary_size": int(aruco_dictionary(o.dictionary).bytesList.shape[0])}
+    if cond["light"] is not None:
+        meta["light_curve"] = cond["light"].to_json()
+        meta["gain_nominal_per_camera"] = cond["gain_nominal"]
+    if o.video_codec:
+        meta["video"] = {"codec": o.video_codec, "target_mbps": o.video_bitrate_mbps,
+                         "achieved_mbps": video_mbps,
+                         "note": "MPEG-4 Part 2 / VP9 from OpenCV's FFmpeg: this OpenCV "
+                                 "build has no H.264 encoder (phantom/compression.py)"}
+    write_json(out / "gt" / "phantom.json", meta)
+    if cond["light"] is not None:
+        rows = [[kind, i, name, *map(float, c)]
+                for kind in ("frame", "calib") for name in CAMERA_NAMES
+                for i, c in enumerate(cond[kind][name])]
+        write_csv(out / "gt" / "exposure.csv",
+                  ["recording", "frame", "camera", "light", "exposure_ms", "gain"], rows)
     if board_poses:
         write_json(out / "calib" / "board.json", board.to_json())
+        write_json(out / "gt" / "board_true.json", board.truth_json())
         write_csv(out / "gt" / "calib_poses.csv",
                   ["frame", "x_mm", "y_mm", "z_mm", "rx", "ry", "rz"],
                   [[k, *map(float, p.t), *map(float, p.rvec)]
                    for k, p in enumerate(board_poses)])
-    return MarkersPhantom(out, rig, o, poses, t_gt, tuple(board_poses), card, traj, seconds)
+    return MarkersPhantom(out, rig, o, poses, t_gt, tuple(board_poses), card, traj, seconds,
+                          board)
 

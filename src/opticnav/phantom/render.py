@@ -16,8 +16,8 @@ The scene is a callable ``shade(origin, dirs, rows) -> radiance``:
 
 The sensor then applies, in order: pixel integration (box average of the
 sub-pixels), optical blur (Gaussian PSF, sigma in output pixels), vignetting,
-exposure, shot noise (Poisson in electrons), read noise (Gaussian electrons) and
-8-bit quantization.
+exposure, shot noise (Poisson in electrons), read noise (Gaussian electrons)
+(``sensor_electrons``), then analog gain and 8-bit quantization (``sensor``).
 """
 
 from __future__ import annotations
@@ -49,6 +49,7 @@ class SensorOptions:
     read_noise_e: float = 6.0
     exposure: float = 1.0  # radiance multiplier before saturation
     black_level_dn: float = 2.0
+    gain: float = 1.0  # analog gain: digital numbers per (255 / full_well_e) electrons
 
     def __post_init__(self):
         if int(self.supersample) != self.supersample or not 1 <= self.supersample <= 8:
@@ -60,6 +61,8 @@ class SensorOptions:
             raise ValueError("SensorOptions.vignetting: in [0, 1)")
         if not self.full_well_e > 0 or not self.exposure > 0:
             raise ValueError("SensorOptions.full_well_e/exposure: must be > 0")
+        if not (np.isfinite(self.gain) and self.gain > 0):
+            raise ValueError("SensorOptions.gain: must be > 0")
 
 
 def subpixel_offsets(s: int) -> tuple[np.ndarray, np.ndarray]:
@@ -134,9 +137,10 @@ def _vignetting_gain(h: int, w: int, strength: float) -> np.ndarray:
 _NORMAL_SHOT_NOISE_E = 100.0
 
 
-def sensor(radiance: np.ndarray, *, options: SensorOptions, rng: np.random.Generator,
-           ) -> np.ndarray:
-    """Turn pixel-integrated radiance (H, W[, 3]) into an 8-bit image with blur and noise."""
+def sensor_electrons(radiance: np.ndarray, *, options: SensorOptions,
+                     rng: np.random.Generator) -> np.ndarray:
+    """Noisy electrons (H, W[, 3]) float32 of pixel-integrated radiance: blur, vignetting,
+    exposure, shot and read noise (everything before the analog gain and the ADC)."""
     img = radiance.astype(np.float32)
     if options.blur_sigma_px > 0:
         img = cv2.GaussianBlur(img, (0, 0), options.blur_sigma_px, borderType=cv2.BORDER_REFLECT)
@@ -151,7 +155,15 @@ def sensor(radiance: np.ndarray, *, options: SensorOptions, rng: np.random.Gener
     if np.any(low):
         noisy[low] = rng.poisson(electrons[low]).astype(np.float32)
     noisy += rng.normal(0.0, options.read_noise_e, size=noisy.shape).astype(np.float32)
-    dn = noisy * np.float32(255.0 / options.full_well_e) + np.float32(options.black_level_dn)
+    return noisy
+
+
+def sensor(radiance: np.ndarray, *, options: SensorOptions, rng: np.random.Generator,
+           ) -> np.ndarray:
+    """Turn pixel-integrated radiance (H, W[, 3]) into an 8-bit image with blur and noise."""
+    noisy = sensor_electrons(radiance, options=options, rng=rng)
+    dn = (noisy * np.float32(options.gain * 255.0 / options.full_well_e)
+          + np.float32(options.black_level_dn))
     return np.clip(np.rint(dn), 0, 255).astype(np.uint8)
 
 

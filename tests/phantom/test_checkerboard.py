@@ -1,0 +1,85 @@
+"""The calibration board as printed: scale and bowl warp of its corners, ray hits on the
+warped surface, and the rendered corners against the projected true ones."""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import pytest
+
+from opticnav.geometry.camera import Camera
+from opticnav.geometry.rigid import Rigid3
+from opticnav.phantom.aruco_scene import (
+    Backdrop,
+    Exposure,
+    PlanarScene,
+    StaticPose,
+    render_background,
+    render_scene,
+)
+from opticnav.phantom.checkerboard import Chessboard
+from opticnav.phantom.render import SensorOptions
+
+
+def test_printed_corners_are_scaled_and_warped():
+    b = Chessboard(print_scale=1.004, warp_mm=0.5)
+    pts = b.object_points()
+    nominal = b.nominal_object_points()
+    np.testing.assert_allclose(pts[:, :2], nominal[:, :2] * 1.004)
+    step = np.linalg.norm(np.diff(pts[:9, :2], axis=0), axis=1)
+    np.testing.assert_allclose(step, 25.0 * 1.004)
+    outer = [0, 8, 45, 53]  # the four outer inner corners of the 9 x 6 grid
+    np.testing.assert_allclose(pts[outer, 2], 0.5)
+    c = b.grid_centre_xy
+    r2 = np.sum((pts[:, :2] - c) ** 2, axis=1)
+    np.testing.assert_allclose(pts[:, 2], 0.5 * r2 / r2[outer[0]])
+    assert b.to_json() == Chessboard().to_json()  # board.json keeps the nominal spec
+    t = b.truth_json()
+    assert t["print_scale"] == 1.004 and t["warp_mm"] == 0.5
+    np.testing.assert_allclose(t["object_points_mm"], pts)
+
+
+@pytest.mark.parametrize("warp", [0.0, 0.5, -2.0])
+def test_rays_hit_the_warped_surface_where_they_aim(warp):
+    b = Chessboard(warp_mm=warp)
+    rng = np.random.default_rng(0)
+    targets = np.column_stack([rng.uniform(-40, 240, 50), rng.uniform(-40, 160, 50)])
+    targets = np.column_stack([targets, b.surface_z(targets)])
+    origin = np.array([90.0, 60.0, -600.0])
+    dirs = targets - origin
+    dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
+    s = b.intersect_local(origin, dirs)
+    np.testing.assert_allclose(origin + s[:, None] * dirs, targets, atol=1e-9)
+
+
+def test_rendered_corners_are_the_projected_printed_corners():
+    # a strongly tilted board, warped 3 mm and printed 2 % large: the true corners project
+    # over a pixel away from the nominal flat ones, and the rendered ones follow the truth
+    board = Chessboard(print_scale=1.02, warp_mm=3.0)
+    K = np.array([[700.0, 0, 319.5], [0, 700.0, 199.5], [0, 0, 1]])
+    cam = Camera("c", 640, 400, K, np.zeros(5), Rigid3.identity())
+    R = cv2.Rodrigues(np.array([0.75, -0.35, 0.1]))[0]
+    centre = np.array([*board.grid_centre_xy, 0.0])
+    pose = Rigid3(R, np.array([0.0, 0.0, 480.0]) - R @ centre)  # world_from_board
+    backdrop = Backdrop.random(np.random.default_rng(1), depth_mm=1000.0, colour=False,
+                               card_bgr=(0.3, 0.3, 0.3))
+    scene = PlanarScene(board, StaticPose(pose.R, pose.t), backdrop)
+    opts = SensorOptions(supersample=3, read_noise_e=2.0, full_well_e=20000.0)
+    bg = render_background(cam, scene, supersample=1)
+    img = render_scene(cam, scene, Exposure(), background=bg, options=opts,
+                       rng=np.random.default_rng(2))
+    ok, corners = cv2.findChessboardCorners(img, (9, 6))
+    assert ok
+    corners = cv2.cornerSubPix(img, corners, (5, 5), (-1, -1),
+                               (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_MAX_ITER, 50, 1e-4))
+    found = corners.reshape(-1, 2).astype(float)
+    truth = cam.project(pose.apply(board.object_points()))
+    flat = cam.project(pose.apply(board.nominal_object_points()))
+    unwarped = cam.project(pose.apply(Chessboard(print_scale=1.02).object_points()))
+    if np.linalg.norm(found[0] - truth[0]) > np.linalg.norm(found[0] - truth[-1]):
+        found = found[::-1]  # OpenCV may start from the other end
+    err_truth = np.sqrt(np.mean(np.sum((found - truth) ** 2, axis=1)))
+    err_flat = np.sqrt(np.mean(np.sum((found - flat) ** 2, axis=1)))
+    err_unwarped = np.sqrt(np.mean(np.sum((found - unwarped) ** 2, axis=1)))
+    assert np.max(np.linalg.norm(truth - flat, axis=1)) > 3.0
+    assert err_truth < 0.08 and err_flat > 1.0 and err_unwarped > 0.3
