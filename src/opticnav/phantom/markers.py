@@ -24,7 +24,14 @@ the true cameras (``opticnav.phantom.render``):
   ``render_scale`` s the row time is ``line_time_us / s`` so the readout span is the
   same). Optional colour (BGR) scene with coloured clutter.
 * a calibration recording of a 9 x 6 chessboard (25 mm squares) in ``calib_views``
-  poses spread over the image, tilted up to 42 degrees, wholly seen by both cameras.
+  poses spread over the image, tilted up to 42 degrees, wholly seen by both cameras;
+  the board as printed may be warped (``board_warp_mm``, a bowl) and scaled
+  (``board_print_scale``) while ``calib/board.json`` keeps the nominal spec.
+* webcam conditions (``webcam``: ``opticnav.phantom.webcam``): MJPEG, a Bayer sensor
+  with demosaicing and a tone curve, auto-exposure and gain under a varying room
+  light, a fixed-focus lens defocusing with depth; and ``video_codec``: the capture
+  as one video per camera. ``conditions_preset`` names two sets: ``ideal`` (the
+  defaults, every condition off) and ``realistic``.
 
 Time convention: frame i's row 0 of the left camera starts its exposure at ``i / fps``;
 row r at ``i / fps + r * line``; the right camera ``right_delay_ms`` later. The ground
@@ -44,7 +51,16 @@ Outputs (all files written atomically):
   (seed and options)
 * ``OUT/calib/frames/NNNNNN/left.png, right.png``, ``OUT/calib/board.json``,
   ``OUT/gt/calib_poses.csv``: ``frame, x_mm, y_mm, z_mm, rx, ry, rz`` (world_from_board;
-  origin at the first inner corner, object points ``(i * 25, j * 25, 0)`` row-major)
+  origin at the first inner corner, nominal object points ``(i * 25, j * 25, 0)``
+  row-major), ``OUT/gt/board_true.json``: the board as printed (print scale, warp
+  model and the true object points, ``Chessboard.truth_json``)
+* with auto-exposure, ``OUT/gt/exposure.csv``: ``recording, frame, camera, light,
+  exposure_ms, gain`` per image (``recording`` = ``frame`` or ``calib``), and the
+  light curve in ``phantom.json``; with ``video_codec``, ``OUT/capture/<camera>.mp4``
+  instead of frames (codec, target and achieved bitrate in ``phantom.json``)
+
+With auto-exposure the exposure of frame i may be shorter than ``exposure_ms`` (its
+maximum); the ground-truth time uses the left camera's exposure of that frame.
 
 Images are rendered in parallel over (frame, camera) with ``workers`` processes (spawned,
 as forking after numba's OpenMP threads is unsafe, so a calling script needs the usual
