@@ -16,7 +16,7 @@ from opticnav.phantom.compression import (
     jpeg_tables,
     write_video,
 )
-from opticnav.phantom.markers import conditions_preset
+from opticnav.phantom.markers_conditions import conditions_preset
 
 
 def _texture(h=64, w=96, seed=0):

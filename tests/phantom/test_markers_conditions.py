@@ -14,10 +14,11 @@ from opticnav.capture.reader import open_capture
 from opticnav.cli.main import main
 from opticnav.geometry.rigid import Rigid3
 from opticnav.phantom.auto_exposure import LightCurve, exposure_schedule
-from opticnav.phantom.markers import (
-    MarkersPhantomOptions,
+from opticnav.phantom.markers import MarkersPhantomOptions, make_markers_phantom
+from opticnav.phantom.markers_conditions import (
     conditions_preset,
-    make_markers_phantom,
+    markers_options,
+    options_with_overrides,
 )
 from opticnav.phantom.render import SensorOptions
 from opticnav.phantom.webcam import WebcamOptions
@@ -29,13 +30,18 @@ def _rows(path):
 
 
 def test_presets():
-    assert MarkersPhantomOptions.preset("ideal") == MarkersPhantomOptions()
+    assert markers_options("ideal") == MarkersPhantomOptions()
     assert MarkersPhantomOptions().webcam.is_ideal
-    r = MarkersPhantomOptions.preset("realistic", n_frames=5)
+    r = markers_options("realistic", n_frames=5)
     assert r.conditions == "realistic" and r.n_frames == 5 and not r.webcam.is_ideal
     assert r.board_warp_mm > 0 and r.board_print_scale != 1 and r.line_time_us > 0
     with pytest.raises(ValueError, match="conditions"):
         conditions_preset("surgery")
+    o = options_with_overrides("realistic", jpeg_quality=0, bayer="none", focus_mm=0,
+                               auto_exposure=False, n_frames=2)
+    assert o.webcam.jpeg_quality == 0 and o.webcam.bayer is None and o.webcam.lens is None
+    assert o.webcam.auto_exposure is None and o.webcam.gamma == 2.2 and o.n_frames == 2
+    assert options_with_overrides("ideal", focus_mm=500).webcam.lens.focus_mm == 500
     MarkersPhantomOptions(video_codec="mp4v", render_scale=0.35)  # 672 x 378: even sides
     with pytest.raises(ValueError, match="render_scale"):
         MarkersPhantomOptions(video_codec="mp4v", render_scale=0.31)  # 595 x 335
@@ -44,7 +50,7 @@ def test_presets():
 @pytest.fixture(scope="module")
 def realistic(tmp_path_factory):
     out = tmp_path_factory.mktemp("realistic") / "ph"
-    o = MarkersPhantomOptions.preset("realistic", n_frames=3, calib_views=3,
+    o = markers_options("realistic", n_frames=3, calib_views=3,
                                      render_scale=0.3, sensor=SensorOptions(supersample=1),
                                      object_supersample=2, workers=2)
     return make_markers_phantom(out, seed=61, options=o)

@@ -11,8 +11,8 @@
 OUT gets capture/ (rig.yaml, frames/), gt/ (poses.csv, rig_true.yaml, ...) and calib/
 (frames/, board.json), as shared/capture-format.md says.
 
---conditions picks a preset of the markers phantom (opticnav.phantom.markers.
-conditions_preset): ideal (the default: global shutter, no compression, no colour
+--conditions picks a preset of the markers phantom (opticnav.phantom.
+markers_conditions): ideal (the default: global shutter, no compression, no colour
 filter, in focus, fixed exposure, a flat board printed at scale) or realistic (a 1080p30
 webcam pair: MJPEG 80, Bayer RGGB + demosaicing + 2.2 tone curve, auto-exposure and gain
 under a varying light, fixed focus at 650 mm, 10 ms rolling-shutter readout, a board
@@ -120,36 +120,23 @@ def _run_markers(args, tmp: Path) -> str:
 
 def markers_options(args):
     """The markers phantom's options: the preset, then the options given on the line."""
-    import dataclasses
+    from opticnav.phantom.markers_conditions import options_with_overrides
 
-    from opticnav.phantom.defocus import ThinLens
-    from opticnav.phantom.markers import MarkersPhantomOptions
-
-    base = MarkersPhantomOptions.preset(args.conditions)
     fields = {"marker_mm": args.marker_mm, "dictionary": args.dictionary,
               "marker_id": args.marker_id, "distance_mm": args.distance_mm,
               "trajectory": args.trajectory, "n_frames": args.frames, "fps": args.fps,
               "speed_mm_s": args.speed_mm_s, "square_mm": args.square_mm,
               "circle_radius_mm": args.circle_radius_mm, "right_delay_ms": args.right_delay_ms,
               "colour": args.colour, "calib_views": args.calib_views,
-              "render_scale": args.render_scale, "workers": args.workers}
-    optional = {"exposure_ms": args.exposure_ms, "line_time_us": args.rolling_shutter_us,
-                "board_warp_mm": args.board_warp_mm,
-                "board_print_scale": args.board_print_scale,
-                "video_codec": args.video_codec, "video_bitrate_mbps": args.video_bitrate_mbps}
-    fields.update({k: v for k, v in optional.items() if v is not None})
-    webcam = base.webcam
-    if args.jpeg_quality is not None:
-        webcam = dataclasses.replace(webcam, jpeg_quality=args.jpeg_quality)
-    if args.bayer is not None:
-        webcam = dataclasses.replace(webcam, bayer=None if args.bayer == "none" else args.bayer)
-    if args.focus_mm is not None:
-        lens = None if args.focus_mm == 0 else dataclasses.replace(
-            webcam.lens or ThinLens(), focus_mm=args.focus_mm)
-        webcam = dataclasses.replace(webcam, lens=lens)
-    if args.no_auto_exposure:
-        webcam = dataclasses.replace(webcam, auto_exposure=None)
-    return dataclasses.replace(base, webcam=webcam, **fields)
+              "render_scale": args.render_scale, "workers": args.workers,
+              "exposure_ms": args.exposure_ms, "line_time_us": args.rolling_shutter_us,
+              "board_warp_mm": args.board_warp_mm,
+              "board_print_scale": args.board_print_scale,
+              "video_codec": args.video_codec, "video_bitrate_mbps": args.video_bitrate_mbps}
+    return options_with_overrides(
+        args.conditions, jpeg_quality=args.jpeg_quality, bayer=args.bayer,
+        focus_mm=args.focus_mm, auto_exposure=not args.no_auto_exposure,
+        **{k: v for k, v in fields.items() if v is not None})
 
 
 def _parse_value(text: str):

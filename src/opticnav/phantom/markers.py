@@ -30,8 +30,8 @@ the true cameras (``opticnav.phantom.render``):
 * webcam conditions (``webcam``: ``opticnav.phantom.webcam``): MJPEG, a Bayer sensor
   with demosaicing and a tone curve, auto-exposure and gain under a varying room
   light, a fixed-focus lens defocusing with depth; and ``video_codec``: the capture
-  as one video per camera. ``conditions_preset`` names two sets: ``ideal`` (the
-  defaults, every condition off) and ``realistic``.
+  as one video per camera. ``opticnav.phantom.markers_conditions`` names two sets:
+  ``ideal`` (the defaults, every condition off) and ``realistic``.
 
 Time convention: frame i's row 0 of the left camera starts its exposure at ``i / fps``;
 row r at ``i / fps + r * line``; the right camera ``right_delay_ms`` later. The ground
@@ -102,15 +102,9 @@ from opticnav.phantom.aruco_scene import (
     render_scene_radiance,
     scene_depth,
 )
-from opticnav.phantom.auto_exposure import (
-    AutoExposure,
-    exposure_schedule,
-    light_curve,
-    sensor_scaling,
-)
+from opticnav.phantom.auto_exposure import exposure_schedule, light_curve, sensor_scaling
 from opticnav.phantom.checkerboard import Chessboard, sample_calibration_poses
 from opticnav.phantom.compression import VIDEO_CODECS, write_video
-from opticnav.phantom.defocus import ThinLens
 from opticnav.phantom.render import RENDERER_VERSION, SensorOptions
 from opticnav.phantom.webcam import WebcamOptions, webcam_image
 
@@ -424,49 +418,6 @@ class MarkersPhantomOptions:
         d["sensor"] = dataclasses.asdict(self.sensor)
         d["webcam"] = self.webcam.to_json()
         return d
-
-    @staticmethod
-    def preset(conditions: str, **fields) -> MarkersPhantomOptions:
-        """The options of a named preset (``conditions_preset``), then ``fields`` over them."""
-        return MarkersPhantomOptions(**{**conditions_preset(conditions), **fields})
-
-
-def conditions_preset(name: str) -> dict:
-    """Fields of ``MarkersPhantomOptions`` for the named conditions.
-
-    ``ideal``: the defaults (global shutter, no compression, grey sensor without colour
-    filter, everything in focus, fixed exposure, a flat board printed at scale).
-
-    ``realistic``: a 1080p30 USB webcam pair indoors, filming a printed board:
-
-    * MJPEG at quality 80, 4:2:0 (the real MJPEG webcam clip in ``../shared/data``,
-      SciKit-Surgery's ``output.avi``, streams 4:2:0 with quantizers as coarse as IJG
-      quality 79's, ``compression.estimate_jpeg_quality``);
-    * an RGGB Bayer sensor (B and R 0.55 and 0.7 of G's sensitivity), 10-bit ADC,
-      edge-aware demosaicing, white balance and a 2.2 tone curve (sRGB-like);
-    * auto-exposure under a room light varying by +-15 % over 2-10 s: the exposure
-      pinned at 16 ms (the motion-blur budget), analog gain about 2.5 (x 2.5 shot
-      noise variance at the ideal's brightness), cameras' gains 8 % apart;
-    * a fixed-focus lens, f = 3.7 mm at f/2.0, focused at 650 mm (circle of
-      confusion 1.2 px at 450 mm, 0.5 px at 800 mm for f_px = 1400);
-    * a rolling shutter of 10 ms readout (9.26 us per row of 1080);
-    * the board bent into a 0.5 mm bowl (at its outer inner corners) and printed
-      0.1 % large (25.025 mm squares; board.json keeps 25 mm).
-    """
-    if name == "ideal":
-        return {"conditions": "ideal"}
-    if name == "realistic":
-        webcam = WebcamOptions(
-            bayer="RGGB", sensitivity_bgr=(0.55, 1.0, 0.7), demosaic="ea", adc_bits=10,
-            gamma=2.2, jpeg_quality=80, jpeg_chroma="420",
-            lens=ThinLens(focus_mm=650.0, f_number=2.0, focal_length_mm=3.7),
-            auto_exposure=AutoExposure(light_variation=0.15, light_period_s=(2.0, 10.0),
-                                       time_constant_s=0.25, gain_nominal=2.5,
-                                       gain_max=16.0, camera_spread=0.08))
-        return {"conditions": "realistic", "webcam": webcam, "exposure_ms": 16.0,
-                "line_time_us": 10000.0 / FULL_SIZE[1], "board_warp_mm": 0.5,
-                "board_print_scale": 1.001}
-    raise ValueError(f"conditions: one of {CONDITIONS}, got {name!r}")
 
 
 @dataclass(frozen=True)

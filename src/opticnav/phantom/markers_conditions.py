@@ -1,0 +1,84 @@
+"""Named image conditions of the markers phantom: ``ideal`` and ``realistic``.
+
+``markers_options("realistic", n_frames=...)`` gives the ``MarkersPhantomOptions`` of a
+preset with fields over it; ``options_with_overrides`` also switches single webcam
+conditions (what ``opticnav phantom markers`` offers as options). Every parameter of
+the preset used is written to ``gt/phantom.json`` by the phantom.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+from opticnav.phantom.auto_exposure import AutoExposure
+from opticnav.phantom.defocus import ThinLens
+from opticnav.phantom.markers import CONDITIONS, FULL_SIZE, MarkersPhantomOptions
+from opticnav.phantom.webcam import WebcamOptions
+
+
+def markers_options(conditions: str, **fields) -> MarkersPhantomOptions:
+    """The options of the named preset (``conditions_preset``), then ``fields`` over them."""
+    return MarkersPhantomOptions(**{**conditions_preset(conditions), **fields})
+
+
+def options_with_overrides(conditions: str, *, jpeg_quality: int | None = None,
+                           bayer: str | None = None, focus_mm: float | None = None,
+                           auto_exposure: bool = True, **fields) -> MarkersPhantomOptions:
+    """The preset ``conditions``, then single webcam conditions and fields over it.
+
+    ``jpeg_quality`` 0 turns MJPEG off, ``bayer`` ``"none"`` the colour filter,
+    ``focus_mm`` 0 the defocus (another value keeps the preset's lens, or the default
+    ``ThinLens``, focused there); ``auto_exposure=False`` fixes exposure and gain. None
+    keeps the preset's.
+    """
+    base = markers_options(conditions)
+    webcam = base.webcam
+    if jpeg_quality is not None:
+        webcam = dataclasses.replace(webcam, jpeg_quality=jpeg_quality)
+    if bayer is not None:
+        webcam = dataclasses.replace(webcam, bayer=None if bayer == "none" else bayer)
+    if focus_mm is not None:
+        lens = None if focus_mm == 0 else dataclasses.replace(webcam.lens or ThinLens(),
+                                                               focus_mm=focus_mm)
+        webcam = dataclasses.replace(webcam, lens=lens)
+    if not auto_exposure:
+        webcam = dataclasses.replace(webcam, auto_exposure=None)
+    return dataclasses.replace(base, webcam=webcam, **fields)
+
+
+def conditions_preset(name: str) -> dict:
+    """Fields of ``MarkersPhantomOptions`` for the named conditions.
+
+    ``ideal``: the defaults (global shutter, no compression, grey sensor without colour
+    filter, everything in focus, fixed exposure, a flat board printed at scale).
+
+    ``realistic``: a 1080p30 USB webcam pair indoors, filming a printed board:
+
+    * MJPEG at quality 80, 4:2:0 (the real MJPEG webcam clip in ``../shared/data``,
+      SciKit-Surgery's ``output.avi``, streams 4:2:0 with quantizers as coarse as IJG
+      quality 79's, ``compression.estimate_jpeg_quality``);
+    * an RGGB Bayer sensor (B and R 0.55 and 0.7 of G's sensitivity), 10-bit ADC,
+      edge-aware demosaicing, white balance and a 2.2 tone curve (sRGB-like);
+    * auto-exposure under a room light varying by +-15 % over 2-10 s: the exposure
+      pinned at 16 ms (the motion-blur budget), analog gain about 2.5 (x 2.5 shot
+      noise variance at the ideal's brightness), cameras' gains 8 % apart;
+    * a fixed-focus lens, f = 3.7 mm at f/2.0, focused at 650 mm (circle of
+      confusion 1.2 px at 450 mm, 0.5 px at 800 mm for f_px = 1400);
+    * a rolling shutter of 10 ms readout (9.26 us per row of 1080);
+    * the board bent into a 0.5 mm bowl (at its outer inner corners) and printed
+      0.1 % large (25.025 mm squares; board.json keeps 25 mm).
+    """
+    if name == "ideal":
+        return {"conditions": "ideal"}
+    if name == "realistic":
+        webcam = WebcamOptions(
+            bayer="RGGB", sensitivity_bgr=(0.55, 1.0, 0.7), demosaic="ea", adc_bits=10,
+            gamma=2.2, jpeg_quality=80, jpeg_chroma="420",
+            lens=ThinLens(focus_mm=650.0, f_number=2.0, focal_length_mm=3.7),
+            auto_exposure=AutoExposure(light_variation=0.15, light_period_s=(2.0, 10.0),
+                                       time_constant_s=0.25, gain_nominal=2.5,
+                                       gain_max=16.0, camera_spread=0.08))
+        return {"conditions": "realistic", "webcam": webcam, "exposure_ms": 16.0,
+                "line_time_us": 10000.0 / FULL_SIZE[1], "board_warp_mm": 0.5,
+                "board_print_scale": 1.001}
+    raise ValueError(f"conditions: one of {CONDITIONS}, got {name!r}")
