@@ -128,7 +128,7 @@ def test_blur_and_duplicate_rejection_and_counts():
                                      d.object_points, d.ids, d.image_size, 2.0, True))
         d = views[name][3]
         views[name].append(Detection(d.image_points + [40, 30], d.object_points, d.ids,
-                                     d.image_size, 6.0 if name == "cam1" else 2.0, True))
+                                     d.image_size, 12.0 if name == "cam1" else 2.0, True))
     views["cam0"].append(None)  # frame 10: board not seen
     views["cam1"].append(None)
     _, rep = calibrate_rig(views, options=FAST)
@@ -144,13 +144,15 @@ def test_blur_and_duplicate_rejection_and_counts():
 def test_too_few_views_says_how_many_and_why():
     true = make_rig(1)
     views = synthetic_views(true, n_views=2, noise_px=0.05)
-    views["cam0"].append(Detection(views["cam0"][0].image_points, SPEC.object_points(),
-                                   np.arange(54), (1920, 1080), 7.0, True))
-    with pytest.raises(InputError) as e:
-        calibrate_rig(views, options=FAST)
+    views["cam0"].append(Detection(views["cam0"][0].image_points + [60, 40],
+                                   SPEC.object_points(), np.arange(54), (1920, 1080), 30.0,
+                                   True))
+    with pytest.raises(InputError) as e:  # strict: the blurred view is not kept
+        calibrate_rig(views, options=CalibrationOptions(holdout_folds=0, strict_blur=True))
     msg = str(e.value)
     assert "camera 'cam0'" in msg and "only 2 usable views" in msg
-    assert "found in 3 of 3" in msg and "1 as blurred" in msg and "0 as near-duplicates" in msg
+    assert "found in 3 of 3" in msg and "1 as blurred (views 2)" in msg
+    assert "0 as near-duplicates" in msg
     with pytest.raises(InputError, match="board not found in any of the 2 images of camera 'x'"):
         calibrate_rig({"x": [None, None]})
 

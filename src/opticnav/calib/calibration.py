@@ -7,15 +7,17 @@ recording (frame i of every camera taken at the same instant). Output: a
 
 Steps, and the measures they use:
 
-1. **Blur rejection** (per camera view). The measure is the board's *edge
-   width* (``boards.edge_width_px`` = ``cv2.estimateChessboardSharpness``): the
-   mean number of pixels an edge takes to rise from 10 % to 90 % between a black
-   and a white cell. It is scale- and texture-independent, unlike the variance
-   of the Laplacian. Focused webcam views measure 1.5-3 px (OpenCV suggests
-   below ~3 px; OpenCV's own stereo sample measures 2.5-3.1 px); a Gaussian blur
-   of sigma 2 px gives ~6 px. Views with an edge width above
-   ``max_edge_width_px`` (default 4.0 px) are dropped. Partial ChArUco views
-   (not every corner seen) cannot be measured and are kept (NaN in the report).
+1. **Blur rejection** (per camera view, ``opticnav.calib.blur``). The measure is
+   the board's *edge width* (``detection.edge_width_px`` =
+   ``cv2.estimateChessboardSharpness``: the pixels an edge takes to rise from 10 % to
+   90 % between a black and a white cell) over the board's square size in that view
+   (px), so that it holds at any image size and board distance. A view is rejected
+   when it is blurred relative to the camera's other views
+   (``blur_relative_factor`` x their median, above ``blur_floor_frac``); views whose
+   edges take more than ``max_edge_width_frac`` of a square are named in a warning and
+   kept, unless ``strict_blur``. A whole set is never rejected unless ``strict_blur``.
+   Partial ChArUco views (not every corner seen) cannot be measured and are kept
+   (NaN in the report).
 2. **Near-duplicate rejection** (per frame, greedy in frame order). A frame is a
    near-duplicate of an already kept frame when every camera that sees the board
    in it also saw it in the kept frame, at least half of its corner ids are
@@ -62,6 +64,7 @@ import cv2
 import numpy as np
 from scipy.optimize import least_squares
 
+from opticnav.calib.blur import BlurDecision, decide_blur
 from opticnav.calib.detection import Detection
 from opticnav.calib.report import CalibrationReport, CameraReport, PairReport, plain_json
 from opticnav.errors import InputError
@@ -76,7 +79,11 @@ INTRINSIC_NAMES = ("fx", "fy", "cx", "cy", "k1", "k2", "p1", "p2", "k3")
 class CalibrationOptions:
     """Options of ``calibrate_rig`` (validated)."""
 
-    max_edge_width_px: float | None = 4.0   # blur rejection; None disables
+    # blur rejection (``opticnav.calib.blur``): edge width over square size
+    blur_relative_factor: float | None = 1.6  # x the camera's median; None disables
+    blur_floor_frac: float = 0.15             # never rejected below this
+    max_edge_width_frac: float | None = 0.25  # warned above (rejected with strict_blur)
+    strict_blur: bool = False
     duplicate_shift_frac: float | None = 0.01  # of the image diagonal; None disables
     min_views: int = 3
     coverage_grid: tuple[int, int] = (8, 6)  # cells across, cells down
@@ -86,8 +93,14 @@ class CalibrationOptions:
     max_iterations: int = 100
 
     def __post_init__(self):
-        if self.max_edge_width_px is not None and not self.max_edge_width_px > 0:
-            raise ValueError("CalibrationOptions.max_edge_width_px: must be > 0 or None")
+        if self.blur_relative_factor is not None and not self.blur_relative_factor >= 1:
+            raise ValueError("CalibrationOptions.blur_relative_factor: must be >= 1 or None")
+        if not 0 <= self.blur_floor_frac < 1:
+            raise ValueError("CalibrationOptions.blur_floor_frac: must be in [0, 1)")
+        if self.max_edge_width_frac is not None and not 0 < self.max_edge_width_frac < 1:
+            raise ValueError("CalibrationOptions.max_edge_width_frac: in (0, 1) or None")
+        if not isinstance(self.strict_blur, bool):
+            raise ValueError("CalibrationOptions.strict_blur: must be a bool")
         if self.duplicate_shift_frac is not None and not 0 <= self.duplicate_shift_frac < 1:
             raise ValueError("CalibrationOptions.duplicate_shift_frac: must be in [0, 1) or None")
         if int(self.min_views) != self.min_views or self.min_views < 3:
@@ -420,6 +433,12 @@ def harmonize_order(raw: list[list[Detection | None]]) -> int:
     return n
 
 
+def _blur_list(bd: BlurDecision, fid) -> str:
+    if not bd.rejected:
+        return ""
+    return " (views " + ", ".join(str(fid[f]) for f in sorted(bd.rejected)) + ")"
+
+
 def _rot_deg(R) -> float:
     return float(np.degrees(np.arccos(np.clip((np.trace(R) - 1) / 2, -1, 1))))
 
@@ -450,7 +469,7 @@ def calibrate_rig(views: Mapping[str, Sequence[Detection | None]], *,
     harmonize_order(raw)
 
     # image sizes and blur
-    sizes, blur = [], []
+    sizes, blur, blur_dec = [], [], []
     kept = []
     for ci, c in enumerate(names):
         ds = [d for d in raw[ci] if d is not None]
@@ -461,11 +480,14 @@ def calibrate_rig(views: Mapping[str, Sequence[Detection | None]], *,
         if len(s) != 1:
             raise InputError(f"camera '{c}': images of different sizes {sorted(s)}", field=c)
         sizes.append(s.pop())
-        lim = options.max_edge_width_px
-        b = {f for f, d in enumerate(raw[ci])
-             if d is not None and lim is not None and d.sharpness_px > lim}
-        blur.append(b)
-        kept.append([None if f in b else d for f, d in enumerate(raw[ci])])
+        bd = decide_blur(raw[ci], camera=c, frame_ids=fid,
+                         relative_factor=options.blur_relative_factor,
+                         floor_frac=options.blur_floor_frac,
+                         max_frac=options.max_edge_width_frac, strict=options.strict_blur,
+                         min_views=options.min_views)
+        blur_dec.append(bd)
+        blur.append(set(bd.rejected))
+        kept.append([None if f in bd.rejected else d for f, d in enumerate(raw[ci])])
     dup = _reject_duplicates(kept, sizes, options.duplicate_shift_frac)
     for ci in range(len(names)):
         kept[ci] = [None if f in dup else d for f, d in enumerate(kept[ci])]
@@ -480,8 +502,8 @@ def calibrate_rig(views: Mapping[str, Sequence[Detection | None]], *,
             raise InputError(
                 f"camera '{c}': only {len(idx)} usable views, at least {options.min_views} "
                 f"needed (board found in {n_det} of {F} images; rejected {len(blur[ci])} as "
-                f"blurred (edge width > {options.max_edge_width_px} px) and {n_dup} as "
-                f"near-duplicates)", field=c)
+                f"blurred{_blur_list(blur_dec[ci], fid)} and {n_dup} as near-duplicates)",
+                field=c)
         dets = [kept[ci][f] for f in idx]
         m = calibrate_intrinsics(dets, sizes[ci], options)
         ho, k = holdout_error(dets, sizes[ci], options) if options.holdout_folds else (None, 0)
@@ -497,13 +519,16 @@ def calibrate_rig(views: Mapping[str, Sequence[Detection | None]], *,
             per_view_rms_px={str(fid[f]): float(e) for f, e in zip(idx, m.per_view)},
             edge_width_px={str(fid[f]): float(d.sharpness_px)
                            for f, d in enumerate(raw[ci]) if d is not None},
+            edge_width_frac={str(fid[f]): v for f, v in blur_dec[ci].edge_width_frac.items()},
+            blur_limit_frac=blur_dec[ci].limit_frac,
+            blurred_kept=[fid[f] for f in blur_dec[ci].blurred_kept],
             rejected_blur=[fid[f] for f in sorted(blur[ci])],
             rejected_duplicate=[fid[f] for f in sorted(dup) if raw[ci][f] is not None
                                 and f not in blur[ci]],
             xfit_share=_xfit_share(dets)))
 
     cams = [Camera(c, *sizes[ci], monos[ci].K, monos[ci].dist) for ci, c in enumerate(names)]
-    warnings = []
+    warnings = [w for bd in blur_dec for w in bd.warnings]
     for r in creports:
         if r.coverage < 0.5:
             warnings.append(f"camera '{r.name}': corners cover only {100 * r.coverage:.0f} % of "

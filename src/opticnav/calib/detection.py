@@ -151,13 +151,17 @@ def detect_chessboard(gray, spec: ChessboardSpec, *, method: str = "classic",
         pts = cv2.cornerSubPix(g, pts.astype(np.float32).reshape(-1, 1, 2), (hw, hw),
                                (-1, -1), crit).reshape(-1, 2).astype(np.float64)
     share = float("nan")
+    sharp = edge_width_px(g, ps, pts)
     if refine == "xfit":
-        from opticnav.calib.xcorner import refine_xcorners
+        from opticnav.calib.xcorner import XCornerOptions, refine_xcorners
 
-        fit = refine_xcorners(g, pts, (spec.rows, spec.cols))
+        # the fit starts from the blur the edge width measures (a Gaussian's 10-90 % rise
+        # is 2.56 sigma): a blurred board then converges in a few iterations
+        s0 = float(np.clip(sharp / 2.56, 0.5, 8.0)) if np.isfinite(sharp) else 1.0
+        fit = refine_xcorners(g, pts, (spec.rows, spec.cols),
+                              options=XCornerOptions(start_blur_px=s0))
         pts = fit.points
         share = float(np.mean(fit.refined))
-    sharp = edge_width_px(g, ps, pts)
     return Detection(pts, spec.object_points(), np.arange(spec.n_corners), (w, h), sharp,
                      symmetric=True, xfit_share=share)
 

@@ -30,6 +30,11 @@ class CameraReport:
     std: dict              # INTRINSIC_NAMES -> standard deviation
     per_view_rms_px: dict  # frame id -> RMS
     edge_width_px: dict    # frame id -> edge width of every detected view (NaN: not measured)
+    # edge width over square size per detected view, the relative limit used, and the
+    # blurred views that were kept (above max_edge_width_frac, or rescued: calib.blur)
+    edge_width_frac: dict = field(default_factory=dict)
+    blur_limit_frac: float | None = None
+    blurred_kept: list = field(default_factory=list)
     rejected_blur: list = field(default_factory=list)
     rejected_duplicate: list = field(default_factory=list)
     K_final: list | None = None      # after joint refinement (if any)

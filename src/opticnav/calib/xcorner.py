@@ -38,7 +38,12 @@ complete and in row-major order (``grid_shape`` = (rows, cols)), as
 ``cv2.findChessboardCorners`` returns it. A fit is refused, and the start point
 kept, when it did not converge, moved the corner by more than ``max_shift_px``,
 or found a contrast ``|b|`` below ``min_contrast`` grey levels or a blur outside
-(0.05, radius / 2) px: ``XCornerFit.refined`` says which corners were refined.
+(0.05, radius / 2) px. A refused corner is fitted once more from where its refined
+neighbours put it (``retry_from_neighbours``: a homography from the grid to the image
+over the refined corners within two rows and columns): on a blurred board the
+detector's corner can be several pixels off (15 px on OpenCV's stereo sample upscaled
+to 1920 x 1080 and blurred by sigma 3 px), beyond ``max_shift_px``.
+``XCornerFit.refined`` says which corners were refined.
 
 Not for ChArUco boards: their white squares hold markers, so the X-junction
 model does not hold around the corners.
@@ -67,6 +72,7 @@ class XCornerOptions:
     tol_px: float = 1e-5
     max_shift_px: float = 2.0
     min_contrast: float = 8.0
+    retry_from_neighbours: bool = True
 
     def __post_init__(self):
         for f in ("radius_frac", "border_radius_frac"):
@@ -158,15 +164,56 @@ def refine_xcorners(gray, corners_px, grid_shape: tuple[int, int], *,
     limits[..., 2] = o.border_radius_frac * limits[..., 2] - o.margin_px
     limits = np.nan_to_num(limits, nan=np.inf, posinf=np.inf)
     radius = np.clip(r, o.min_radius_px, o.max_radius_px).astype(np.int64)
-    out = fit_xcorners(np.ascontiguousarray(img, dtype=np.float64), pts,
-                       np.nan_to_num(th_row), np.nan_to_num(th_col), float(o.start_blur_px),
-                       radius, np.ascontiguousarray(limits), int(o.max_iterations),
-                       float(o.tol_px))
+    img64 = np.ascontiguousarray(img, dtype=np.float64)
+
+    def fit(start):
+        out = fit_xcorners(img64, start, np.nan_to_num(th_row), np.nan_to_num(th_col),
+                           float(o.start_blur_px), radius, np.ascontiguousarray(limits),
+                           int(o.max_iterations), float(o.tol_px))
+        blur = np.abs(out[:, 4])
+        ok = (out[:, 12] > 0) & np.all(np.isfinite(out[:, :9]), axis=1) & ~bad_grid
+        ok &= np.linalg.norm(out[:, :2] - start, axis=1) <= o.max_shift_px
+        ok &= np.abs(out[:, 6]) >= o.min_contrast
+        ok &= (blur > 0.05) & (blur < radius / 2)
+        return out, ok
+
+    out, ok = fit(pts)
+    start = pts
+    if o.retry_from_neighbours and not ok.all() and ok.sum() >= 6:
+        # a refused corner may have had a wrong start (the detector's corner several px
+        # off on a blurred board): start again where its refined neighbours put it
+        pred = _predict_from_neighbours(out[:, :2], ok, rows, cols)
+        again = ~ok & np.all(np.isfinite(pred), axis=1)
+        if again.any():
+            start2 = np.where(again[:, None], pred, pts)
+            out2, ok2 = fit(start2)
+            take = again & ok2
+            out = np.where(take[:, None], out2, out)
+            ok = ok | take
+            start = np.where(take[:, None], start2, pts)
     fitted = out[:, :2]
     blur = np.abs(out[:, 4])
-    ok = (out[:, 12] > 0) & np.all(np.isfinite(out[:, :9]), axis=1) & ~bad_grid
-    ok &= np.linalg.norm(fitted - pts, axis=1) <= o.max_shift_px
-    ok &= np.abs(out[:, 6]) >= o.min_contrast
-    ok &= (blur > 0.05) & (blur < radius / 2)
-    points = np.where(ok[:, None], fitted, pts)
+    points = np.where(ok[:, None], fitted, start)
     return XCornerFit(points, ok, np.where(ok, blur, np.nan), out[:, 9], radius)
+
+
+def _predict_from_neighbours(points: np.ndarray, ok: np.ndarray, rows: int, cols: int,
+                             half: int = 2) -> np.ndarray:
+    """(N, 2) positions of each corner predicted by a homography from the grid to the
+    image fitted to the refined corners (``ok``) within ``half`` rows and columns of it
+    (NaN where fewer than 6 are refined there)."""
+    import cv2
+
+    pred = np.full((rows * cols, 2), np.nan)
+    j, i = (a.ravel() for a in np.mgrid[0:rows, 0:cols])
+    grid = np.column_stack([i, j]).astype(np.float64)
+    for k in np.flatnonzero(~ok):
+        near = ok & (np.abs(i - i[k]) <= half) & (np.abs(j - j[k]) <= half)
+        if near.sum() < 6:
+            continue
+        H, _ = cv2.findHomography(grid[near], points[near], 0)
+        if H is None:
+            continue
+        h = H @ np.array([grid[k, 0], grid[k, 1], 1.0])
+        pred[k] = h[:2] / h[2]
+    return pred

@@ -15,8 +15,10 @@ charuco:5x7:40:20:DICT_6X6_250).
 
 Writes rig.yaml (world = first camera) and calibration_report.json beside it
 (or --report PATH); --sksurgery DIR also writes SciKit-Surgery's text files
-(stereo rigs). Blur (board edge width, px) and near-duplicate views are
-rejected before calibrating; see opticnav.calib.calibration for the measures.
+(stereo rigs). Blurred views (board edge width over square size, relative to the
+camera's other views) and near-duplicate views are rejected before calibrating; a
+whole set is never rejected unless --strict-blur (warnings name the views); see
+opticnav.calib.blur and opticnav.calib.calibration for the measures.
 Chessboard corners are refined by a fit of the blurred X-junction model
 (opticnav.calib.xcorner; --corner-refine opencv keeps cornerSubPix's).
 """
@@ -52,8 +54,15 @@ def add_arguments(p) -> None:
     p.add_argument("--corner-refine", choices=CORNER_REFINEMENTS, default="xfit",
                    help="chessboard corners: xfit (fit of the blurred X-junction model, "
                         "default) or opencv (the detector's own sub-pixel corners)")
-    p.add_argument("--max-edge-width-px", type=float, default=4.0,
-                   help="reject views whose board edge width exceeds this (blur; default 4)")
+    p.add_argument("--blur-ratio", type=float, default=1.6, metavar="K",
+                   help="reject a view whose edge width over square size exceeds K x the "
+                        "camera's median (default 1.6)")
+    p.add_argument("--max-edge-width-frac", type=float, default=0.25, metavar="FRACTION",
+                   help="name views whose edges rise over more than this share of a square "
+                        "as blurred (default 0.25); kept unless --strict-blur")
+    p.add_argument("--strict-blur", action="store_true",
+                   help="also reject the views above --max-edge-width-frac, and fail if too "
+                        "few views remain")
     p.add_argument("--no-blur-check", action="store_true", help="keep blurred views")
     p.add_argument("--duplicate-shift", type=float, default=0.01, metavar="FRACTION",
                    help="near-duplicate if the median corner shift is below this fraction of "
@@ -114,7 +123,9 @@ def run(args) -> int:
                          field="--board")
     try:
         options = CalibrationOptions(
-            max_edge_width_px=None if args.no_blur_check else args.max_edge_width_px,
+            blur_relative_factor=None if args.no_blur_check else args.blur_ratio,
+            max_edge_width_frac=None if args.no_blur_check else args.max_edge_width_frac,
+            strict_blur=args.strict_blur and not args.no_blur_check,
             duplicate_shift_frac=args.duplicate_shift or None, min_views=args.min_views,
             holdout_folds=args.holdout_folds, joint_refinement=not args.no_joint_refinement,
             fix_k3=args.fix_k3)
