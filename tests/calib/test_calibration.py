@@ -10,8 +10,9 @@ import cv2
 import numpy as np
 import pytest
 
+from _calib_views import SPEC, make_rig, synthetic_views
 from _data import SHARED_DATA
-from opticnav.calib.boards import ChessboardSpec, parse_board_spec
+from opticnav.calib.boards import parse_board_spec
 from opticnav.calib.calibration import (
     CalibrationOptions,
     calibrate_rig,
@@ -20,53 +21,15 @@ from opticnav.calib.calibration import (
 from opticnav.calib.detection import Detection, detect_board
 from opticnav.cli.main import build_parser, main
 from opticnav.errors import InputError
-from opticnav.geometry.camera import Camera
-from opticnav.geometry.rig import Rig, load_rig
-from opticnav.geometry.rigid import Rigid3
-from opticnav.geometry.rotation import matrix_from_rodrigues
+from opticnav.geometry.rig import load_rig
 
 DATA = SHARED_DATA
 STEREO = DATA / "opencv_stereo_chessboard_9x6"
 CHARUCO = DATA / "opencv_aruco_charuco_tutorial"
-SPEC = ChessboardSpec(9, 6, 25.0)
 FAST = CalibrationOptions(holdout_folds=0)
 
 
 # -- synthetic rigs: exact projections of the board corners (+ noise) --------------------
-
-def make_rig(n=2, baseline_mm=123.0):
-    K = np.array([[1400.0, 0, 962.0], [0, 1402.0, 537.0], [0, 0, 1]])
-    dist = np.array([0.08, -0.15, 0.001, -0.0005, 0.05])
-    cams = []
-    for i in range(n):
-        R = matrix_from_rodrigues(np.array([0.0, -0.12 * i, 0.01 * i]))
-        t = -R @ np.array([baseline_mm * i, 0, 0])
-        cams.append(Camera(f"cam{i}", 1920, 1080, K + np.diag([3.0 * i, 3.0 * i, 0]), dist,
-                           Rigid3(R, t)))
-    return Rig(tuple(cams))
-
-
-def synthetic_views(rig, n_views=14, noise_px=0.0, seed=0):
-    """Board poses in front of the rig, seen whole by every camera."""
-    rng = np.random.default_rng(seed)
-    obj = SPEC.object_points()
-    ctr = obj.mean(0)
-    out = {c.name: [] for c in rig.cameras}
-    mid = np.mean([c.center_world for c in rig.cameras], axis=0)
-    while len(out[rig.names[0]]) < n_views:
-        rv = rng.normal(0, 0.5, 3) * [1, 1, 0.3]
-        p = mid + [rng.uniform(-250, 250), rng.uniform(-150, 150), rng.uniform(450, 800)]
-        R = matrix_from_rodrigues(rv)
-        pts_w = Rigid3(R, p - R @ ctr).apply(obj)
-        uv = {c.name: c.project(pts_w) for c in rig.cameras}
-        if not all(np.all(c.in_image(uv[c.name], margin_px=5)) for c in rig.cameras):
-            continue
-        for c in rig.cameras:
-            u = uv[c.name] + rng.normal(0, noise_px, uv[c.name].shape)
-            out[c.name].append(Detection(u, obj, np.arange(len(obj)), c.size, 2.0,
-                                         symmetric=True))
-    return out
-
 
 def test_exact_points_recover_the_rig():
     true = make_rig()
@@ -214,13 +177,28 @@ def test_real_stereo_matches_opencv(stereo_cli):
     _, Kr, dr, _, _ = cv2.calibrateCamera(O, R, (640, 480), None, None)
     rms_cv, *_, T, _E, _F = cv2.stereoCalibrate(O, L, R, Kl, dl, Kr, dr, (640, 480),
                                                 flags=cv2.CALIB_FIX_INTRINSIC)
+    # with a flat board, the same maths as OpenCV's
+    dets = {"left": [detect_board(cv2.imread(str(f), cv2.IMREAD_GRAYSCALE), SPEC)
+                     for f in sorted(STEREO.glob("left*.jpg"))],
+            "right": [detect_board(cv2.imread(str(f), cv2.IMREAD_GRAYSCALE), SPEC)
+                      for f in sorted(STEREO.glob("right*.jpg"))]}
+    _, flat = calibrate_rig(dets, options=CalibrationOptions(estimate_warp=False))
+    assert flat.pairs[0].rms_fixed_px == pytest.approx(rms_cv, abs=1e-6)
+    assert flat.rms_px <= rms_cv + 1e-9                              # joint refinement
     pair = report["pairs"][0]
     # X-junction corners; 3 of right05.jpg's are refused (there the printed black squares do
     # not touch) and keep cornerSubPix's position
     assert all(c["xfit_share"] >= 0.99 for c in report["cameras"])
-    assert pair["rms_fixed_px"] == pytest.approx(rms_cv, abs=1e-6)  # same maths
-    assert report["rms_px"] <= rms_cv + 1e-9                         # joint refinement
     assert pair["rms_fixed_px"] < 0.45                               # reference ~0.45 px
+    # the default models the board's warp: smaller residuals, in the fit and held out
+    # (measured: rig 0.171 -> 0.160 px; hold-out 0.160 -> 0.150 px left, 0.162 -> 0.150
+    # right), a warp of a few tenths of a mm at most, well determined
+    assert report["rms_px"] < 0.97 * flat.rms_px
+    for c, f in zip(report["cameras"], flat.cameras):
+        assert c["holdout_rms_px"] < f.holdout_rms_px, (c["name"], c["holdout_rms_px"])
+    w = report["board_warp"]
+    assert abs(w["depth_mm"]) < 0.5 and w["depth_std_mm"] < 0.05
+    assert report["board_scale"]["median_board_distance_mm"] == pytest.approx(310, abs=30)
     assert abs(rig.baseline_mm("left", "right") - 83.6) < 0.5
     assert abs(float(np.linalg.norm(T)) - 83.6) < 0.5
     # left intrinsics vs OpenCV's left_intrinsics.yml (f 535.9, cx 342.3, cy 235.6). Our
@@ -242,7 +220,9 @@ def test_real_stereo_fixed_window_reproduces_opencv_reference():
     _need(STEREO)
     dets = [detect_board(cv2.imread(str(f), cv2.IMREAD_GRAYSCALE), SPEC, subpix_half_px=11,
                          refine="opencv") for f in sorted(STEREO.glob("left*.jpg"))]
-    _, rep = calibrate_rig({"left": dets}, options=FAST)
+    # OpenCV's own pipeline: a flat board
+    _, rep = calibrate_rig({"left": dets},
+                           options=CalibrationOptions(holdout_folds=0, estimate_warp=False))
     c = rep.camera("left")
     assert c.rms_px == pytest.approx(0.408, abs=0.005)  # SOURCE.txt's reference check
     assert c.K[0][0] == pytest.approx(536.07, abs=0.3)

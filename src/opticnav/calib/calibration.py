@@ -25,33 +25,41 @@ Steps, and the measures they use:
    ``duplicate_shift_frac`` x the image diagonal (default 1 %, 22 px at
    1920x1080) in every such camera. Such a frame adds no constraint but weighs
    its pose twice.
-3. **Intrinsics** per camera: ``cv2.calibrateCameraExtended``, 5 coefficients
-   (k1 k2 p1 p2 k3; k3 fixed at 0 with ``fix_k3``), with standard deviations of
-   fx fy cx cy k1 k2 p1 p2 k3, per-view RMS and the image *coverage*: the share
-   of the cells of a ``coverage_grid`` (default 8 x 6) grid over the image that
-   contain at least one used corner.
+3. **Intrinsics** per camera: ``cv2.calibrateCameraExtended`` on a flat board, 5
+   coefficients (k1 k2 p1 p2 k3; k3 fixed at 0 with ``fix_k3``); then, with
+   ``estimate_warp`` (the default), a bundle adjustment (``calib.bundle``) of the
+   intrinsics, the board poses and the board's warp (``calib.warp``: a paraboloid
+   with two curvatures, as mrcal's). Standard deviations of fx fy cx cy k1 k2 p1 p2
+   k3, per-view RMS and the image *coverage*: the share of the cells of a
+   ``coverage_grid`` (default 8 x 6) grid over the image that contain at least one
+   used corner.
 4. **Hold-out error** per camera, k-fold over views (``holdout_folds``, default
    5, fewer if there are fewer views): views are dealt into k folds (view i in
-   fold i mod k); for each fold the intrinsics are fitted on the other views,
-   each left-out view's board pose is fitted with ``solvePnP`` under those
+   fold i mod k); for each fold the intrinsics (and warp) are fitted on the other
+   views, each left-out view's board pose is fitted with ``solvePnP`` under those
    intrinsics, and its corner residuals are kept. ``holdout_rms_px`` is the RMS
    over all left-out corners. It runs only when every training set keeps at
    least ``min_views`` views.
 5. **Extrinsics**. Every camera pair sharing at least ``min_views`` kept
-   frames: ``cv2.stereoCalibrateExtended`` with fixed intrinsics. The cameras
-   are chained to the first through a maximum spanning tree of the pairs
-   (weighted by shared views). Two cameras, ``joint_refinement``: a second
-   ``stereoCalibrateExtended`` refines intrinsics and extrinsics together
-   (``CALIB_USE_INTRINSIC_GUESS | CALIB_USE_EXTRINSIC_GUESS``). Three or more
-   cameras: a bundle adjustment (``scipy.optimize.least_squares``) over all
-   board poses and camera extrinsics, and the intrinsics too with
-   ``joint_refinement``.
+   frames: ``cv2.stereoCalibrateExtended`` with fixed intrinsics (on the board
+   warped as the cameras' mean estimate). The cameras are chained to the first
+   through a maximum spanning tree of the pairs (weighted by shared views). Then a
+   bundle adjustment over all board poses, camera extrinsics, the intrinsics
+   (``joint_refinement``) and the board's warp (``estimate_warp``). Without
+   ``estimate_warp``, two cameras are refined by OpenCV as before: a second
+   ``stereoCalibrateExtended`` of intrinsics and extrinsics together
+   (``CALIB_USE_INTRINSIC_GUESS | CALIB_USE_EXTRINSIC_GUESS``).
 6. **Epipolar error** per pair with the final rig: corners seen by both cameras
    are undistorted to ideal pixels and the symmetric distance (px) of each point
    to the epipolar line of its partner is reported (RMS, median, max).
 
 RMS values are the root mean square of the Euclidean corner residual (px), as
-OpenCV's calibration functions return them.
+OpenCV's calibration functions return them. The report also gives the board's warp
+(``board_warp``: curvatures, depth at the outer corners and their sigmas; a warning
+above ``warn_warp_mm``) and what an error of the board's scale does to depth
+(``board_scale``): the scale is not observable, a relative error s of the square size
+scales every length the rig measures (depth error s x z), so the user must measure the
+print.
 """
 
 from __future__ import annotations
@@ -65,8 +73,10 @@ import numpy as np
 from scipy.optimize import least_squares
 
 from opticnav.calib.blur import BlurDecision, decide_blur
+from opticnav.calib.bundle import bundle_adjust
 from opticnav.calib.detection import Detection
 from opticnav.calib.report import CalibrationReport, CameraReport, PairReport, plain_json
+from opticnav.calib.warp import BoardWarp
 from opticnav.errors import InputError
 from opticnav.geometry.camera import Camera
 from opticnav.geometry.rig import Rig
@@ -91,6 +101,11 @@ class CalibrationOptions:
     joint_refinement: bool = True
     fix_k3: bool = False
     max_iterations: int = 100
+    estimate_warp: bool = True      # the board's out-of-plane warp (calib.warp)
+    warn_warp_mm: float = 1.0       # warn when the warp's depth exceeds this
+    # relative uncertainty of the board's scale (printed square / the size given); only
+    # reported: a scale error s scales every length the rig measures (depth error s x z)
+    board_scale_uncertainty: float = 0.001
 
     def __post_init__(self):
         if self.blur_relative_factor is not None and not self.blur_relative_factor >= 1:
@@ -114,6 +129,12 @@ class CalibrationOptions:
             raise ValueError("CalibrationOptions.holdout_folds: 0 (off) or an integer >= 2")
         if int(self.max_iterations) != self.max_iterations or self.max_iterations < 1:
             raise ValueError("CalibrationOptions.max_iterations: must be a positive integer")
+        if not isinstance(self.estimate_warp, bool):
+            raise ValueError("CalibrationOptions.estimate_warp: must be a bool")
+        if not self.warn_warp_mm > 0:
+            raise ValueError("CalibrationOptions.warn_warp_mm: must be > 0")
+        if not 0 <= self.board_scale_uncertainty < 0.1:
+            raise ValueError("CalibrationOptions.board_scale_uncertainty: in [0, 0.1)")
 
 
 # -- small helpers ------------------------------------------------------------
@@ -171,27 +192,44 @@ class _Mono:
     K: np.ndarray
     dist: np.ndarray
     rms: float
-    rvecs: list
-    tvecs: list
     std: np.ndarray
     per_view: np.ndarray
+    warp: BoardWarp | None  # the board's warp fitted with the intrinsics (None: flat)
 
 
 def calibrate_intrinsics(dets: Sequence[Detection], size: tuple[int, int],
-                         options: CalibrationOptions = CalibrationOptions()) -> _Mono:
-    """``cv2.calibrateCameraExtended`` on the given views (k1 k2 p1 p2 k3)."""
+                         options: CalibrationOptions = CalibrationOptions(), *,
+                         warp: BoardWarp | None = None) -> _Mono:
+    """``cv2.calibrateCameraExtended`` on the given views (k1 k2 p1 p2 k3, flat board);
+    with ``warp`` (the frame of the board's warp model) and ``options.estimate_warp``,
+    then a bundle adjustment of the intrinsics, board poses and warp (``calib.bundle``)."""
     obj = [_f32(d.object_points, 3) for d in dets]
     img = [_f32(d.image_points, 2) for d in dets]
     rms, K, dist, rv, tv, std_i, _std_e, pve = cv2.calibrateCameraExtended(
         obj, img, tuple(size), None, None, flags=_mono_flags(options),
         criteria=_criteria(options))
-    return _Mono(np.asarray(K, np.float64), np.asarray(dist, np.float64).ravel()[:5], float(rms),
-                 [np.asarray(r).ravel() for r in rv], [np.asarray(t).ravel() for t in tv],
-                 np.asarray(std_i).ravel()[:9], np.asarray(pve).ravel())
+    m = _Mono(np.asarray(K, np.float64), np.asarray(dist, np.float64).ravel()[:5], float(rms),
+              np.asarray(std_i).ravel()[:9], np.asarray(pve).ravel(), None)
+    if warp is None or not options.estimate_warp:
+        return m
+    cam = Camera("mono", *size, m.K, m.dist)
+    starts = {i: Rigid3.from_rodrigues(np.ravel(r), np.ravel(t)) for i, (r, t) in
+              enumerate(zip(rv, tv))}
+    b = bundle_adjust([cam], [list(dets)], warp=warp, refine_intrinsics=True,
+                      estimate_warp=True, fix_k3=options.fix_k3,
+                      max_iterations=options.max_iterations, world_from_board=starts)
+    c = b.cameras[0]
+    return _Mono(c.K, c.dist, b.rms_px, b.intrinsics_std[0],
+                 np.array([b.per_view_rms_px[0][i] for i in range(len(dets))]), b.warp)
+
+
+def _board_points(d: Detection, warp: BoardWarp | None) -> np.ndarray:
+    return d.object_points if warp is None else warp.apply(d.object_points)
 
 
 def holdout_error(dets: Sequence[Detection], size: tuple[int, int],
-                  options: CalibrationOptions) -> tuple[float | None, int]:
+                  options: CalibrationOptions, *,
+                  warp: BoardWarp | None = None) -> tuple[float | None, int]:
     """k-fold hold-out RMS (px) and the number of folds (0 if not run); see module doc."""
     n = len(dets)
     k = min(options.holdout_folds, n)
@@ -201,13 +239,14 @@ def holdout_error(dets: Sequence[Detection], size: tuple[int, int],
     for fold in range(k):
         test = [d for i, d in enumerate(dets) if i % k == fold]
         train = [d for i, d in enumerate(dets) if i % k != fold]
-        m = calibrate_intrinsics(train, size, options)
+        m = calibrate_intrinsics(train, size, options, warp=warp)
         for d in test:
-            ok, rv, tv = cv2.solvePnP(_f32(d.object_points, 3), _f32(d.image_points, 2),
+            obj = _board_points(d, m.warp)
+            ok, rv, tv = cv2.solvePnP(_f32(obj, 3), _f32(d.image_points, 2),
                                       m.K, m.dist, flags=cv2.SOLVEPNP_ITERATIVE)
             if not ok:
                 continue
-            res.append(_project(d.object_points, rv, tv, m.K, m.dist) - d.image_points)
+            res.append(_project(obj, rv, tv, m.K, m.dist) - d.image_points)
     if not res:
         return None, 0
     return _rms(np.concatenate(res)), k
@@ -220,15 +259,17 @@ def _common(a: Detection, b: Detection):
 
 def stereo_pair(da: Sequence[Detection], db: Sequence[Detection], ma: _Mono, mb: _Mono,
                 size: tuple[int, int], options: CalibrationOptions, *, joint: bool = False,
-                guess: tuple[np.ndarray, np.ndarray] | None = None):
+                guess: tuple[np.ndarray, np.ndarray] | None = None,
+                warp: BoardWarp | None = None):
     """``cv2.stereoCalibrateExtended`` on views seen by both cameras (common corner ids).
 
-    Returns (rms, R, T, Ka, dista, Kb, distb) with ``x_b = R x_a + T``.
+    Returns (rms, R, T, Ka, dista, Kb, distb) with ``x_b = R x_a + T``. ``warp``: the
+    board's warp applied to the object points (None: flat).
     """
     obj, ia_, ib_ = [], [], []
     for a, b in zip(da, db):
         _, ia, ib = _common(a, b)
-        obj.append(_f32(a.object_points[ia], 3))
+        obj.append(_f32(_board_points(a, warp)[ia], 3))
         ia_.append(_f32(a.image_points[ia], 2))
         ib_.append(_f32(b.image_points[ib], 2))
     if joint:
@@ -271,104 +312,6 @@ def epipolar_errors(ca: Camera, cb: Camera, da: Sequence[Detection],
     da_ = np.abs(np.sum(la * ha, axis=1)) / np.hypot(la[:, 0], la[:, 1])
     e = 0.5 * (da_ + db_)
     return e[np.isfinite(e)]
-
-
-# -- rig-wide bundle adjustment -----------------------------------------------
-
-def _bundle_adjust(cams: list[Camera], frames: list[int], views, options: CalibrationOptions,
-                   *, refine_intrinsics: bool):
-    """Refine board poses (world_from_board per frame), extrinsics of cameras 1..N-1
-    and, optionally, intrinsics, minimizing the corner reprojection error (px)."""
-    n = len(cams)
-    # board pose per frame: world_from_board, from the first camera that sees it
-    poses = []
-    for f in frames:
-        for ci, c in enumerate(cams):
-            d = views[ci][f]
-            if d is not None:
-                ok, rv, tv = cv2.solvePnP(_f32(d.object_points, 3), _f32(d.image_points, 2),
-                                          c.K, c.dist)
-                cam_from_board = Rigid3.from_rodrigues(rv.ravel(), tv.ravel())
-                poses.append(c.cam_from_world.inverse() @ cam_from_board)
-                break
-    n_in = 0
-    if refine_intrinsics:
-        n_in = 8 if options.fix_k3 else 9
-    obs = [(ci, fi, views[ci][f]) for fi, f in enumerate(frames) for ci in range(n)
-           if views[ci][f] is not None]
-    n_ext = 6 * (n - 1)
-    n_pose = 6 * len(frames)
-
-    def pack():
-        x = [np.concatenate([c.cam_from_world.rvec, c.cam_from_world.t]) for c in cams[1:]]
-        x += [np.concatenate([p.rvec, p.t]) for p in poses]
-        for c in cams[:]:
-            if n_in:
-                v = [c.K[0, 0], c.K[1, 1], c.K[0, 2], c.K[1, 2], *c.dist]
-                x.append(np.asarray(v[:n_in]))
-        return np.concatenate(x)
-
-    def unpack(x):
-        ext = [np.zeros(6)] + [x[6 * i:6 * i + 6] for i in range(n - 1)]
-        ps = [x[n_ext + 6 * i:n_ext + 6 * i + 6] for i in range(len(frames))]
-        Ks, ds = [], []
-        for ci, c in enumerate(cams):
-            if n_in:
-                v = x[n_ext + n_pose + n_in * ci:n_ext + n_pose + n_in * (ci + 1)]
-                K = np.array([[v[0], 0, v[2]], [0, v[1], v[3]], [0, 0, 1.0]])
-                dist = np.zeros(5)
-                dist[:n_in - 4] = v[4:]
-                Ks.append(K)
-                ds.append(dist)
-            else:
-                Ks.append(c.K)
-                ds.append(c.dist)
-        return ext, ps, Ks, ds
-
-    def residuals(x):
-        ext, ps, Ks, ds = unpack(x)
-        out = []
-        for ci, fi, d in obs:
-            rv, tv = cv2.composeRT(ps[fi][:3], ps[fi][3:], ext[ci][:3], ext[ci][3:])[:2]
-            out.append((_project(d.object_points, rv, tv, Ks[ci], ds[ci])
-                        - d.image_points).ravel())
-        return np.concatenate(out)
-
-    n_par = n_ext + n_pose + n_in * n
-
-    def jacobian(x):
-        """Analytic: projectPoints' derivatives chained through composeRT's."""
-        ext, ps, Ks, ds = unpack(x)
-        rows = []
-        for ci, fi, d in obs:
-            c = cv2.composeRT(ps[fi][:3], ps[fi][3:], ext[ci][:3], ext[ci][3:])
-            rv, tv, dr3dr1, dr3dt1, dr3dr2, dr3dt2, dt3dr1, dt3dt1, dt3dr2, dt3dt2 = c
-            _, J = cv2.projectPoints(d.object_points.reshape(-1, 1, 3), rv, tv, Ks[ci], ds[ci])
-            Jr, Jt = J[:, 0:3], J[:, 3:6]
-            block = np.zeros((J.shape[0], n_par))
-            o = n_ext + 6 * fi
-            block[:, o:o + 3] = Jr @ dr3dr1 + Jt @ dt3dr1
-            block[:, o + 3:o + 6] = Jr @ dr3dt1 + Jt @ dt3dt1
-            if ci > 0:
-                o = 6 * (ci - 1)
-                block[:, o:o + 3] = Jr @ dr3dr2 + Jt @ dt3dr2
-                block[:, o + 3:o + 6] = Jr @ dr3dt2 + Jt @ dt3dt2
-            if n_in:
-                o = n_ext + n_pose + n_in * ci
-                block[:, o:o + 2] = J[:, 6:8]      # fx, fy
-                block[:, o + 2:o + 4] = J[:, 8:10]  # cx, cy
-                block[:, o + 4:o + n_in] = J[:, 10:10 + n_in - 4]
-            rows.append(block)
-        return np.concatenate(rows)
-
-    sol = least_squares(residuals, pack(), jac=jacobian, method="lm", x_scale="jac",
-                        max_nfev=options.max_iterations, xtol=1e-10, ftol=1e-12)
-    ext, _ps, Ks, ds = unpack(sol.x)
-    out = []
-    for ci, c in enumerate(cams):
-        pose = c.cam_from_world if ci == 0 else Rigid3.from_rodrigues(ext[ci][:3], ext[ci][3:])
-        out.append(Camera(c.name, c.width, c.height, Ks[ci], ds[ci], pose))
-    return out, _rms(sol.fun.reshape(-1, 2))
 
 
 # -- the pipeline -------------------------------------------------------------
@@ -492,6 +435,12 @@ def calibrate_rig(views: Mapping[str, Sequence[Detection | None]], *,
     for ci in range(len(names)):
         kept[ci] = [None if f in dup else d for f, d in enumerate(kept[ci])]
 
+    # the frame of the board's warp model: the bounding box of every corner seen
+    warp0 = None
+    if options.estimate_warp:
+        warp0 = BoardWarp.flat_for([d.object_points for row in kept for d in row
+                                    if d is not None])
+
     # intrinsics
     monos, creports = [], []
     for ci, c in enumerate(names):
@@ -505,8 +454,9 @@ def calibrate_rig(views: Mapping[str, Sequence[Detection | None]], *,
                 f"blurred{_blur_list(blur_dec[ci], fid)} and {n_dup} as near-duplicates)",
                 field=c)
         dets = [kept[ci][f] for f in idx]
-        m = calibrate_intrinsics(dets, sizes[ci], options)
-        ho, k = holdout_error(dets, sizes[ci], options) if options.holdout_folds else (None, 0)
+        m = calibrate_intrinsics(dets, sizes[ci], options, warp=warp0)
+        ho, k = (holdout_error(dets, sizes[ci], options, warp=warp0) if options.holdout_folds
+                 else (None, 0))
         monos.append(m)
         creports.append(CameraReport(
             name=c, width=sizes[ci][0], height=sizes[ci][1], n_frames=F, n_detected=n_det,
@@ -545,6 +495,12 @@ def calibrate_rig(views: Mapping[str, Sequence[Detection | None]], *,
     N = len(names)
     pairs_fixed = {}
     method = "calibrateCameraExtended"
+    warp = None  # the final board warp (None: flat, not estimated)
+    warp_std = ((float("nan"), float("nan")), float("nan"))
+    if warp0 is not None:
+        ks = np.array([[m.warp.kx_mm, m.warp.ky_mm] for m in monos])
+        warp = warp0.with_curvatures(*ks.mean(axis=0))
+        method += " + bundle adjustment of intrinsics, board poses and board warp"
     rms_rig = creports[0].rms_px if N == 1 else None
     if N >= 2:
         for i in range(N):
@@ -556,7 +512,7 @@ def calibrate_rig(views: Mapping[str, Sequence[Detection | None]], *,
                     continue
                 size = sizes[i]
                 r = stereo_pair([kept[i][f] for f in fr], [kept[j][f] for f in fr],
-                                monos[i], monos[j], size, options)
+                                monos[i], monos[j], size, options, warp=warp)
                 pairs_fixed[(i, j)] = (fr, r)
         # maximum spanning tree from camera 0
         placed = {0: Rigid3.identity()}
@@ -582,7 +538,7 @@ def calibrate_rig(views: Mapping[str, Sequence[Detection | None]], *,
             else:
                 placed[i] = j_from_i.inverse() @ placed[j]
         cams = [c.with_pose(placed[k]) for k, c in enumerate(cams)]
-        if N == 2:
+        if N == 2 and not options.estimate_warp:
             fr, r = pairs_fixed[(0, 1)]
             method = "stereoCalibrateExtended (fixed intrinsics)"
             rms_rig = r[0]
@@ -595,12 +551,22 @@ def calibrate_rig(views: Mapping[str, Sequence[Detection | None]], *,
                         Camera(names[1], *sizes[1], rj[5], rj[6], Rigid3(rj[1], rj[2]))]
                 method += " + joint refinement of intrinsics and extrinsics"
         else:
-            frames = [f for f in range(F) if sum(kept[c][f] is not None for c in range(N)) >= 1]
-            cams, rms_rig = _bundle_adjust(cams, frames, kept, options,
-                                           refine_intrinsics=options.joint_refinement)
+            b = bundle_adjust(cams, kept, warp=warp or BoardWarp.flat_for(
+                [d.object_points for row in kept for d in row if d is not None]),
+                refine_intrinsics=options.joint_refinement,
+                estimate_warp=options.estimate_warp, fix_k3=options.fix_k3,
+                max_iterations=options.max_iterations)
+            cams, rms_rig = list(b.cameras), b.rms_px
+            if options.estimate_warp:
+                warp, warp_std = b.warp, (b.warp_std_mm, b.depth_std_mm)
+            if options.joint_refinement:
+                for k in range(N):
+                    creports[k].std_final = dict(zip(INTRINSIC_NAMES,
+                                                     b.intrinsics_std[k].tolist()))
             method = ("pairwise stereoCalibrateExtended (fixed intrinsics), chained; bundle "
                       "adjustment of board poses, extrinsics"
-                      + (" and intrinsics" if options.joint_refinement else ""))
+                      + (" and intrinsics" if options.joint_refinement else "")
+                      + (" and board warp" if options.estimate_warp else ""))
         for k, c in enumerate(cams):
             creports[k].K_final = c.K.tolist()
             creports[k].dist_final = c.dist.tolist()
@@ -615,7 +581,7 @@ def calibrate_rig(views: Mapping[str, Sequence[Detection | None]], *,
         e = epipolar_errors(a, b, da, db) if fr else np.zeros(0)
         rms_final = None
         if r is not None and fr:
-            rms_final = _pair_rms(a, b, da, db)
+            rms_final = _pair_rms(a, b, da, db, warp)
         preports.append(PairReport(
             a=a.name, b=b.name, n_views=len(fr), rms_fixed_px=None if r is None else r[0],
             rms_final_px=rms_final, baseline_mm=rig.baseline_mm(a.name, b.name),
@@ -624,21 +590,59 @@ def calibrate_rig(views: Mapping[str, Sequence[Detection | None]], *,
             epipolar_median_px=float(np.median(e)) if len(e) else None,
             epipolar_max_px=float(e.max()) if len(e) else None, n_epipolar_points=len(e)))
     used = sum(any(kept[c][f] is not None for c in range(N)) for f in range(F))
+    board_warp = None
+    if warp is not None:
+        board_warp = {**warp.to_json(), "kx_std_mm": warp_std[0][0],
+                      "ky_std_mm": warp_std[0][1], "depth_std_mm": warp_std[1]}
+        if abs(warp.depth_mm) > options.warn_warp_mm:
+            warnings.append(f"the board is warped by {warp.depth_mm:+.2f} mm at its outer "
+                            f"corners (modelled and estimated; above {options.warn_warp_mm} "
+                            "mm): mount the print on a flat rigid plate (glass, aluminium)")
+    z = _board_distance_mm(cams[0], [d for d in kept[0] if d is not None], warp)
     report = CalibrationReport(
         board=board or {}, options=plain_json(asdict(options)), n_frames=F, n_frames_used=used,
         reference_camera=names[0], method=method, rms_px=rms_rig, cameras=creports,
-        pairs=preports, warnings=warnings)
+        pairs=preports, warnings=warnings, board_warp=board_warp,
+        board_scale=board_scale_effect(options.board_scale_uncertainty, z))
     return rig, report
 
 
-def _pair_rms(a: Camera, b: Camera, da, db) -> float:
+SCALE_NOTE = ("A relative error s of the board's scale (the printed square size over the size "
+              "given) scales every length the calibrated rig measures, positions, baseline "
+              "and depth alike: a depth error of s x z at distance z (0.1 % is 0.6 mm at "
+              "600 mm). No residual shows it. Measure the printed squares (over the whole "
+              "grid, with a steel rule or calipers) and give the measured size.")
+
+
+def board_scale_effect(relative_uncertainty: float, board_distance_mm: float) -> dict:
+    """What a board-scale error does to depth (mm), for the report."""
+    u = float(relative_uncertainty)
+    return {"relative_uncertainty": u, "depth_error_mm_per_m": 1000.0 * u,
+            "median_board_distance_mm": board_distance_mm,
+            "depth_error_mm_at_board_distance": u * board_distance_mm,
+            "note": SCALE_NOTE}
+
+
+def _board_distance_mm(cam: Camera, dets: Sequence[Detection], warp: BoardWarp | None) -> float:
+    """Median distance (mm) of the board's corners' centroid from ``cam`` over its views."""
+    z = []
+    for d in dets:
+        obj = _board_points(d, warp)
+        ok, rv, tv = cv2.solvePnP(_f32(obj, 3), _f32(d.image_points, 2), cam.K, cam.dist)
+        if ok:
+            R = cv2.Rodrigues(rv)[0]
+            z.append(float(np.linalg.norm(R @ obj.mean(axis=0) + tv.ravel())))
+    return float(np.median(z)) if z else float("nan")
+
+
+def _pair_rms(a: Camera, b: Camera, da, db, warp: BoardWarp | None = None) -> float:
     """Stereo RMS of the final rig on a pair's shared views: each board pose is fitted
-    to both cameras at once (rigid rig), intrinsics and extrinsics held fixed."""
+    to both cameras at once (rigid rig), intrinsics, extrinsics and warp held fixed."""
     b_from_a = b.cam_from_world @ a.cam_from_world.inverse()
     res = []
     for x, y in zip(da, db):
         _, ia, ib = _common(x, y)
-        obj = x.object_points[ia]
+        obj = _board_points(x, warp)[ia]
         ok, rv, tv = cv2.solvePnP(_f32(obj, 3), _f32(x.image_points[ia], 2), a.K, a.dist)
 
         def fun(p, obj=obj, x=x, y=y, ia=ia, ib=ib):

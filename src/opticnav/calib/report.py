@@ -41,6 +41,8 @@ class CameraReport:
     dist_final: list | None = None
     # share of the used corners refined by the X-junction fit (None: the fit was not used)
     xfit_share: float | None = None
+    # standard deviations of the final intrinsics (bundle adjustment), None if not refined
+    std_final: dict | None = None
 
 
 @dataclass
@@ -72,6 +74,11 @@ class CalibrationReport:
     cameras: list[CameraReport]
     pairs: list[PairReport]
     warnings: list[str] = field(default_factory=list)
+    # the board's warp as estimated (calib.warp: model, kx, ky, depth and their sigmas);
+    # None when not estimated
+    board_warp: dict | None = None
+    # what the board-scale uncertainty does to depth (calibration.board_scale_effect)
+    board_scale: dict | None = None
 
     def to_dict(self) -> dict:
         return plain_json(asdict(self))
@@ -140,6 +147,16 @@ def print_report(report: CalibrationReport, file=None) -> None:
                       _fmt(p.epipolar_max_px))
         con.print(t)
     con.print(f"method: {report.method}")
+    w = report.board_warp
+    if w is not None:
+        con.print(f"board warp: {w['depth_mm']:+.3f} ± {_fmt(w['depth_std_mm'])} mm at the outer "
+                  f"corners (kx {w['kx_mm']:+.3f}, ky {w['ky_mm']:+.3f} mm; {w['model']})")
+    sc = report.board_scale
+    if sc is not None:
+        con.print(f"board scale: an error of {100 * sc['relative_uncertainty']:.2f} % gives a "
+                  f"depth error of {_fmt(sc['depth_error_mm_at_board_distance'], 2)} mm at the "
+                  f"board's median distance ({_fmt(sc['median_board_distance_mm'], 0)} mm), "
+                  f"{_fmt(sc['depth_error_mm_per_m'], 2)} mm per metre. {sc['note']}")
     con.print(f"rig RMS: {_fmt(report.rms_px)} px over {report.n_frames_used} of "
               f"{report.n_frames} frames")
     for w in report.warnings:

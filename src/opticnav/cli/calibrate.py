@@ -21,6 +21,12 @@ whole set is never rejected unless --strict-blur (warnings name the views); see
 opticnav.calib.blur and opticnav.calib.calibration for the measures.
 Chessboard corners are refined by a fit of the blurred X-junction model
 (opticnav.calib.xcorner; --corner-refine opencv keeps cornerSubPix's).
+
+The board's out-of-plane warp (a paraboloid with two parameters, opticnav.calib.warp)
+is estimated with the calibration and reported (--no-board-warp takes it as flat).
+The board's scale is not observable: an error s of the square size scales every length
+the rig measures (depth error s x z: 0.1 % is 0.6 mm at 600 mm). Measure the printed
+squares and give the measured size in --board.
 """
 
 from __future__ import annotations
@@ -73,6 +79,12 @@ def add_arguments(p) -> None:
     p.add_argument("--no-joint-refinement", action="store_true",
                    help="keep the mono intrinsics fixed when fitting the extrinsics")
     p.add_argument("--fix-k3", action="store_true", help="fix k3 = 0")
+    p.add_argument("--no-board-warp", action="store_true",
+                   help="take the board as flat (default: estimate its warp, a paraboloid "
+                        "with two parameters, with the calibration)")
+    p.add_argument("--board-scale-uncertainty", type=float, default=0.001, metavar="FRACTION",
+                   help="relative uncertainty of the board's square size, for the report's "
+                        "depth error (default 0.001: an unmeasured print; measure it)")
     p.add_argument("--quiet", action="store_true", help="print no tables")
 
 
@@ -128,7 +140,8 @@ def run(args) -> int:
             strict_blur=args.strict_blur and not args.no_blur_check,
             duplicate_shift_frac=args.duplicate_shift or None, min_views=args.min_views,
             holdout_folds=args.holdout_folds, joint_refinement=not args.no_joint_refinement,
-            fix_k3=args.fix_k3)
+            fix_k3=args.fix_k3, estimate_warp=not args.no_board_warp,
+            board_scale_uncertainty=args.board_scale_uncertainty)
     except ValueError as e:
         raise InputError(str(e), field="options") from None
     result = run_calibration(

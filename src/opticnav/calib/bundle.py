@@ -1,0 +1,223 @@
+"""Bundle adjustment of a calibration: board poses, camera extrinsics, intrinsics and the
+board's warp, minimizing the corner reprojection error (px).
+
+Parameters: camera k >= 1's ``cam_from_world`` (camera 0's stays fixed: it defines the
+world frame), each frame's ``world_from_board``, each camera's intrinsics (fx fy cx cy k1 k2
+p1 p2 [k3]) when ``refine_intrinsics``, and the two curvatures of the board's warp
+(``opticnav.calib.warp``) when ``estimate_warp``; one camera is a mono calibration.
+The residual of a corner is ``projectPoints(world_from_board . warp(object point)) -
+image point`` in raw pixels. Levenberg-Marquardt (``scipy.optimize.least_squares``)
+with the analytic Jacobian: ``cv2.projectPoints``' derivatives chained through
+``cv2.composeRT``'s, and for the warp ``d uv / d t`` (the derivative by a translation
+of the camera frame) times the board's normal in the camera times ``xn^2`` or ``yn^2``.
+
+The standard deviations come from the Gauss-Newton covariance ``s^2 (J^T J)^-1`` at
+the optimum, ``s^2`` the residual variance (sum of squares over the degrees of
+freedom), as ``cv2.calibrateCameraExtended`` computes its own.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+from scipy.optimize import least_squares
+
+from opticnav.calib.detection import Detection
+from opticnav.calib.warp import BoardWarp
+from opticnav.geometry.camera import Camera
+from opticnav.geometry.rigid import Rigid3
+
+
+@dataclass(frozen=True)
+class BundleResult:
+    """The refined rig, warp and board poses, with their residuals and uncertainties."""
+
+    cameras: tuple[Camera, ...]
+    warp: BoardWarp
+    world_from_board: dict[int, Rigid3]     # frame -> pose
+    rms_px: float                            # over every corner of every camera
+    camera_rms_px: tuple[float, ...]
+    per_view_rms_px: tuple[dict[int, float], ...]  # per camera: frame -> RMS
+    intrinsics_std: tuple[np.ndarray, ...]   # per camera (9,) fx fy cx cy k1 k2 p1 p2 k3
+    warp_std_mm: tuple[float, float]         # (kx, ky); NaN when not estimated
+    depth_std_mm: float                      # of warp.depth_mm = kx + ky
+    n_iterations: int
+
+
+def _rms(res: np.ndarray) -> float:
+    res = np.asarray(res).reshape(-1, 2)
+    return float(np.sqrt(np.mean(np.sum(res * res, axis=1)))) if len(res) else float("nan")
+
+
+def _f(a, d):
+    return np.ascontiguousarray(a, dtype=np.float64).reshape(-1, 1, d)
+
+
+def _initial_board_poses(cams, views, frames, warp):
+    """world_from_board per frame: solvePnP in the first camera that sees the board."""
+    poses = []
+    for f in frames:
+        for ci, c in enumerate(cams):
+            d = views[ci][f]
+            if d is None:
+                continue
+            ok, rv, tv = cv2.solvePnP(_f(warp.apply(d.object_points), 3), _f(d.image_points, 2),
+                                      c.K, c.dist)
+            cam_from_board = Rigid3.from_rodrigues(rv.ravel(), tv.ravel())
+            poses.append(c.cam_from_world.inverse() @ cam_from_board)
+            break
+    return poses
+
+
+def bundle_adjust(cameras: Sequence[Camera], views: Sequence[Sequence[Detection | None]], *,
+                  warp: BoardWarp, refine_intrinsics: bool, estimate_warp: bool,
+                  fix_k3: bool = False, max_iterations: int = 100,
+                  world_from_board: dict[int, Rigid3] | None = None) -> BundleResult:
+    """Refine the rig ``cameras`` (camera 0 = world) on ``views[camera][frame]``.
+
+    ``warp`` is the start (and, without ``estimate_warp``, the fixed) board warp;
+    ``world_from_board`` optional start poses per frame (else ``solvePnP``).
+    """
+    cams = list(cameras)
+    n = len(cams)
+    n_frames = len(views[0])
+    frames = [f for f in range(n_frames) if any(views[c][f] is not None for c in range(n))]
+    if world_from_board is not None and all(f in world_from_board for f in frames):
+        poses = [world_from_board[f] for f in frames]
+    else:
+        poses = _initial_board_poses(cams, views, frames, warp)
+    n_in = (8 if fix_k3 else 9) if refine_intrinsics else 0
+    n_w = 2 if estimate_warp else 0
+    obs = []
+    for fi, f in enumerate(frames):
+        for ci in range(n):
+            d = views[ci][f]
+            if d is not None:
+                obs.append((ci, fi, d, warp.basis(d.object_points)))
+    n_ext = 6 * (n - 1)
+    n_pose = 6 * len(frames)
+    o_in = n_ext + n_pose
+    o_w = o_in + n_in * n
+    n_par = o_w + n_w
+
+    x0 = [np.concatenate([c.cam_from_world.rvec, c.cam_from_world.t]) for c in cams[1:]]
+    x0 += [np.concatenate([p.rvec, p.t]) for p in poses]
+    if n_in:
+        for c in cams:
+            x0.append(np.array([c.K[0, 0], c.K[1, 1], c.K[0, 2], c.K[1, 2], *c.dist])[:n_in])
+    if n_w:
+        x0.append(np.array([warp.kx_mm, warp.ky_mm]))
+    x0 = np.concatenate(x0)
+
+    ext0 = np.concatenate([cams[0].cam_from_world.rvec, cams[0].cam_from_world.t])
+
+    def unpack(x):
+        ext = [ext0] + [x[6 * i:6 * i + 6] for i in range(n - 1)]
+        ps = [x[n_ext + 6 * i:n_ext + 6 * i + 6] for i in range(len(frames))]
+        Ks, ds = [], []
+        for ci, c in enumerate(cams):
+            if n_in:
+                v = x[o_in + n_in * ci:o_in + n_in * (ci + 1)]
+                Ks.append(np.array([[v[0], 0, v[2]], [0, v[1], v[3]], [0, 0, 1.0]]))
+                dist = np.zeros(5)
+                dist[:n_in - 4] = v[4:]
+                ds.append(dist)
+            else:
+                Ks.append(c.K)
+                ds.append(c.dist)
+        k = x[o_w:o_w + 2] if n_w else np.array([warp.kx_mm, warp.ky_mm])
+        return ext, ps, Ks, ds, k
+
+    def obj_points(d, basis, k):
+        p = d.object_points.copy()
+        p[:, 2] += basis @ k
+        return p
+
+    def residuals(x):
+        ext, ps, Ks, ds, k = unpack(x)
+        out = []
+        for ci, fi, d, basis in obs:
+            rv, tv = cv2.composeRT(ps[fi][:3], ps[fi][3:], ext[ci][:3], ext[ci][3:])[:2]
+            uv, _ = cv2.projectPoints(_f(obj_points(d, basis, k), 3), rv, tv, Ks[ci], ds[ci])
+            out.append((uv.reshape(-1, 2) - d.image_points).ravel())
+        return np.concatenate(out)
+
+    def jacobian(x):
+        ext, ps, Ks, ds, k = unpack(x)
+        rows = []
+        for ci, fi, d, basis in obs:
+            c = cv2.composeRT(ps[fi][:3], ps[fi][3:], ext[ci][:3], ext[ci][3:])
+            rv, tv, dr3dr1, dr3dt1, dr3dr2, dr3dt2, dt3dr1, dt3dt1, dt3dr2, dt3dt2 = c
+            _, J = cv2.projectPoints(_f(obj_points(d, basis, k), 3), rv, tv, Ks[ci], ds[ci])
+            Jr, Jt = J[:, 0:3], J[:, 3:6]
+            block = np.zeros((J.shape[0], n_par))
+            o = n_ext + 6 * fi
+            block[:, o:o + 3] = Jr @ dr3dr1 + Jt @ dt3dr1
+            block[:, o + 3:o + 6] = Jr @ dr3dt1 + Jt @ dt3dt1
+            if ci > 0:
+                o = 6 * (ci - 1)
+                block[:, o:o + 3] = Jr @ dr3dr2 + Jt @ dt3dr2
+                block[:, o + 3:o + 6] = Jr @ dr3dt2 + Jt @ dt3dt2
+            if n_in:
+                o = o_in + n_in * ci
+                block[:, o:o + 2] = J[:, 6:8]       # fx, fy
+                block[:, o + 2:o + 4] = J[:, 8:10]  # cx, cy
+                block[:, o + 4:o + n_in] = J[:, 10:10 + n_in - 4]
+            if n_w:
+                # d uv / d z_board = d uv / d t_cam . (board normal in the camera)
+                normal = cv2.Rodrigues(rv)[0][:, 2]
+                dz = Jt @ normal                              # (2N,)
+                block[:, o_w:o_w + 2] = dz[:, None] * np.repeat(basis, 2, axis=0)
+            rows.append(block)
+        return np.concatenate(rows)
+
+    sol = least_squares(residuals, x0, jac=jacobian, method="lm", x_scale="jac",
+                        max_nfev=max(int(max_iterations), 2 * n_par), xtol=1e-10,
+                        ftol=1e-12)
+    ext, ps, Ks, ds, k = unpack(sol.x)
+    out_cams = []
+    for ci, c in enumerate(cams):
+        pose = c.cam_from_world if ci == 0 else Rigid3.from_rodrigues(ext[ci][:3], ext[ci][3:])
+        out_cams.append(Camera(c.name, c.width, c.height, Ks[ci], ds[ci], pose))
+    res = sol.fun.reshape(-1, 2)
+    # per camera and per view residuals
+    per_cam: list[list[np.ndarray]] = [[] for _ in range(n)]
+    per_view: list[dict[int, float]] = [{} for _ in range(n)]
+    i0 = 0
+    for ci, fi, d, _b in obs:
+        r = res[i0:i0 + len(d)]
+        i0 += len(d)
+        per_cam[ci].append(r)
+        per_view[ci][frames[fi]] = _rms(r)
+    # covariance
+    J = sol.jac
+    dof = max(res.size - n_par, 1)
+    s2 = float(np.sum(sol.fun ** 2) / dof)
+    try:
+        cov = np.linalg.inv(J.T @ J) * s2
+        std = np.sqrt(np.clip(np.diag(cov), 0, None))
+    except np.linalg.LinAlgError:
+        cov = None
+        std = np.full(n_par, np.nan)
+    in_std = []
+    for ci in range(n):
+        v = np.full(9, np.nan)
+        if n_in:
+            v[:n_in] = std[o_in + n_in * ci:o_in + n_in * (ci + 1)]
+        in_std.append(v)
+    if n_w:
+        w_std = (float(std[o_w]), float(std[o_w + 1]))
+        depth_std = float(np.sqrt(max(cov[o_w, o_w] + cov[o_w + 1, o_w + 1]
+                                      + 2 * cov[o_w, o_w + 1], 0.0))) if cov is not None \
+            else float("nan")
+    else:
+        w_std, depth_std = (float("nan"), float("nan")), float("nan")
+    board_poses = {f: Rigid3.from_rodrigues(ps[fi][:3], ps[fi][3:])
+                   for fi, f in enumerate(frames)}
+    return BundleResult(tuple(out_cams), warp.with_curvatures(float(k[0]), float(k[1])),
+                        board_poses, _rms(res),
+                        tuple(_rms(np.concatenate(r)) if r else float("nan") for r in per_cam),
+                        tuple(per_view), tuple(in_std), w_std, depth_std, int(sol.nfev))
