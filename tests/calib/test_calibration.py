@@ -156,7 +156,8 @@ def stereo_cli(tmp_path_factory):
     (rec / "board.json").write_text(json.dumps(SPEC.to_json()))
     out = root / "out"
     rc = main(["calibrate", str(rec), "--out", str(out / "rig.yaml"), "--quiet",
-               "--sksurgery", str(out / "sks")])
+               "--sksurgery", str(out / "sks"), "--line-time-us", "left=62.5",
+               "--line-time-us", "right=61"])
     assert rc == 0
     report = json.loads((out / "calibration_report.json").read_text())
     return load_rig(out / "rig.yaml"), report, out
@@ -201,6 +202,7 @@ def test_real_stereo_matches_opencv(stereo_cli):
     assert report["board_scale"]["median_board_distance_mm"] == pytest.approx(310, abs=30)
     assert abs(rig.baseline_mm("left", "right") - 83.6) < 0.5
     assert abs(float(np.linalg.norm(T)) - 83.6) < 0.5
+    assert rig.line_times_us == {"left": 62.5, "right": 61.0}  # --line-time-us
     # left intrinsics vs OpenCV's left_intrinsics.yml (f 535.9, cx 342.3, cy 235.6). Our
     # cornerSubPix window adapts to the corner spacing (OpenCV's sample: fixed 11 px), which
     # halves the RMS and moves f by ~0.5 %; within 1 % of f and 2 px of the centre.
@@ -375,6 +377,19 @@ def test_cli_too_few_views(tmp_path, capsys):
                     f"left={STEREO}/left0[12].jpg", "--out", str(tmp_path / "o.yaml")], capsys)
     assert rc == 2 and "camera 'left': only 2 usable views, at least 3 needed" in err
     assert "found in 2 of 2 images" in err
+
+
+def test_cli_line_time_us_is_checked(tmp_path, capsys):
+    _need(STEREO)
+    base = ["--board", "chessboard:9x6:25", "--camera", f"left={STEREO}/left0[12].jpg",
+            "--out", str(tmp_path / "o.yaml")]
+    rc, err = _cli([*base, "--line-time-us", "right=9"], capsys)
+    assert rc == 2 and "--line-time-us" in err and "no camera named 'right'" in err
+    rc, err = _cli([*base, "--line-time-us", "left=-3"], capsys)
+    assert rc == 2 and "microseconds >= 0" in err
+    rc, err = _cli([*base, "--line-time-us", "9", "--line-time-us", "10"], capsys)
+    assert rc == 2 and "NAME=US" in err
+    assert not (tmp_path / "o.yaml").exists()
 
 
 def test_cli_needs_a_board_and_one_input(tmp_path, capsys):

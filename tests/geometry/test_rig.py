@@ -177,3 +177,41 @@ def test_save_rig_is_atomic_and_adds_suffix(tmp_path):
     save_rig(rig, tmp_path / "myrig")
     assert (tmp_path / "myrig.yaml").is_file()
     assert [p.name for p in tmp_path.iterdir()] == ["myrig.yaml"]  # no temporary left
+
+
+# -- the rolling shutter's row time (line_time_us, optional per camera) -------------------
+
+def test_line_time_round_trip_and_contract_yaml(tmp_path):
+    rig = make_rig(2).with_line_times({"cam1": 9.26})
+    assert rig.line_time_us("cam1") == 9.26 and rig.line_time_us("cam2") == 0.0
+    save_rig(rig, tmp_path / "rig.yaml")
+    fs = cv2.FileStorage(str(tmp_path / "rig.yaml"), cv2.FILE_STORAGE_READ)
+    cams = fs.getNode("cameras")
+    assert cams.at(0).getNode("line_time_us").real() == 9.26
+    assert cams.at(1).getNode("line_time_us").empty()  # global shutter: not written
+    fs.release()
+    back = load_rig(tmp_path / "rig.yaml")
+    assert back.line_times_us == {"cam1": 9.26}
+    # hand-written, as the contract's paragraph says (an integer, and 0 = global)
+    text = _rig_yaml(_camera_yaml("a") + "      line_time_us: 10\n",
+                     _camera_yaml("b") + "      line_time_us: 0.\n")
+    (tmp_path / "hand.yaml").write_text(text)
+    assert load_rig(tmp_path / "hand.yaml").line_times_us == {"a": 10.0}
+
+
+@pytest.mark.parametrize(("value", "reason"), [("-1.", ">= 0"), ("fast", "expected a number"),
+                                               (".nan", "finite")])
+def test_bad_line_time_names_the_field(tmp_path, value, reason):
+    path = tmp_path / "rig.yaml"
+    path.write_text(_rig_yaml(_camera_yaml("cam1") + f"      line_time_us: {value}\n"))
+    with pytest.raises(InputError) as info:
+        load_rig(path)
+    assert info.value.field == "cameras[cam1].line_time_us" and reason in str(info.value)
+
+
+def test_rig_line_times_are_validated():
+    rig = make_rig(1)
+    with pytest.raises(ValueError, match="no camera named 'x'"):
+        rig.with_line_times({"x": 1.0})
+    with pytest.raises(ValueError, match=r"line_times_us\[cam1\]"):
+        rig.with_line_times({"cam1": -2.0})

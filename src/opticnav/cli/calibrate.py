@@ -13,6 +13,10 @@ Board specs: chessboard:COLSxROWS:SQUARE_MM (inner corners), or
 charuco:COLSxROWS:SQUARE_MM:MARKER_MM:DICT[:legacy] (squares, e.g.
 charuco:5x7:40:20:DICT_6X6_250).
 
+--line-time-us writes each camera's rolling-shutter row time to the rig
+(line_time_us, shared/capture-format.md); the tracker then gives every pose at its
+frame's time (row 0's exposure).
+
 Writes rig.yaml (world = first camera) and calibration_report.json beside it
 (or --report PATH); --sksurgery DIR also writes SciKit-Surgery's text files
 (stereo rigs). Blurred views (board edge width over square size, relative to the
@@ -85,6 +89,10 @@ def add_arguments(p) -> None:
     p.add_argument("--board-scale-uncertainty", type=float, default=0.001, metavar="FRACTION",
                    help="relative uncertainty of the board's square size, for the report's "
                         "depth error (default 0.001: an unmeasured print; measure it)")
+    p.add_argument("--line-time-us", action="append", default=[], metavar="[NAME=]US",
+                   help="rolling-shutter row time written to the rig: US for every camera, "
+                        "or NAME=US per camera (repeat); measured, or the sensor's data "
+                        "sheet (readout time / rows)")
     p.add_argument("--quiet", action="store_true", help="print no tables")
 
 
@@ -113,6 +121,35 @@ def parse_camera_args(items: list[str]) -> dict[str, list[Path]]:
         raise InputError(f"cameras have different image counts ({desc}); images are paired by "
                          "sorted order, so every camera needs the same number",
                          field="--camera")
+    return out
+
+
+def parse_line_times(items: list[str]) -> float | dict[str, float] | None:
+    """``--line-time-us`` items: one bare number (every camera) or NAME=US items."""
+    if not items:
+        return None
+
+    def number(text, item):
+        try:
+            v = float(text)
+        except ValueError:
+            v = float("nan")
+        if not (v >= 0 and v < float("inf")):
+            raise InputError(f"expected a number of microseconds >= 0, got {item!r}",
+                             field="--line-time-us")
+        return v
+
+    if len(items) == 1 and "=" not in items[0]:
+        return number(items[0], items[0])
+    out: dict[str, float] = {}
+    for it in items:
+        name, sep, value = it.partition("=")
+        if not sep or not NAME_RE.match(name):
+            raise InputError(f"expected NAME=US (one per camera) or a single US, got {it!r}",
+                             field="--line-time-us")
+        if name in out:
+            raise InputError(f"camera {name!r} given twice", field="--line-time-us")
+        out[name] = number(value, it)
     return out
 
 
@@ -148,7 +185,7 @@ def run(args) -> int:
         spec, args.out, recording=Path(args.calib_dir) if args.calib_dir else None,
         images=parse_camera_args(args.camera) if args.camera else None, options=options,
         method=args.detector, refine=args.corner_refine, report_path=args.report,
-        sksurgery_dir=args.sksurgery)
+        sksurgery_dir=args.sksurgery, line_times_us=parse_line_times(args.line_time_us))
     if not args.quiet:
         print_report(result.report)
         print(f"wrote {result.rig_path} and {result.report_path}")

@@ -2,13 +2,18 @@
 
 The file format is fixed by ``shared/capture-format.md``: ``units: mm`` and a
 sequence ``cameras`` of maps with ``name, width, height, K (3x3), dist (1x5), R
-(3x3), t (3x1)``; R and t are ``cam_from_world``.
+(3x3), t (3x1)``; R and t are ``cam_from_world``. Optional per camera:
+``line_time_us``, the rolling shutter's row time (row r of a frame is exposed r x
+line_time_us after row 0; 0 or absent: a global shutter), held by the rig as
+``Rig.line_times_us`` and written only where it is not 0.
 """
 
 from __future__ import annotations
 
 import itertools
-from dataclasses import dataclass
+import math
+from collections.abc import Mapping
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import cv2
@@ -22,9 +27,12 @@ from opticnav.io.atomic import atomic_path
 
 @dataclass(frozen=True)
 class Rig:
-    """Named cameras sharing one world frame."""
+    """Named cameras sharing one world frame, and their rolling shutters' row times
+    (``line_times_us``: camera name -> us per row; a camera not in it, or at 0, has a
+    global shutter)."""
 
     cameras: tuple[Camera, ...]
+    line_times_us: Mapping[str, float] = field(default_factory=dict)
 
     def __post_init__(self):
         cams = tuple(self.cameras)
@@ -35,6 +43,25 @@ class Rig:
         if dup:
             raise ValueError(f"Rig.cameras: duplicate camera names {sorted(dup)}")
         object.__setattr__(self, "cameras", cams)
+        lt = {}
+        for n, v in dict(self.line_times_us).items():
+            if n not in names:
+                raise ValueError(f"Rig.line_times_us: no camera named {n!r} in the rig")
+            if isinstance(v, bool) or not isinstance(v, int | float) \
+                    or not math.isfinite(v) or v < 0:
+                raise ValueError(f"Rig.line_times_us[{n}]: a finite number >= 0, got {v!r}")
+            if v > 0:
+                lt[n] = float(v)
+        object.__setattr__(self, "line_times_us", lt)
+
+    def line_time_us(self, name: str) -> float:
+        """Row time (us) of camera ``name``'s rolling shutter; 0 for a global shutter."""
+        self[name]
+        return self.line_times_us.get(name, 0.0)
+
+    def with_line_times(self, line_times_us: Mapping[str, float]) -> Rig:
+        """The same cameras with these row times (us; the cameras not named keep theirs)."""
+        return Rig(self.cameras, {**self.line_times_us, **dict(line_times_us)})
 
     @property
     def names(self) -> list[str]:
@@ -96,6 +123,19 @@ def _int(node, path, field):
     return int(node.real())
 
 
+def _line_time(node, path, field) -> float:
+    """The optional ``line_time_us`` (us per row, finite, >= 0); 0 when absent."""
+    if node.empty():
+        return 0.0
+    if not (node.isReal() or node.isInt()):
+        raise InputError("expected a number (us per image row)", path=path, field=field)
+    v = float(node.real())
+    if not math.isfinite(v) or v < 0:
+        raise InputError(f"must be a finite number >= 0 (us per image row), got {v!r}",
+                         path=path, field=field)
+    return v
+
+
 def load_rig(path: str | Path) -> Rig:
     """Read ``rig.yaml``; ``InputError`` naming the file, camera and field on any problem."""
     path = Path(path)
@@ -118,6 +158,7 @@ def load_rig(path: str | Path) -> Rig:
         if seq.empty() or not seq.isSeq() or seq.size() == 0:
             raise InputError("missing or empty sequence", path=path, field="cameras")
         cams = []
+        line_times: dict[str, float] = {}
         for i in range(seq.size()):
             node = seq.at(i)
             nn = node.getNode("name")
@@ -145,8 +186,11 @@ def load_rig(path: str | Path) -> Rig:
                 cams.append(Camera(name, w, h, K, dist, pose))
             except ValueError as e:
                 raise InputError(str(e), path=path, field=f"{where}.K") from None
+            lt = _line_time(node.getNode("line_time_us"), path, f"{where}.line_time_us")
+            if lt:
+                line_times[name] = lt
         try:
-            return Rig(tuple(cams))
+            return Rig(tuple(cams), line_times)
         except ValueError as e:
             raise InputError(str(e), path=path, field="cameras") from None
     finally:
@@ -170,6 +214,8 @@ def save_rig(rig: Rig, path: str | Path) -> None:
             fs.write("dist", c.dist.reshape(1, 5))
             fs.write("R", c.cam_from_world.R)
             fs.write("t", c.cam_from_world.t.reshape(3, 1))
+            if rig.line_time_us(c.name):
+                fs.write("line_time_us", float(rig.line_time_us(c.name)))
             fs.endWriteStruct()
         fs.endWriteStruct()
         fs.release()
