@@ -22,7 +22,13 @@ only the card is searched.
 
 Writes OUT/poses.csv (frame, marker_id, x_mm, y_mm, z_mm, rx, ry, rz,
 triangulation_error_mm, cameras) and OUT/summary.json (detection rates overall,
-per marker and per camera; triangulation error statistics; timing per stage).
+per marker and per camera; triangulation error statistics; timing per stage; the
+rolling-shutter compensation of the poses).
+
+Rolling shutter: when the rig gives line_time_us for a camera (opticnav calibrate
+--line-time-us), each corner is moved to its frame's time (row 0's exposure) through
+the previous and next frames; that needs the frame rate, --fps (without it a warning
+says the poses are not compensated).
 """
 
 from __future__ import annotations
@@ -59,6 +65,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="search the full frame every frame (no ROI prediction)")
     parser.add_argument("--full-frame-every", type=int, default=30,
                         help="search the full frame at least every N frames (default 30)")
+    parser.add_argument("--fps", type=float, metavar="HZ",
+                        help="frame rate of the capture (frame k at k / HZ s): with a rig "
+                             "that has rolling-shutter line times (line_time_us), every "
+                             "pose is then given at its frame's time (row 0's exposure)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
@@ -91,7 +101,7 @@ def _options(args) -> TrackingOptions:
                            detector=DetectorOptions(dictionary=args.dictionary,
                                                     refine=args.refine),
                            colour_mask=mask, use_roi=not args.no_roi,
-                           full_frame_every=args.full_frame_every)
+                           full_frame_every=args.full_frame_every, frame_rate_hz=args.fps)
 
 
 def _rig(args) -> Rig:
@@ -149,6 +159,8 @@ def run(args) -> int:
     if run.interrupted:
         print("interrupted: writing the frames tracked so far", file=sys.stderr)
     summary = run.summary
+    if "note" in summary["rolling_shutter"]:
+        print(f"warning: {summary['rolling_shutter']['note']}", file=sys.stderr)
     print(f"{summary['n_frames']} frames, markers found in {100 * summary['detection_rate']:.1f}%"
           f" of them; wrote {run.poses_path}")
     return 0

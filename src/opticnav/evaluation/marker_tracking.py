@@ -15,6 +15,7 @@ from opticnav.evaluation.stats import describe
 from opticnav.geometry.rig import Rig
 from opticnav.io.atomic import write_json
 from opticnav.markers.poses_io import rows_from_results, write_poses
+from opticnav.markers.rolling_shutter import MODES
 from opticnav.markers.tracking import FrameResult, Tracker, TrackingOptions
 
 
@@ -47,9 +48,17 @@ def summarize(results: list[FrameResult], rig: Rig, options: TrackingOptions,
     timing["read_ms"] = 1000 * read_s / max(n, 1)
     timing["total_ms_per_frame"] = 1000 * wall_s / max(n, 1)
     timing["full_frame_searches"] = int(sum(sum(r.full_frame.values()) for r in results))
+    modes = [m.shutter for r in results for m in r.markers.values()]
+    shutter = {"line_times_us": dict(rig.line_times_us),
+               "frame_rate_hz": options.frame_rate_hz,
+               "poses": {k: modes.count(k) for k in MODES if k in modes}}
+    if rig.line_times_us and options.frame_rate_hz is None:
+        shutter["note"] = ("rolling shutter not compensated: the frame rate is unknown "
+                           "(opticnav markers --fps)")
     return {
         "n_frames": n,
         "method": options.method,
+        "rolling_shutter": shutter,
         "refine": options.detector.refine,
         "dictionary": options.detector.dictionary,
         "marker_length_mm": options.marker_length_mm,
@@ -80,11 +89,12 @@ def track_to_files(rig: Rig, frames: Iterable[tuple[int, dict]], out: str | Path
             except StopIteration:
                 break
             read_s += time.perf_counter() - t0
-            results.append(tracker.track(index, images))
+            results.extend(tracker.push(index, images))  # offline: one frame behind
             if progress is not None:
                 progress()
     except KeyboardInterrupt:
         interrupted = True
+    results.extend(tracker.flush())
     wall = time.perf_counter() - t_start
     out = Path(out)
     write_poses(out / "poses.csv", rows_from_results(results))

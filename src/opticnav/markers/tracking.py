@@ -25,6 +25,15 @@ Pose methods (``TrackingOptions.method``):
 A marker seen by a single camera gets its pose from PnP (refined in that camera)
 whatever the method; its triangulation error is NaN.
 
+Rolling shutter: where the rig gives a camera's ``line_time_us``, every pose is the
+pose at its frame's time (row 0's exposure, ``shared/capture-format.md``): each
+corner is moved to that time through the same corner in the neighbouring frames
+(``markers.rolling_shutter``). Offline (``push``/``flush``, ``track_frames``) the
+previous and the next frame bracket it; live (``track``) only earlier frames exist
+and the pose says so (``MarkerPose.shutter == "extrapolated"``). Frame times are
+``frame / frame_rate_hz`` or given per frame; without them the corners stay as seen
+(``"uncompensated"``).
+
 The ``Tracker`` is the stateful shell (ROI prediction); ``estimate_marker_pose``
 and the helpers are pure functions.
 
@@ -45,6 +54,7 @@ produce marker candidates.
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
@@ -66,6 +76,7 @@ from opticnav.markers.aruco import (
     MarkerDetection,
     MarkerDetector,
 )
+from opticnav.markers.rolling_shutter import corners_at_time, worst_mode
 
 METHODS = ("triangulate", "refine", "pnp", "disparity")
 COLOUR_SPACES = ("rgb", "hsv", "hls")
@@ -150,6 +161,9 @@ class TrackingOptions:
     max_history_gap: int = 3  # frames after which a marker's history is forgotten
     compare_methods: bool = False  # also compute every other method's pose
     marker_ids: tuple[int, ...] | None = None  # track only these ids (None: all)
+    # frame rate of the frames' indices: frame k's time is k / frame_rate_hz (s); needed
+    # for the rolling-shutter compensation (None: unknown, the corners stay as seen)
+    frame_rate_hz: float | None = None
 
     def __post_init__(self):
         if not (np.isfinite(self.marker_length_mm) and self.marker_length_mm > 0):
@@ -171,6 +185,10 @@ class TrackingOptions:
             raise ValueError("TrackingOptions.max_history_gap: integer >= 1")
         if self.marker_ids is not None:
             object.__setattr__(self, "marker_ids", tuple(int(i) for i in self.marker_ids))
+        if self.frame_rate_hz is not None and not (np.isfinite(self.frame_rate_hz)
+                                                   and self.frame_rate_hz > 0):
+            raise InputError(f"must be a positive frame rate (Hz), got {self.frame_rate_hz!r}",
+                             field="fps")
 
 
 # -- results (plain data) ---------------------------------------------------------------
@@ -193,7 +211,8 @@ class MarkerPose:
     cameras: the cameras that saw it (rig order); reprojection_rms_px: RMS over all
     observing cameras and corners of the pose's reprojection error;
     corners_world_mm (4, 3): triangulated corners (NaN for one camera);
-    corners_px: the detected corners per camera; camera_poses: per-camera PnP (computed
+    corners_px: the detected corners per camera (moved to the frame's time where a
+    rolling shutter is compensated, see ``shutter``); camera_poses: per-camera PnP (computed
     for a marker seen by one camera, the pnp method or compare_methods, else empty);
     by_method: poses of other methods (with ``compare_methods``).
     """
@@ -208,10 +227,27 @@ class MarkerPose:
     corners_px: dict[str, np.ndarray]
     camera_poses: dict[str, CameraPose]
     by_method: dict[str, Rigid3] = field(default_factory=dict)
+    # rolling shutter (``markers.rolling_shutter.MODES``): "global" (no camera has one),
+    # "interpolated" (corners moved to the frame's time between the previous and next
+    # frames), "extrapolated" (from one side only: live, or the ends of a track) or
+    # "uncompensated" (no neighbouring frame or no frame times: the corners as seen)
+    shutter: str = "global"
 
     @property
     def position_mm(self) -> np.ndarray:
         return self.world_from_marker.t
+
+
+@dataclass(frozen=True, eq=False)
+class FrameDetections:
+    """The markers found in one frame, before any pose: per camera {id: detection};
+    time_s: the frame's time (row 0's exposure; None when unknown)."""
+
+    frame: int
+    time_s: float | None
+    detections: dict[str, dict[int, MarkerDetection]]
+    full_frame: dict[str, bool]
+    timing_s: dict[str, float]
 
 
 @dataclass(frozen=True, eq=False)
@@ -461,11 +497,15 @@ class Tracker:
             c: {} for c in rig.names}
         self._rect: dict[tuple[str, str], object] = {}
         self._count = 0
+        self._recent: list[FrameDetections] = []  # the last frames' detections (shutter)
+        self._pending: FrameDetections | None = None  # offline: awaiting the next frame
 
     def reset(self) -> None:
         for h in self._history.values():
             h.clear()
         self._count = 0
+        self._recent = []
+        self._pending = None
 
     # detection with ROI prediction
     def _detect_camera(self, name: str, gray: np.ndarray, frame: int,
@@ -503,8 +543,10 @@ class Tracker:
             self._rect[key] = rectify_pair(self.rig[a], self.rig[b])
         return self._rect[key]
 
-    def track(self, frame: int, images: Mapping[str, np.ndarray]) -> FrameResult:
-        """Track one frame. images: {camera: grey (H, W) or BGR (H, W, 3) uint8}."""
+    def detect(self, frame: int, images: Mapping[str, np.ndarray], *,
+               time_s: float | None = None) -> FrameDetections:
+        """Find the markers of one frame (ROI prediction from the earlier frames).
+        ``time_s``: the frame's time (default ``frame / frame_rate_hz`` if known)."""
         opt = self.options
         timing = {"preprocess": 0.0, "detect": 0.0, "pose": 0.0}
         dets: dict[str, dict[int, MarkerDetection]] = {}
@@ -535,13 +577,58 @@ class Tracker:
             for mid, d in by_id.items():
                 hist.setdefault(mid, []).append((frame, d.corners_px))
                 del hist[mid][:-2]
+        self._count += 1
+        if time_s is None and opt.frame_rate_hz is not None:
+            time_s = int(frame) / opt.frame_rate_hz
+        return FrameDetections(int(frame), None if time_s is None else float(time_s), dets,
+                               full, timing)
+
+    @property
+    def compensates_shutter(self) -> bool:
+        """True when a camera of the rig has a rolling shutter (``Rig.line_times_us``)."""
+        return bool(self.rig.line_times_us)
+
+    def _at_frame_time(self, name: str, mid: int, fd: FrameDetections,
+                       neighbours: Sequence[FrameDetections]) -> tuple[np.ndarray, str]:
+        """Camera ``name``'s corners of marker ``mid`` moved to the frame's time, and how."""
+        raw = fd.detections[name][mid].corners_px
+        line_s = self.rig.line_time_us(name) * 1e-6
+        if line_s == 0:
+            return raw, "global"
+        if fd.time_s is None:
+            return raw, "uncompensated"
+        gap = self.options.max_history_gap
+        seen = [n for n in neighbours if n.time_s is not None and n.frame != fd.frame
+                and abs(n.frame - fd.frame) <= gap and mid in n.detections.get(name, {})]
+        before = [n for n in seen if n.time_s < fd.time_s]
+        after = [n for n in seen if n.time_s > fd.time_s]
+        picks = []
+        if before:
+            picks.append(max(before, key=lambda n: n.time_s))
+        if after:
+            picks.append(min(after, key=lambda n: n.time_s))
+        if not picks:
+            return raw, "uncompensated"
+        samples = [(n.time_s, n.detections[name][mid].corners_px) for n in picks]
+        samples.append((fd.time_s, raw))
+        mode = "interpolated" if len(picks) == 2 else "extrapolated"
+        return corners_at_time(samples, line_s, fd.time_s), mode
+
+    def estimate(self, fd: FrameDetections, *,
+                 neighbours: Sequence[FrameDetections] = ()) -> FrameResult:
+        """Poses of the markers of ``fd`` at the frame's time; ``neighbours``: detections
+        of nearby frames (earlier and, offline, later ones) for the rolling shutter."""
+        opt = self.options
+        timing = dict(fd.timing_s)
         t0 = time.perf_counter()
+        dets = fd.detections
         markers: dict[int, MarkerPose] = {}
         ids = sorted({i for d in dets.values() for i in d})
         for mid in ids:
             names = [n for n in self.rig.names if n in dets and mid in dets[n]]
             cams = [self.rig[n] for n in names]
-            pxs = [dets[n][mid].corners_px for n in names]
+            moved = [self._at_frame_time(n, mid, fd, neighbours) for n in names]
+            pxs = [p for p, _ in moved]
             rects = None
             if len(names) >= 2 and (opt.method == "disparity" or opt.compare_methods):
                 rects = {(names[0], names[1]): self._rectification(names[0], names[1])}
@@ -549,11 +636,42 @@ class Tracker:
                                       method=opt.method, compare_methods=opt.compare_methods,
                                       rectifications=rects)
             if mp is not None:
-                markers[mid] = mp
+                markers[mid] = dataclasses.replace(mp, shutter=worst_mode([m for _, m in moved]))
         timing["pose"] = time.perf_counter() - t0
-        self._count += 1
-        return FrameResult(int(frame), markers,
-                           {n: tuple(sorted(d)) for n, d in dets.items()}, full, timing)
+        return FrameResult(fd.frame, markers, {n: tuple(sorted(d)) for n, d in dets.items()},
+                           fd.full_frame, timing)
+
+    def track(self, frame: int, images: Mapping[str, np.ndarray], *,
+              time_s: float | None = None) -> FrameResult:
+        """Track one frame now (live: a rolling shutter is compensated from the earlier
+        frames only, ``MarkerPose.shutter == "extrapolated"``). images: {camera: grey
+        (H, W) or BGR (H, W, 3) uint8}. Offline, ``push``/``flush`` use the next frame too."""
+        fd = self.detect(frame, images, time_s=time_s)
+        result = self.estimate(fd, neighbours=self._recent)
+        self._recent = (self._recent + [fd])[-2:]
+        return result
+
+    def push(self, frame: int, images: Mapping[str, np.ndarray], *,
+             time_s: float | None = None) -> list[FrameResult]:
+        """Offline tracking, one frame behind: detect this frame and return the result of
+        the previous one (its rolling shutter compensated between its neighbours), if
+        any. ``flush()`` returns the last one. Not to be mixed with ``track``."""
+        fd = self.detect(frame, images, time_s=time_s)
+        out = []
+        if self._pending is not None:
+            out.append(self.estimate(self._pending, neighbours=self._recent[-1:] + [fd]))
+            self._recent = (self._recent + [self._pending])[-2:]
+        self._pending = fd
+        return out
+
+    def flush(self) -> list[FrameResult]:
+        """The result of the last frame given to ``push`` (compensated from one side)."""
+        if self._pending is None:
+            return []
+        out = [self.estimate(self._pending, neighbours=self._recent[-1:])]
+        self._recent = (self._recent + [self._pending])[-2:]
+        self._pending = None
+        return out
 
     def _to_gray(self, name: str, image: np.ndarray) -> np.ndarray:
         img = np.asarray(image)
@@ -574,7 +692,9 @@ class Tracker:
 
 
 def track_frames(rig: Rig, frames, options: TrackingOptions = TrackingOptions()):
-    """Generator: ``FrameResult`` for each ``(frame_index, images)`` of ``frames``."""
+    """Generator: ``FrameResult`` for each ``(frame_index, images)`` of ``frames``, offline
+    (a rolling shutter is compensated between each frame's neighbours)."""
     tracker = Tracker(rig, options)
     for index, images in frames:
-        yield tracker.track(index, images)
+        yield from tracker.push(index, images)
+    yield from tracker.flush()
