@@ -35,9 +35,11 @@ the true cameras (``opticnav.phantom.render``):
 
 Time convention: frame i's row 0 of the left camera starts its exposure at ``i / fps``;
 row r at ``i / fps + r * line``; the right camera ``right_delay_ms`` later. The ground
-truth pose of frame i is the pose at ``t_s`` = the centre of the exposure of the
-middle row ((H - 1) / 2) of the left camera. With the default global shutter
-(``line_time_us = 0``) that is simply mid-exposure.
+truth pose of frame i is the pose at ``t_s`` = the centre of the exposure of row 0 of
+the left camera, the frame's time of ``shared/capture-format.md``. With the default
+global shutter (``line_time_us = 0``) that is simply mid-exposure. With a rolling
+shutter the rig files carry each camera's ``line_time_us`` (per row of the rendered
+image).
 
 Outputs (all files written atomically):
 
@@ -619,7 +621,7 @@ def make_markers_phantom(out_dir: str | Path, *, seed: int,
     cond = _exposure_conditions(o, seed, h_left, len(board_poses))
     exposure_left_ms = (np.full(o.n_frames, o.exposure_ms) if cond["light"] is None
                         else np.array([c[1] for c in cond["frame"][CAMERA_NAMES[0]]]))
-    t_gt = np.arange(o.n_frames) / o.fps + (h_left - 1) / 2 * o.line_s + exposure_left_ms / 2e3
+    t_gt = np.arange(o.n_frames) / o.fps + exposure_left_ms / 2e3  # row 0: the frame's time
     R_gt, t_true = traj.pose_at(t_gt)
     poses = tuple(Rigid3(R, t) for R, t in zip(R_gt, t_true))
 
@@ -671,6 +673,8 @@ def make_markers_phantom(out_dir: str | Path, *, seed: int,
     seconds["calib_image_mean"] = float(np.mean(times[n_cap:])) if len(times) > n_cap else 0.0
 
     # -- ground truth and metadata ---------------------------------------------------
+    if o.line_s > 0:
+        rig = rig.with_line_times({name: o.line_s * 1e6 for name in CAMERA_NAMES})
     save_rig(rig, out / "capture" / "rig.yaml")
     save_rig(rig, out / "gt" / "rig_true.yaml")
     write_csv(out / "gt" / "poses.csv",
@@ -689,9 +693,9 @@ def make_markers_phantom(out_dir: str | Path, *, seed: int,
     tj = traj.to_json()
     tj.update({"fps": o.fps, "exposure_ms": o.exposure_ms, "line_time_us": o.line_time_us,
                "row_time_s": o.line_s, "right_delay_ms": o.right_delay_ms,
-               "time_convention": "poses.csv t_s = i / fps + (H - 1) / 2 * row_time_s + "
-                                  "exposure / 2: centre of the exposure of the left "
-                                  "camera's middle row",
+               "time_convention": "poses.csv t_s = i / fps + exposure / 2: centre of "
+                                  "the exposure of the left camera's row 0 (the frame's "
+                                  "time, shared/capture-format.md)",
                "marker": {"dictionary": o.dictionary, "id": o.marker_id,
                           "marker_mm": o.marker_mm,
                           "card_half_extent_mm": list(card.half_extent_mm),
