@@ -7,8 +7,8 @@ One Levenberg-Marquardt fit per corner of the blurred X-junction model
 
 over the pixels p (integer centres) within ``radius`` of the rounded start point,
 inside the image together with their point reflection about it, and inside two
-half-planes ``n_k . (p - start) <= lim_k`` (the outward limits of a
-corner on the grid's border; ``lim = inf`` disables one).
+bands ``|n_k . (p - start)| <= lim_k`` (the limits of a corner on the grid's border,
+cut on both sides so that the window stays point-symmetric; ``lim = inf`` disables one).
 Parameters, in this order: cx, cy, th1, th2, s, a, b, gx, gy.
 """
 
@@ -87,8 +87,11 @@ def _fit_one(img, x0, y0, th1, th2, s0, radius, lim, max_iter, tol_px, out):
                 continue
             if (u - ix) ** 2 + (v - iy) ** 2 > r * r:
                 continue
-            if lim[0, 0] * (u - x0) + lim[0, 1] * (v - y0) > lim[0, 2] or \
-                    lim[1, 0] * (u - x0) + lim[1, 1] * (v - y0) > lim[1, 2]:
+            # the band |n . (p - start)| <= lim, not the half-plane: the window stays
+            # point-symmetric on the grid's border too (a cut on one side only biases
+            # the fit wherever the model is not exact: tone curve, defocus, demosaicing)
+            if abs(lim[0, 0] * (u - x0) + lim[0, 1] * (v - y0)) > lim[0, 2] or \
+                    abs(lim[1, 0] * (u - x0) + lim[1, 1] * (v - y0)) > lim[1, 2]:
                 continue
             xs[n] = u
             ys[n] = v

@@ -31,9 +31,12 @@ that corner (the distance to the nearest edge that does not pass through it) les
 ``margin_px``, within [``min_radius_px``, ``max_radius_px``]. On the grid's border
 the disc is also cut at ``border_radius_frac`` x the outer cell's height (less
 ``margin_px``) off the grid, since a printed board's outer squares may be cut short
-by its edge (OpenCV's stereo sample) and what lies beyond is unknown. Pixels whose
-point reflection about the start lies outside the image are left out, so that a
-window cut by the image's edge stays point-symmetric. The grid must be
+by its edge (OpenCV's stereo sample) and what lies beyond is unknown; the cut is made
+on both sides of the border line (a band), and pixels whose point reflection about the
+start lies outside the image are left out, so that the window stays point-symmetric.
+A window cut on one side only biased the border corners of the realistic phantom
+(tone curve, defocus, demosaicing, MJPEG) by +-0.02 px, alternating along the border,
+which moved the calibrated principal point by 0.4 px (3 sigma). The grid must be
 complete and in row-major order (``grid_shape`` = (rows, cols)), as
 ``cv2.findChessboardCorners`` returns it. A fit is refused, and the start point
 kept, when it did not converge, moved the corner by more than ``max_shift_px``,

@@ -33,7 +33,6 @@ def refine_pose(observations: Sequence[Observation], world_from_object: Rigid3, 
     obs = [(cam, as_array(X, (None, 3), "points"), as_array(px, (len(X), 2), "pixels"))
            for cam, X, px in observations]
     n = sum(len(X) for _, X, _ in obs)
-    R, t = world_from_object.R.copy(), world_from_object.t.copy()
 
     def residual_jac(R, t):
         rs, Js = [], []
@@ -45,7 +44,26 @@ def refine_pose(observations: Sequence[Observation], world_from_object: Rigid3, 
             Js.append(np.concatenate([Jw, J], axis=2))
         return np.concatenate(rs).reshape(-1), np.concatenate(Js).reshape(-1, 6)
 
-    r, J = residual_jac(R, t)
+    pose, _, cost = levenberg_marquardt_pose(
+        lambda R, t, _extra: residual_jac(R, t), world_from_object, np.zeros(0),
+        max_iterations=max_iterations, step_tol_rad=step_tol_rad, step_tol_mm=step_tol_mm,
+        cost_rtol=cost_rtol)
+    return pose, float(np.sqrt(cost / max(n, 1)))
+
+
+def levenberg_marquardt_pose(residual_jac, world_from_object: Rigid3, extra0: np.ndarray, *,
+                             max_iterations: int = 20, step_tol_rad: float = 1e-8,
+                             step_tol_mm: float = 1e-6, cost_rtol: float = 1e-12,
+                             ) -> tuple[Rigid3, np.ndarray, float]:
+    """The Levenberg-Marquardt loop of ``refine_pose``, for a pose and ``extra`` parameters.
+
+    ``residual_jac(R, t, extra)`` returns the residuals (M,) and their Jacobian (M, 6 + K):
+    by a left rotation perturbation (3), the translation (3, mm) and the K extras. Returns
+    the pose, the extras and the final sum of squares.
+    """
+    R, t = world_from_object.R.copy(), world_from_object.t.copy()
+    extra = np.asarray(extra0, dtype=np.float64).copy()
+    r, J = residual_jac(R, t, extra)
     cost = float(r @ r) if np.all(np.isfinite(r)) else np.inf
     lam = 1e-4
     for _ in range(int(max_iterations)):
@@ -58,14 +76,14 @@ def refine_pose(observations: Sequence[Observation], world_from_object: Rigid3, 
         except np.linalg.LinAlgError:
             break
         dR, _ = cv2.Rodrigues(step[:3].reshape(3, 1))
-        Rn, tn = project_to_rotation(dR @ R), t + step[3:]
-        rn, Jn = residual_jac(Rn, tn)
+        Rn, tn, en = project_to_rotation(dR @ R), t + step[3:6], extra + step[6:]
+        rn, Jn = residual_jac(Rn, tn, en)
         cn = float(rn @ rn) if np.all(np.isfinite(rn)) else np.inf
         if cn <= cost:
             small = (np.linalg.norm(step[:3]) < step_tol_rad
-                     and np.linalg.norm(step[3:]) < step_tol_mm) \
+                     and np.linalg.norm(step[3:6]) < step_tol_mm) \
                 or cost - cn <= cost_rtol * max(cost, 1e-30)
-            R, t, r, J, cost = Rn, tn, rn, Jn, cn
+            R, t, extra, r, J, cost = Rn, tn, en, rn, Jn, cn
             lam = max(lam / 10, 1e-12)
             if small:
                 break
@@ -73,4 +91,4 @@ def refine_pose(observations: Sequence[Observation], world_from_object: Rigid3, 
             lam *= 10
             if lam > 1e8:
                 break
-    return Rigid3(R, t), float(np.sqrt(cost / max(n, 1)))
+    return Rigid3(R, t), extra, cost

@@ -15,7 +15,11 @@ Pose methods (``TrackingOptions.method``):
 - ``refine`` (default): the ``triangulate`` pose refined by Gauss-Newton /
   Levenberg-Marquardt on the 6 pose parameters, minimising the reprojection error
   of the 4 model corners in every camera that saw the marker (the
-  maximum-likelihood pose: it uses the known marker size and planarity);
+  maximum-likelihood pose: it uses the known marker size and planarity); from two
+  or more cameras, with ``edge_offsets`` (default), each camera's edge offset is
+  fitted too (``markers.edge_offset``: a webcam's tone curve moves the detected
+  edges of a blurred marker inward by tenths of a pixel, which the known size would
+  turn into a depth error);
 - ``pnp``: per-camera ``cv2.solvePnP(SOLVEPNP_IPPE_SQUARE)``; the pose of the
   camera with the smallest reprojection RMS is reported;
 - ``disparity``: the thesis' formulas on the calibrated rectified pair (first two
@@ -76,6 +80,7 @@ from opticnav.markers.aruco import (
     MarkerDetection,
     MarkerDetector,
 )
+from opticnav.markers.edge_offset import refine_pose_with_edge_offsets
 from opticnav.markers.rolling_shutter import corners_at_time, worst_mode
 
 METHODS = ("triangulate", "refine", "pnp", "disparity")
@@ -164,6 +169,9 @@ class TrackingOptions:
     # frame rate of the frames' indices: frame k's time is k / frame_rate_hz (s); needed
     # for the rolling-shutter compensation (None: unknown, the corners stay as seen)
     frame_rate_hz: float | None = None
+    # ``refine`` from two or more cameras also fits each camera's edge offset (the tone
+    # curve and blur move a marker's detected edges; ``markers.edge_offset``)
+    edge_offsets: bool = True
 
     def __post_init__(self):
         if not (np.isfinite(self.marker_length_mm) and self.marker_length_mm > 0):
@@ -232,6 +240,9 @@ class MarkerPose:
     # frames), "extrapolated" (from one side only: live, or the ends of a track) or
     # "uncompensated" (no neighbouring frame or no frame times: the corners as seen)
     shutter: str = "global"
+    # per camera, the edge offset fitted with the pose (``markers.edge_offset``; px, > 0:
+    # the detected edges lie inside the true ones); empty where not fitted
+    edge_offset_px: dict[str, float] = field(default_factory=dict)
 
     @property
     def position_mm(self) -> np.ndarray:
@@ -364,12 +375,14 @@ def estimate_marker_pose(marker_id: int, cameras: Sequence[Camera],
                          corners_px: Sequence[np.ndarray], *, marker_length_mm: float,
                          method: str = "refine", compare_methods: bool = False,
                          rectifications: Mapping[tuple[str, str], object] | None = None,
-                         ) -> MarkerPose | None:
+                         edge_offsets: bool = True) -> MarkerPose | None:
     """Pose of one marker from its (4, 2) raw corners in each observing camera.
 
     cameras and corners_px are parallel (the observing cameras, rig order).
     rectifications: {(name_a, name_b): Rectification} for ``disparity`` (computed on
-    demand when missing). None if no pose could be computed.
+    demand when missing). edge_offsets: ``refine`` with two or more cameras also fits
+    each camera's edge offset (``markers.edge_offset``: edges found inside or outside
+    the true ones by the tone curve and blur). None if no pose could be computed.
     """
     if method not in METHODS:
         raise ValueError(f"method: expected one of {METHODS}, got {method!r}")
@@ -388,6 +401,7 @@ def estimate_marker_pose(marker_id: int, cameras: Sequence[Camera],
     by_method: dict[str, Rigid3] = {}
     corners_world = np.full((4, 3), np.nan)
     tri_err = float("nan")
+    offsets: dict[str, float] = {}
     if len(cams) == 1:
         cam_poses = per_camera_pnp()
         if not cam_poses:
@@ -408,7 +422,10 @@ def estimate_marker_pose(marker_id: int, cameras: Sequence[Camera],
         start = tri_pose
         if start is None and cam_poses:
             start = min(cam_poses.values(), key=lambda c: c.reprojection_rms_px).world_from_marker
-        if start is not None:
+        if start is not None and edge_offsets:
+            by_method["refine"], offsets, _ = refine_pose_with_edge_offsets(
+                cams, pxs, start, model)
+        elif start is not None:
             by_method["refine"] = refine_pose(cams, pxs, start, model)[0]
     if "pnp" in want and cam_poses:
         by_method["pnp"] = min(cam_poses.values(),
@@ -428,7 +445,8 @@ def estimate_marker_pose(marker_id: int, cameras: Sequence[Camera],
     rms = _rms(reprojection_residuals(cams, pxs, pose, model))
     others = {k: v for k, v in by_method.items() if k != method} if compare_methods else {}
     return MarkerPose(int(marker_id), pose, method, tri_err, names, rms, corners_world,
-                      dict(zip(names, pxs)), cam_poses, others)
+                      dict(zip(names, pxs)), cam_poses, others,
+                      edge_offset_px=offsets if method == "refine" else {})
 
 
 # -- ROI prediction ------------------------------------------------------------------------
@@ -634,7 +652,7 @@ class Tracker:
                 rects = {(names[0], names[1]): self._rectification(names[0], names[1])}
             mp = estimate_marker_pose(mid, cams, pxs, marker_length_mm=opt.marker_length_mm,
                                       method=opt.method, compare_methods=opt.compare_methods,
-                                      rectifications=rects)
+                                      rectifications=rects, edge_offsets=opt.edge_offsets)
             if mp is not None:
                 markers[mid] = dataclasses.replace(mp, shutter=worst_mode([m for _, m in moved]))
         timing["pose"] = time.perf_counter() - t0
