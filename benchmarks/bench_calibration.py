@@ -1,29 +1,48 @@
-"""Benchmark: stereo calibration over phantom seeds, X-junction fit vs OpenCV's corners.
+"""Benchmark: calibration over phantom seeds: corners, and the conditions (ideal, warped, realistic).
 
-Run from the repository root: ``python -m benchmarks.bench_calibration [--seeds 101 102 ...]``.
-Each seed renders the markers phantom's calibration recording (1920 x 1080, 20
-chessboard views, ~50 s on 2 cores) into a temporary folder. Its chessboard is then
-detected three ways, side by side on the same images: ``findChessboardCorners`` +
-``cv2.cornerSubPix`` (``subpix``), OpenCV's accurate detector
-``findChessboardCornersSB`` with ``CALIB_CB_ACCURACY`` (``sb``), and
+Run from the repository root: ``python -m benchmarks.bench_calibration [--part corners |
+conditions] [--seeds 101 102 ...] [--condition-seeds 41 42] [--keep DIR]``.
+
+**Corners** (``--part corners``). Each seed renders the markers phantom's calibration
+recording (1920 x 1080, 20 chessboard views, ~50 s on 2 cores) into a temporary folder.
+Its chessboard is then detected three ways, side by side on the same images:
+``findChessboardCorners`` + ``cv2.cornerSubPix`` (``subpix``), OpenCV's accurate
+detector ``findChessboardCornersSB`` with ``CALIB_CB_ACCURACY`` (``sb``), and
 ``findChessboardCorners`` + the X-junction fit (``xfit``, opticnav's default). For
 each the table gives the corner error against the exact
 projections of the board (px), the detection time per image, and, after
 ``calibrate_rig``, the calibrated rig's focal error and its triangulation error of
 exact projections of points over 160 x 120 mm at 550-650 mm
 (``rig_triangulation_error``: what a perfect detector gets with that rig).
-
 Targets: with the X-junction fit, triangulation RMS <= 0.10 mm on every seed (the
 tracking criterion is 0.15 mm, detector included); its corner RMS below both
 OpenCV variants' on every seed; its detection time <= 0.25x that of OpenCV's
 accurate detector (``sb``). Its time against plain ``cornerSubPix`` is printed
 too (measured 3.0x: the fit adds ~35 ms per 1080p image on 2 cores).
+
+**Conditions** (``--part conditions``; issue 12's acceptance). Per seed (41, 42: never
+used for tuning) three phantoms of a 30 mm marker on the inclined circle at 600 mm
+(30 fps, 30 frames) and 20 board views: ``ideal``; ``warp+rs`` (ideal, but the board
+bent into a 0.5 mm bowl and a 10 ms rolling-shutter readout); ``realistic`` (the
+preset: MJPEG 80, Bayer + demosaicing + a 2.2 tone curve, auto-exposure, defocus, a
+10 ms readout, the board bent 0.5 mm and printed 0.1 % large). Each is calibrated by
+opticnav three ways: ``own`` (the default: warp estimated, the print's measured square
+size given, as a user must), ``flat`` (the board taken as flat) and ``nominal`` (the
+unmeasured print, 25 mm); the rig gets the sensor's row time, and the marker is
+tracked offline at the frames' times and compared with the truth with no alignment
+(RMSE, max, rotation median). ``true rig`` tracks with the phantom's rig (the
+tracker's share), ``no RS`` with opticnav's rig but the rolling shutter left
+uncompensated. Targets: every variant RMSE <= 0.15 mm, found >= 99 %; ``warp+rs``
+focal error <= 0.02 % and RMSE <= 0.10 mm; ``realistic`` rotation median <= 0.2
+degrees and the calibration RMS inside the range of real webcam calibrations with
+opticnav's corners (``REAL_RMS_PX``).
 """
 
 from __future__ import annotations
 
 import argparse
 import csv
+import json
 import tempfile
 import time
 from pathlib import Path
@@ -33,11 +52,15 @@ import numpy as np
 
 from opticnav.calib.boards import ChessboardSpec
 from opticnav.calib.calibration import CalibrationOptions, calibrate_rig
-from opticnav.calib.detection import detect_chessboard
-from opticnav.evaluation.poses import rig_triangulation_error
+from opticnav.calib.detection import Detection, detect_chessboard, detect_recording
+from opticnav.capture.reader import open_capture
+from opticnav.evaluation.poses import PoseTrack, evaluate, read_poses, rig_triangulation_error
 from opticnav.geometry.rig import load_rig
 from opticnav.geometry.rigid import Rigid3
+from opticnav.markers.poses_io import rows_from_results
+from opticnav.markers.tracking import TrackingOptions, track_frames
 from opticnav.phantom.markers import make_markers_phantom
+from opticnav.phantom.markers_conditions import markers_options
 
 SPEC = ChessboardSpec(9, 6, 25.0)
 #: label -> (detect_chessboard method, refine)
@@ -95,19 +118,145 @@ def run_seed(root: Path) -> dict:
     return out
 
 
-def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--seeds", type=int, nargs="+", default=[101, 102, 103, 104])
-    ap.add_argument("--workers", type=int, default=2)
-    args = ap.parse_args(argv if argv is not None else [])
+# -- conditions: ideal, a warped board with a rolling shutter, realistic -----------------
+
+#: seeds of the conditions benchmark, never used for tuning (seed 7 was)
+CONDITION_SEEDS = (41, 42)
+#: variant -> (preset, fields over it): the circle at 30 fps
+CONDITION_VARIANTS = {
+    "ideal": ("ideal", {}),
+    "warp+rs": ("ideal", {"board_warp_mm": 0.5, "line_time_us": 10000.0 / 1080}),
+    "realistic": ("realistic", {}),
+}
+#: calibration RMS (px) of real webcam calibrations with opticnav's corners (and warp):
+#: OpenCV's stereo sample 0.139-0.160 (mono 0.14, rig 0.16), its ChArUco photos 0.19
+REAL_RMS_PX = (0.14, 0.25)
+
+
+def _scaled(views: dict, scale: float) -> dict:
+    """The detections with the object points of a board ``scale`` x the nominal one."""
+    return {c: [None if d is None else Detection(d.image_points, d.object_points * scale,
+                                                 d.ids, d.image_size, d.sharpness_px,
+                                                 d.symmetric, d.xfit_share) for d in v]
+            for c, v in views.items()}
+
+
+def _track_rmse(rig, root: Path, marker_mm: float, fps: float) -> dict:
+    cap = open_capture(root / "capture")
+    opts = TrackingOptions(marker_length_mm=marker_mm, frame_rate_hz=fps)
+    results = list(track_frames(rig, ((f.index, f.images) for f in cap.frames()), opts))
+    rows = rows_from_results(results)
+    tracked = {0: PoseTrack(np.array([r.frame for r in rows]),
+                            np.array([r.world_from_marker.t for r in rows]),
+                            np.array([r.world_from_marker.R for r in rows]))} if rows else {}
+    [ev] = evaluate(tracked, read_poses(root / "gt" / "poses.csv"))
+    return {"rmse_mm": ev.error_mm["rms"], "max_mm": ev.error_mm["max"],
+            "rot_median_deg": ev.rotation_error_deg["median"],
+            "detection_rate": ev.detection_rate}
+
+
+def run_condition(root: Path) -> dict:
+    """Calibrate and track one rendered phantom (opticnav's own calibration)."""
+    ph = json.loads((root / "gt" / "phantom.json").read_text())
+    o = ph["options"]
+    board = json.loads((root / "gt" / "board_true.json").read_text())
+    true = load_rig(root / "gt" / "rig_true.yaml")
+    line_us = {n: true.line_time_us(n) for n in true.names if true.line_time_us(n)}
+    # what the user gives: the measured print (the truth here) and the sensor's row time
+    measured = board["printed_square_mm"] / board["nominal"]["square_mm"]
+    views, _ = detect_recording(root / "calib", SPEC, "classic")
+    out = {"warp_true_mm": board["warp_mm"], "print_scale": board["print_scale"]}
+    rigs = {}
+    for label, scale, warp in (("own", measured, True), ("flat", measured, False),
+                               ("nominal", 1.0, True)):
+        rig, rep = calibrate_rig(_scaled(views, scale), options=CalibrationOptions(
+            estimate_warp=warp, holdout_folds=0))
+        tri = rig_triangulation_error(rig, true, _points_600(), a="left", b="right")
+        rigs[label] = rig
+        out[label] = {
+            "rms_px": rep.rms_px,
+            "focal_err_pct": max(abs(rig[c].K[0, 0] / true[c].K[0, 0] - 1) * 100
+                                 for c in true.names),
+            "pp_err_px": max(float(np.abs(rig[c].K[:2, 2] - true[c].K[:2, 2]).max())
+                             for c in true.names),
+            "baseline_err_mm": rig.baseline_mm("left", "right") - true.baseline_mm("left",
+                                                                                   "right"),
+            "warp_mm": None if rep.board_warp is None else rep.board_warp["depth_mm"],
+            "tri_rms_mm": float(np.sqrt(np.nanmean(tri ** 2)))}
+    fps, mm = o["fps"], o["marker_mm"]
+    for label, rig in rigs.items():  # the user gives the sensor's row time too
+        out[label].update(_track_rmse(rig.with_line_times(line_us), root, mm, fps))
+    out["true_rig"] = _track_rmse(true, root, mm, fps)
+    if line_us:  # the rolling shutter left uncompensated
+        out["own_no_rs"] = _track_rmse(rigs["own"], root, mm, fps)
+    return out
+
+
+def conditions_benchmark(seeds, variants, *, frames: int, workers: int,
+                         keep: Path | None) -> bool:
+    """Calibration and tracking accuracy under the phantom's conditions (module docstring)."""
+    rows = []
+    with tempfile.TemporaryDirectory(prefix="bench_cond_") as tmp:
+        base = keep or Path(tmp)
+        for seed in seeds:
+            for v in variants:
+                root = base / f"{v}-{seed}"
+                t0 = time.perf_counter()
+                if not (root / "gt" / "poses.csv").is_file():
+                    preset, fields = CONDITION_VARIANTS[v]
+                    make_markers_phantom(root, seed=seed, options=markers_options(
+                        preset, trajectory="circle", n_frames=frames, calib_views=20,
+                        workers=workers, **fields))
+                rows.append((seed, v, run_condition(root)))
+                print(f"{v} seed {seed}: {time.perf_counter() - t0:.0f} s", flush=True)
+    print("\ncalibration (own = board warp estimated, measured print; flat = board taken "
+          "flat; nominal = the unmeasured print, 25 mm)")
+    print(f"{'seed':>5} {'variant':>10} {'calib':>8} {'RMS px':>7} {'focal %':>8} "
+          f"{'pp px':>6} {'base mm':>8} {'warp mm':>8} {'tri mm':>7} | {'RMSE mm':>8} "
+          f"{'max mm':>7} {'rot med':>8} {'found':>6}")
+    for seed, v, r in rows:
+        for label in ("own", "flat", "nominal"):
+            m = r[label]
+            w = "-" if m["warp_mm"] is None else f"{m['warp_mm']:.3f}"
+            print(f"{seed:>5} {v:>10} {label:>8} {m['rms_px']:>7.3f} {m['focal_err_pct']:>8.4f} "
+                  f"{m['pp_err_px']:>6.2f} {m['baseline_err_mm']:>+8.3f} {w:>8} "
+                  f"{m['tri_rms_mm']:>7.3f} | {m['rmse_mm']:>8.3f} {m['max_mm']:>7.3f} "
+                  f"{m['rot_median_deg']:>8.3f} {m['detection_rate']:>6.2f}")
+        t = r["true_rig"]
+        print(f"{seed:>5} {v:>10} {'true rig':>8} {'':>58} | {t['rmse_mm']:>8.3f} "
+              f"{t['max_mm']:>7.3f} {t['rot_median_deg']:>8.3f} {t['detection_rate']:>6.2f}")
+        if "own_no_rs" in r:
+            t = r["own_no_rs"]
+            print(f"{seed:>5} {v:>10} {'no RS':>8} {'':>58} | {t['rmse_mm']:>8.3f} "
+                  f"{t['max_mm']:>7.3f} {t['rot_median_deg']:>8.3f} {t['detection_rate']:>6.2f}")
+    ok = True
+    for seed, v, r in rows:
+        own = r["own"]
+        checks = {"RMSE <= 0.15 mm": own["rmse_mm"] <= 0.15,
+                  "found >= 99 %": own["detection_rate"] >= 0.99}
+        if v == "warp+rs":
+            checks["focal <= 0.02 %"] = own["focal_err_pct"] <= 0.02
+            checks["RMSE <= 0.1 mm (10 ms readout)"] = own["rmse_mm"] <= 0.10
+        if v == "realistic":
+            checks["rotation median <= 0.2 deg"] = own["rot_median_deg"] <= 0.2
+            lo, hi = REAL_RMS_PX
+            checks[f"RMS in the real range {lo}-{hi} px"] = lo <= own["rms_px"] <= hi
+        missed = [k for k, good in checks.items() if not good]
+        ok &= not missed
+        print(f"  {v} seed {seed}: " + ("PASS" if not missed else f"MISSED {missed}"))
+    return ok
+
+
+def corners_benchmark(seeds, workers) -> bool:
+    """The X-junction fit against OpenCV's corners (module docstring, first part)."""
     rows = []
     with tempfile.TemporaryDirectory(prefix="bench_calib_") as tmp:
         detect_chessboard(np.zeros((64, 64), np.uint8), SPEC)  # import / compile outside
-        for seed in args.seeds:
+        for seed in seeds:
             root = Path(tmp) / f"s{seed}"
             t0 = time.perf_counter()
             make_markers_phantom(root, seed=seed, n_frames=1, calib_views=20,
-                                 workers=args.workers)
+                                 workers=workers)
             r = run_seed(root)
             rows.append((seed, r))
             print(f"seed {seed} (rendered and measured in {time.perf_counter() - t0:.0f} s)",
@@ -134,6 +283,29 @@ def main(argv: list[str] | None = None) -> int:
     print(f"  corner RMS below both OpenCV variants' on every seed: {best_corners}")
     print(f"  detection time: xfit / sb = {ratio('xfit', 'sb'):.2f}x (target <= 0.25), "
           f"xfit / subpix = {ratio('xfit', 'subpix'):.2f}x -> {'PASS' if ok else 'MISSED'}")
+    return ok
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--part", choices=("all", "corners", "conditions"), default="all")
+    ap.add_argument("--seeds", type=int, nargs="+", default=[101, 102, 103, 104],
+                    help="seeds of the corner benchmark")
+    ap.add_argument("--condition-seeds", type=int, nargs="+", default=list(CONDITION_SEEDS),
+                    help="seeds of the conditions benchmark")
+    ap.add_argument("--variants", nargs="+", choices=list(CONDITION_VARIANTS),
+                    default=list(CONDITION_VARIANTS))
+    ap.add_argument("--frames", type=int, default=30, help="tracked frames (30 fps)")
+    ap.add_argument("--keep", type=Path, help="render the phantoms into this folder and keep "
+                    "them (a rendered variant is reused)")
+    ap.add_argument("--workers", type=int, default=2)
+    args = ap.parse_args(argv if argv is not None else [])
+    ok = True
+    if args.part in ("all", "corners"):
+        ok &= corners_benchmark(args.seeds, args.workers)
+    if args.part in ("all", "conditions"):
+        ok &= conditions_benchmark(args.condition_seeds, args.variants, frames=args.frames,
+                                   workers=args.workers, keep=args.keep)
     return 0 if ok else 1
 
 

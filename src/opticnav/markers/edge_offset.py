@@ -36,25 +36,25 @@ from opticnav.geometry.rigid import Rigid3
 from opticnav.geometry.rotation import skew_rows
 from opticnav.geometry.triangulation import projection_jacobian
 
+_NEXT = np.array([1, 2, 3, 0])
+_PREV = np.array([3, 0, 1, 2])
+
 
 def inward_corner_directions(quad_px: np.ndarray) -> np.ndarray:
     """(4, 2) m_k of a quad (4, 2): moving both sides at corner k inward by 1 px moves
-    the corner by m_k."""
+    the corner by m_k (NaN for a degenerate corner)."""
     q = np.asarray(quad_px, dtype=np.float64).reshape(4, 2)
-    d = np.roll(q, -1, axis=0) - q                      # side k: q_k -> q_{k+1}
+    nxt = q[_NEXT]
+    d = nxt - q                                         # side k: q_k -> q_{k+1}
     n = np.column_stack([-d[:, 1], d[:, 0]])
-    n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
-    centre = q.mean(axis=0)
-    mid = 0.5 * (q + np.roll(q, -1, axis=0))
-    n *= np.where(np.sum((centre - mid) * n, axis=1) >= 0, 1.0, -1.0)[:, None]
-    m = np.empty((4, 2))
-    for k in range(4):
-        A = np.stack([n[k - 1], n[k]])
-        try:
-            m[k] = np.linalg.solve(A, np.ones(2))
-        except np.linalg.LinAlgError:
-            m[k] = np.nan
-    return m
+    n /= np.maximum(np.sqrt(np.sum(n * n, axis=1))[:, None], 1e-12)
+    inward = np.sum((q.mean(axis=0) - 0.5 * (q + nxt)) * n, axis=1) >= 0
+    n *= np.where(inward, 1.0, -1.0)[:, None]
+    a, b = n[_PREV], n                                  # the sides before and after corner k
+    det = a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]         # solve [a; b] m = [1, 1]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        m = np.column_stack([b[:, 1] - a[:, 1], a[:, 0] - b[:, 0]]) / det[:, None]
+    return np.where(np.abs(det)[:, None] > 1e-9, m, np.nan)
 
 
 def refine_pose_with_edge_offsets(cameras: Sequence[Camera], corners_px: Sequence[np.ndarray],
@@ -84,6 +84,6 @@ def refine_pose_with_edge_offsets(cameras: Sequence[Camera], corners_px: Sequenc
 
     pose, delta, cost = levenberg_marquardt_pose(
         residual_jac, world_from_marker, np.zeros(C), max_iterations=max_iterations,
-        step_tol_rad=1e-9, step_tol_mm=1e-7, cost_rtol=1e-12)
+        step_tol_rad=1e-8, step_tol_mm=1e-6, cost_rtol=1e-12)
     offsets = {c.name: float(d) for c, d in zip(cameras, delta)}
     return pose, offsets, float(np.sqrt(cost / (4 * C)))
