@@ -1,4 +1,4 @@
-"""Benchmark: calibration over phantom seeds: corners, and the conditions (ideal, warped, realistic).
+"""Benchmark: calibration over phantom seeds: corners, and conditions (ideal, warped, realistic).
 
 Run from the repository root: ``python -m benchmarks.bench_calibration [--part corners |
 conditions] [--seeds 101 102 ...] [--condition-seeds 41 42] [--keep DIR]``.
