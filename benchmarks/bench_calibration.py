@@ -80,10 +80,21 @@ def _board_poses(root: Path) -> list[tuple[int, Rigid3]]:
         [float(r[k]) for k in ("x_mm", "y_mm", "z_mm")])) for r in rows]
 
 
+def _board_truth(root: Path) -> tuple[np.ndarray, float]:
+    """The board's corners as printed (mm) and its print scale (1 without board_true.json)."""
+    path = root / "gt" / "board_true.json"
+    if not path.is_file():
+        return SPEC.object_points(), 1.0
+    b = json.loads(path.read_text())
+    return np.array(b["object_points_mm"]), b["printed_square_mm"] / b["nominal"]["square_mm"]
+
+
 def run_seed(root: Path) -> dict:
+    """Corner errors against the truth and the calibrated rig, per detector (the print's
+    measured size given to the calibration)."""
     true = load_rig(root / "gt" / "rig_true.yaml")
     poses = _board_poses(root)
-    obj = SPEC.object_points()
+    obj, scale = _board_truth(root)
     images = {c: [cv2.imread(str(root / "calib" / "frames" / f"{i:06d}" / f"{c}.png"),
                              cv2.IMREAD_GRAYSCALE) for i, _ in poses] for c in true.names}
     out = {}
@@ -104,7 +115,7 @@ def run_seed(root: Path) -> dict:
                     truth = truth[::-1]
                 errs.append(np.linalg.norm(p - truth, axis=1))
             views[c] = dets
-        est, _ = calibrate_rig(views, options=CalibrationOptions(holdout_folds=0))
+        est, _ = calibrate_rig(_scaled(views, scale), options=CalibrationOptions(holdout_folds=0))
         e = rig_triangulation_error(est, true, _points_600(), a="left", b="right")
         err = np.concatenate(errs)
         out[label] = {
@@ -207,7 +218,9 @@ def conditions_benchmark(seeds, variants, *, frames: int, workers: int,
                     make_markers_phantom(root, seed=seed, options=markers_options(
                         preset, trajectory="circle", n_frames=frames, calib_views=20,
                         workers=workers, **fields))
-                rows.append((seed, v, run_condition(root)))
+                r = run_condition(root)
+                r["corners"] = run_seed(root)
+                rows.append((seed, v, r))
                 print(f"{v} seed {seed}: {time.perf_counter() - t0:.0f} s", flush=True)
     print("\ncalibration (own = board warp estimated, measured print; flat = board taken "
           "flat; nominal = the unmeasured print, 25 mm)")
@@ -229,6 +242,14 @@ def conditions_benchmark(seeds, variants, *, frames: int, workers: int,
             t = r["own_no_rs"]
             print(f"{seed:>5} {v:>10} {'no RS':>8} {'':>58} | {t['rmse_mm']:>8.3f} "
                   f"{t['max_mm']:>7.3f} {t['rot_median_deg']:>8.3f} {t['detection_rate']:>6.2f}")
+    print("\ncorners against the truth (px), and the rig each detector's corners calibrate")
+    print(f"{'seed':>5} {'variant':>10} {'corners':>7} {'median px':>10} {'RMS px':>8} "
+          f"{'focal %':>8} {'tri mm':>7}")
+    for seed, v, r in rows:
+        for label, m in r["corners"].items():
+            print(f"{seed:>5} {v:>10} {label:>7} {m['corner_median_px']:>10.4f} "
+                  f"{m['corner_rms_px']:>8.4f} {m['focal_err_pct']:>8.4f} "
+                  f"{m['tri_rms_mm']:>7.4f}")
     ok = True
     for seed, v, r in rows:
         own = r["own"]

@@ -316,8 +316,39 @@ def test_phantom_acceptance_half_scale(tmp_path):
                                              "--calib-views", "10"), pp_sigmas=3.0)
 
 
-# The full-scale acceptance (1920x1080, 20 views) runs in tests/test_markers_acceptance.py,
-# together with tracking on the calibrated rig.
+def test_realistic_phantom_half_scale_warp_is_estimated(tmp_path):
+    """The realistic preset (MJPEG, Bayer, tone curve, defocus, auto-exposure; the board
+    bent 0.5 mm and printed 0.1 % large) at half scale, 10 views, seed 78 (not used for
+    tuning), calibrated with the measured print: the warp is estimated within its sigma,
+    and the focal length is freed of the bias that the flat-board calibration keeps."""
+    if not _has_command("phantom"):
+        pytest.skip("`opticnav phantom` is not written yet")
+    out = tmp_path / "ph"
+    assert main(["phantom", "markers", str(out), "--seed", "78", "--conditions", "realistic",
+                 "--frames", "1", "--calib-views", "10", "--render-scale", "0.5",
+                 "--workers", "2"]) == 0
+    board = json.loads((out / "gt" / "board_true.json").read_text())
+    true = load_rig(out / "gt" / "rig_true.yaml")
+    results = {}
+    for extra in ([], ["--no-board-warp"]):
+        rig_path = tmp_path / ("flat" if extra else "warp") / "rig.yaml"
+        assert main(["calibrate", "--board", f"chessboard:9x6:{board['printed_square_mm']}",
+                     str(out / "calib"), "--out", str(rig_path), "--quiet", *extra]) == 0
+        rep = json.loads(rig_path.with_name("calibration_report.json").read_text())
+        est = load_rig(rig_path)
+        focal = max(abs(est[c].focal_px / true[c].focal_px - 1) for c in true.names)
+        results["flat" if extra else "warp"] = (rep, focal)
+    rep, focal = results["warp"]
+    w = rep["board_warp"]
+    assert abs(w["depth_mm"] - board["warp_mm"]) < 3 * w["depth_std_mm"] + 0.02, w
+    assert focal < 0.001                          # measured 0.06 % on seed 77
+    assert results["flat"][1] > 3 * focal         # the flat board's bias (0.7 % on seed 7)
+    assert results["flat"][0]["board_warp"] is None
+
+
+# The full-scale acceptance (1920x1080, 20 views) runs in tests/markers/test_acceptance.py,
+# together with tracking on the calibrated rig; the conditions (ideal, warped board with a
+# rolling shutter, realistic) in benchmarks/bench_calibration.py.
 
 
 # -- bad input: InputError -> exit 2, naming the camera / file / field ----------------------
