@@ -410,6 +410,22 @@ def test_cli_too_few_views(tmp_path, capsys):
     assert "found in 2 of 2 images" in err
 
 
+def test_cli_strict_blur_fails_naming_the_views(tmp_path, capsys):
+    _need(STEREO)
+    args = ["--board", "chessboard:9x6:25", "--camera", f"left={STEREO}/left0[123].jpg",
+            "--out", str(tmp_path / "o.yaml"), "--quiet", "--holdout-folds", "0"]
+    # the sharp real views (edges over 6-8 % of a square) are blurred at a 5 % limit: named,
+    # kept unless --strict-blur
+    assert main(["calibrate", *args, "--max-edge-width-frac", "0.05"]) == 0
+    report = json.loads((tmp_path / "calibration_report.json").read_text())
+    assert report["cameras"][0]["blurred_kept"] == [0, 1, 2]
+    assert any("are blurred" in w for w in report["warnings"])
+    (tmp_path / "o.yaml").unlink()
+    rc, err = _cli([*args, "--max-edge-width-frac", "0.05", "--strict-blur"], capsys)
+    assert rc == 2 and "3 as blurred (views 0, 1, 2)" in err
+    assert not (tmp_path / "o.yaml").exists()
+
+
 def test_cli_line_time_us_is_checked(tmp_path, capsys):
     _need(STEREO)
     base = ["--board", "chessboard:9x6:25", "--camera", f"left={STEREO}/left0[12].jpg",

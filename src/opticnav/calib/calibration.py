@@ -435,11 +435,9 @@ def calibrate_rig(views: Mapping[str, Sequence[Detection | None]], *,
     for ci in range(len(names)):
         kept[ci] = [None if f in dup else d for f, d in enumerate(kept[ci])]
 
-    # the frame of the board's warp model: the bounding box of every corner seen
-    warp0 = None
-    if options.estimate_warp:
-        warp0 = BoardWarp.flat_for([d.object_points for row in kept for d in row
-                                    if d is not None])
+    # the frame of the board's warp model: the bounding box of every corner detected
+    flat = BoardWarp.flat_for([d.object_points for row in raw for d in row if d is not None])
+    warp0 = flat if options.estimate_warp else None
 
     # intrinsics
     monos, creports = [], []
@@ -551,8 +549,7 @@ def calibrate_rig(views: Mapping[str, Sequence[Detection | None]], *,
                         Camera(names[1], *sizes[1], rj[5], rj[6], Rigid3(rj[1], rj[2]))]
                 method += " + joint refinement of intrinsics and extrinsics"
         else:
-            b = bundle_adjust(cams, kept, warp=warp or BoardWarp.flat_for(
-                [d.object_points for row in kept for d in row if d is not None]),
+            b = bundle_adjust(cams, kept, warp=warp or flat,
                 refine_intrinsics=options.joint_refinement,
                 estimate_warp=options.estimate_warp, fix_k3=options.fix_k3,
                 max_iterations=options.max_iterations)
