@@ -137,3 +137,12 @@ def test_offline_push_and_flush_use_the_next_frame(monkeypatch):
                                                     "interpolated", "extrapolated"]
     assert max(_err_mm(r, r.frame) for r in out[1:3]) < 2e-3
     assert tr.flush() == []
+
+
+def test_frames_too_far_apart_do_not_move_the_corners():
+    rig = _rig()
+    tr = Tracker(rig, TrackingOptions(frame_rate_hz=1.0))  # a capture sampled at 1 fps
+    f = [_frame(rig, k) for k in range(3)]
+    f = [FrameDetections(x.frame, float(x.frame), x.detections, x.full_frame, x.timing_s)
+         for x in f]
+    assert tr.estimate(f[1], neighbours=[f[0], f[2]]).markers[0].shutter == "uncompensated"

@@ -169,6 +169,9 @@ class TrackingOptions:
     # frame rate of the frames' indices: frame k's time is k / frame_rate_hz (s); needed
     # for the rolling-shutter compensation (None: unknown, the corners stay as seen)
     frame_rate_hz: float | None = None
+    # neighbouring frames further than this (s) do not move a frame's corners: the motion
+    # between them is not known well enough (a capture sampled at 1 fps)
+    shutter_max_gap_s: float = 0.2
     # ``refine`` from two or more cameras also fits each camera's edge offset (the tone
     # curve and blur move a marker's detected edges; ``markers.edge_offset``)
     edge_offsets: bool = True
@@ -193,6 +196,8 @@ class TrackingOptions:
             raise ValueError("TrackingOptions.max_history_gap: integer >= 1")
         if self.marker_ids is not None:
             object.__setattr__(self, "marker_ids", tuple(int(i) for i in self.marker_ids))
+        if not self.shutter_max_gap_s > 0:
+            raise ValueError("TrackingOptions.shutter_max_gap_s: must be > 0")
         if self.frame_rate_hz is not None and not (np.isfinite(self.frame_rate_hz)
                                                    and self.frame_rate_hz > 0):
             raise InputError(f"must be a positive frame rate (Hz), got {self.frame_rate_hz!r}",
@@ -615,9 +620,10 @@ class Tracker:
             return raw, "global"
         if fd.time_s is None:
             return raw, "uncompensated"
-        gap = self.options.max_history_gap
+        gap, gap_s = self.options.max_history_gap, self.options.shutter_max_gap_s
         seen = [n for n in neighbours if n.time_s is not None and n.frame != fd.frame
-                and abs(n.frame - fd.frame) <= gap and mid in n.detections.get(name, {})]
+                and abs(n.frame - fd.frame) <= gap and abs(n.time_s - fd.time_s) <= gap_s
+                and mid in n.detections.get(name, {})]
         before = [n for n in seen if n.time_s < fd.time_s]
         after = [n for n in seen if n.time_s > fd.time_s]
         picks = []
