@@ -79,16 +79,16 @@ def levenberg_marquardt_pose(residual_jac, world_from_object: Rigid3, extra0: np
         Rn, tn, en = project_to_rotation(dR @ R), t + step[3:6], extra + step[6:]
         rn, Jn = residual_jac(Rn, tn, en)
         cn = float(rn @ rn) if np.all(np.isfinite(rn)) else np.inf
+        tiny = (np.linalg.norm(step[:3]) < step_tol_rad
+                and np.linalg.norm(step[3:6]) < step_tol_mm)
         if cn <= cost:
-            small = (np.linalg.norm(step[:3]) < step_tol_rad
-                     and np.linalg.norm(step[3:6]) < step_tol_mm) \
-                or cost - cn <= cost_rtol * max(cost, 1e-30)
+            small = tiny or cost - cn <= cost_rtol * max(cost, 1e-30)
             R, t, extra, r, J, cost = Rn, tn, en, rn, Jn, cn
             lam = max(lam / 10, 1e-12)
             if small:
                 break
         else:
             lam *= 10
-            if lam > 1e8:
+            if tiny or lam > 1e8:  # no step, not even a tiny one, lowers the cost
                 break
     return Rigid3(R, t), extra, cost
