@@ -34,8 +34,9 @@ tracked offline at the frames' times and compared with the truth with no alignme
 tracker's share), ``no RS`` with opticnav's rig but the rolling shutter left
 uncompensated. Targets: every variant RMSE <= 0.15 mm, found >= 99 %; ``warp+rs``
 focal error <= 0.02 % and RMSE <= 0.10 mm; ``realistic`` rotation median <= 0.2
-degrees and the calibration RMS inside the range of real webcam calibrations with
-opticnav's corners (``REAL_RMS_PX``).
+degrees and the calibration RMS inside the range of real calibrations, measured in
+the same run by opticnav on ``../shared/data`` (``bench_conditions.real_calibrations``:
+OpenCV's stereo sample, mono and stereo, and the ChArUco photos).
 """
 
 from __future__ import annotations
@@ -50,6 +51,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from benchmarks.bench_conditions import SHARED, real_calibrations
 from opticnav.calib.boards import ChessboardSpec
 from opticnav.calib.calibration import CalibrationOptions, calibrate_rig
 from opticnav.calib.detection import Detection, detect_chessboard, detect_recording
@@ -139,9 +141,6 @@ CONDITION_VARIANTS = {
     "warp+rs": ("ideal", {"board_warp_mm": 0.5, "line_time_us": 10000.0 / 1080}),
     "realistic": ("realistic", {}),
 }
-#: calibration RMS (px) of real webcam calibrations with opticnav's corners (and warp):
-#: OpenCV's stereo sample 0.139-0.160 (mono 0.14, rig 0.16), its ChArUco photos 0.19
-REAL_RMS_PX = (0.14, 0.25)
 
 
 def _scaled(views: dict, scale: float) -> dict:
@@ -204,8 +203,17 @@ def run_condition(root: Path) -> dict:
 
 
 def conditions_benchmark(seeds, variants, *, frames: int, workers: int,
-                         keep: Path | None) -> bool:
+                         keep: Path | None, shared: Path = SHARED) -> bool:
     """Calibration and tracking accuracy under the phantom's conditions (module docstring)."""
+    real = real_calibrations(shared)
+    print("real calibrations (opticnav, as opticnav calibrate):")
+    for label, rms in real:
+        print(f"  {label:<38} RMS {rms:.3f} px")
+    real_range = (min(r for _, r in real), max(r for _, r in real)) if real else None
+    if real_range:
+        print(f"  real range: {real_range[0]:.3f} - {real_range[1]:.3f} px")
+    else:
+        print(f"  no real sets under {shared}: the realistic RMS cannot be checked")
     rows = []
     with tempfile.TemporaryDirectory(prefix="bench_cond_") as tmp:
         base = keep or Path(tmp)
@@ -260,8 +268,8 @@ def conditions_benchmark(seeds, variants, *, frames: int, workers: int,
             checks["RMSE <= 0.1 mm (10 ms readout)"] = own["rmse_mm"] <= 0.10
         if v == "realistic":
             checks["rotation median <= 0.2 deg"] = own["rot_median_deg"] <= 0.2
-            lo, hi = REAL_RMS_PX
-            checks[f"RMS in the real range {lo}-{hi} px"] = lo <= own["rms_px"] <= hi
+            lo, hi = real_range or (np.nan, np.nan)
+            checks[f"RMS in the real range {lo:.3f}-{hi:.3f} px"] = lo <= own["rms_px"] <= hi
         missed = [k for k, good in checks.items() if not good]
         ok &= not missed
         print(f"  {v} seed {seed}: " + ("PASS" if not missed else f"MISSED {missed}"))

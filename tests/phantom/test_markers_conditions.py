@@ -81,8 +81,8 @@ def test_realistic_writes_its_parameters_and_the_exposure_schedule(realistic):
         np.testing.assert_allclose([float(r["exposure_ms"]) for r in mine], e, rtol=1e-12)
     left = [r for r in rows if r["camera"] == "left"]
     poses = _rows(gt / "poses.csv")
-    for i, (p, r) in enumerate(zip(poses, left)):  # t_s: the left camera's middle row
-        expected = i / o.fps + (h - 1) / 2 * o.line_s + float(r["exposure_ms"]) / 2e3
+    for i, (p, r) in enumerate(zip(poses, left)):  # t_s: the left camera's row 0 (the
+        expected = i / o.fps + float(r["exposure_ms"]) / 2e3  # frame's time, capture-format)
         assert float(p["t_s"]) == pytest.approx(expected, abs=1e-12)
 
 

@@ -110,3 +110,25 @@ def test_innermost_and_regions_to_keypoints():
     assert np.allclose(kp.xy, [[4, 4], [21.5, 1.5]])
     assert np.allclose(ratio, 1.0)
     assert len(innermost([], (5, 5))) == 0
+
+
+@pytest.mark.parametrize("box", [[0, 0, 1, 1], [5, 5, 2, 2], [63, 47, 1, 1], [0, 0, 64, 2]])
+def test_tiny_roi_finds_nothing(box):
+    """A mask under 3x3 px: cv2.MSER raised "Input image is too small" (found by the fuzz)."""
+    rng = np.random.default_rng(0)
+    img = rng.integers(0, 255, (48, 64), dtype=np.uint8)
+    mask = np.zeros_like(img)
+    x, y, w, h = box
+    mask[y:y + h, x:x + w] = 255
+    assert len(detect_mser(img, mask=mask)) == 0
+
+
+@pytest.mark.parametrize("focal_px", [8.6e7, 1e300])
+def test_for_moles_with_an_absurd_focal_length(focal_px):
+    """A rig file's focal length x 1e6: the areas overflowed cv2's C int (found by the fuzz)."""
+    opts = MserOptions.for_moles(focal_px=focal_px, min_depth_mm=300, max_depth_mm=1500)
+    assert 1 <= opts.min_area_px < opts.max_area_px <= 2**31 - 1
+    img = np.random.default_rng(0).integers(0, 255, (48, 64), dtype=np.uint8)
+    assert len(detect_mser(img, options=opts)) == 0  # no region is that large
+    with pytest.raises(ValueError, match="max_area_px"):
+        MserOptions(max_area_px=2**40)

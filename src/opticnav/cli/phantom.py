@@ -4,14 +4,17 @@
       [--distance-mm 600] [--trajectory square|circle] [--frames N] [--exposure-ms 10]
       [--rolling-shutter-us 0] [--colour] [--calib-views 20] [--jpeg-quality Q]
       [--video-codec mp4v --video-bitrate-mbps 10] [--bayer RGGB|none] [--focus-mm MM]
-      [--no-auto-exposure] [--board-warp-mm MM] [--board-print-scale S]
+      [--no-auto-exposure] [--board-warp-mm MM] [--board-waviness-mm MM]
+      [--board-print-scale S]
   opticnav phantom skin OUT --seed N [--frames N] [--surface plane|cylinder]
+      [--conditions ideal|realistic] [--texture noise|pores]
+      [--motion breathing|patient] [--occluder] [--hidden-fraction F]
       [--set KEY=VALUE ...]
 
 OUT gets capture/ (rig.yaml, frames/), gt/ (poses.csv, rig_true.yaml, ...) and calib/
 (frames/, board.json), as shared/capture-format.md says.
 
---conditions picks a preset of the markers phantom (opticnav.phantom.
+For markers, --conditions picks a preset (opticnav.phantom.
 markers_conditions): ideal (the default: global shutter, no compression, no colour
 filter, in focus, fixed exposure, a flat board printed at scale) or realistic (a 1080p30
 webcam pair: MJPEG 80, Bayer RGGB + demosaicing + 2.2 tone curve, auto-exposure and gain
@@ -82,6 +85,8 @@ def add_arguments(parser) -> None:
                    help="fixed exposure and gain (no light change)")
     m.add_argument("--board-warp-mm", type=float, default=None,
                    help="printed board's bowl depth at its outer inner corners")
+    m.add_argument("--board-waviness-mm", type=float, default=None,
+                   help="RMS height of the board's random cockle (not a bowl; default 0)")
     m.add_argument("--board-print-scale", type=float, default=None,
                    help="printed / nominal size of the board (1.001 = 0.1 %% large)")
     m.set_defaults(_phantom=_run_markers)
@@ -92,8 +97,24 @@ def add_arguments(parser) -> None:
     _common(s)
     s.add_argument("--frames", type=int, default=None, help="number of frames (n_frames)")
     s.add_argument("--surface", choices=("plane", "cylinder"), default=None)
+    s.add_argument("--conditions", choices=("ideal", "realistic"), default=None,
+                   help="surgery conditions: ideal (default) or realistic (wet skin with "
+                        "highlights under surgical lamps, hair, iodine and blood, the drape "
+                        "edge, lamps changing between frames; written to gt/phantom.json)")
+    s.add_argument("--texture", choices=("noise", "pores"), default=None,
+                   help="skin texture model: noise (default) or pores (pores, furrows, "
+                        "freckles: opticnav.phantom.skin_pores)")
+    s.add_argument("--motion", choices=("breathing", "patient"), default=None,
+                   help="patient: breathing plus a smooth rigid shift of the patient "
+                        "(up to patient_shift_mm, patient_rotation_deg)")
+    s.add_argument("--occluder", action="store_true",
+                   help="an instrument shaft sweeping 60-120 mm over the skin")
+    s.add_argument("--hidden-fraction", type=float, default=None, metavar="F",
+                   help="size the occluder to hide this share of the patch at most "
+                        "(implies --occluder)")
     s.add_argument("--set", dest="options", action="append", default=[], metavar="KEY=VALUE",
-                   help="an option of make_skin_phantom (repeatable)")
+                   help="an option of make_skin_phantom, occluder.FIELD or conditions.FIELD "
+                        "(repeatable)")
     s.set_defaults(_phantom=_run_skin)
 
 
@@ -132,6 +153,7 @@ def markers_options(args):
               "exposure_ms": args.exposure_ms, "line_time_us": args.rolling_shutter_us,
               "board_warp_mm": args.board_warp_mm,
               "board_print_scale": args.board_print_scale,
+              "board_waviness_mm": args.board_waviness_mm,
               "video_codec": args.video_codec, "video_bitrate_mbps": args.video_bitrate_mbps}
     return options_with_overrides(
         args.conditions, jpeg_quality=args.jpeg_quality, bayer=args.bayer,
@@ -159,20 +181,29 @@ def _run_skin(args, tmp: Path) -> str:
         options["n_frames"] = args.frames
     if args.surface is not None:
         options["surface"] = args.surface
+    if args.conditions is not None:
+        options["conditions"] = args.conditions
+    if args.texture is not None:
+        options["texture"] = args.texture
+    if args.motion is not None:
+        options["motion"] = args.motion
+    if args.occluder or args.hidden_fraction is not None:
+        options["occluder"] = True
+    if args.hidden_fraction is not None:
+        options["occluder.hidden_fraction"] = args.hidden_fraction
     for item in args.options:
         key, sep, value = item.partition("=")
-        if not sep or not key.isidentifier():
+        if not sep or not all(k.isidentifier() for k in key.split(".")):
             raise InputError(f"--set {item!r}: expected KEY=VALUE")
         options[key] = _parse_value(value)
     try:
-        if hasattr(skin, "SkinPhantomOptions"):
-            skin.make_skin_phantom(tmp, seed=args.seed,
-                                   options=skin.SkinPhantomOptions(**options))
-        else:
-            skin.make_skin_phantom(tmp, seed=args.seed, **options)
+        summary = skin.make_skin_phantom(
+            tmp, seed=args.seed, options=skin.SkinPhantomOptions.from_settings(options))
     except (TypeError, ValueError) as e:
         raise InputError(str(e)) from None
-    return "skin phantom"
+    per_frame = summary["render_s_per_frame"]
+    return (f"skin phantom, {len(per_frame)} frames of {len(summary['cameras'])} cameras, "
+            f"{sum(per_frame) / len(per_frame):.1f} s per frame")
 
 
 def run(args) -> int:
