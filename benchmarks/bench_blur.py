@@ -111,6 +111,14 @@ def measure_set(label, images, spec, native, scale, dx, expected_rejected) -> di
     return out
 
 
+def _originals(files, spec):
+    """The photographs (grey) and the calibration of the originals."""
+    originals = [cv2.imread(str(f), cv2.IMREAD_GRAYSCALE) for f in files]
+    native = calibrate_rig({"c": [detect_board(g, spec) for g in originals]},
+                           options=FAST)[1].camera("c")
+    return originals, native
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--shared-data", type=Path, default=SHARED)
@@ -119,10 +127,7 @@ def main(argv: list[str] | None = None) -> int:
     stereo = args.shared_data / "opencv_stereo_chessboard_9x6"
     if stereo.is_dir():
         spec = parse_board_spec("chessboard:9x6:25")
-        originals = [cv2.imread(str(f), cv2.IMREAD_GRAYSCALE)
-                     for f in sorted(stereo.glob("right*.jpg"))]
-        native = calibrate_rig({"c": [detect_board(g, spec) for g in originals]},
-                               options=FAST)[1].camera("c")
+        originals, native = _originals(sorted(stereo.glob("right*.jpg")), spec)
         s = 2.25
         dx = _dx(originals[0], s)
         for sigma in (0.0, 2.0, 4.0):
@@ -135,10 +140,7 @@ def main(argv: list[str] | None = None) -> int:
     charuco = args.shared_data / "opencv_aruco_charuco_tutorial" / "charuco_calibration"
     if charuco.is_dir():
         spec = parse_board_spec("charuco:5x7:40:20:DICT_6X6_250")
-        originals = [cv2.imread(str(f), cv2.IMREAD_GRAYSCALE)
-                     for f in sorted(charuco.glob("img_*.jpg"))]
-        native = calibrate_rig({"c": [detect_board(g, spec) for g in originals]},
-                               options=FAST)[1].camera("c")
+        originals, native = _originals(sorted(charuco.glob("img_*.jpg")), spec)
         s = 1080 / originals[0].shape[0]
         ims = [_endoscope(g, s, 2.5, width=0) for g in originals]
         rows.append(measure_set(f"charuco x{s:.2f}, sigma 2.5", ims, spec, native, s, 0.0, []))

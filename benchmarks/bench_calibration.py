@@ -203,7 +203,7 @@ def run_condition(root: Path) -> dict:
 
 
 def conditions_benchmark(seeds, variants, *, frames: int, workers: int,
-                         keep: Path | None, shared: Path = SHARED) -> bool:
+                         keep: Path | None, shared: Path = SHARED, corners: bool = True) -> bool:
     """Calibration and tracking accuracy under the phantom's conditions (module docstring)."""
     real = real_calibrations(shared)
     print("real calibrations (opticnav, as opticnav calibrate):")
@@ -227,7 +227,7 @@ def conditions_benchmark(seeds, variants, *, frames: int, workers: int,
                         preset, trajectory="circle", n_frames=frames, calib_views=20,
                         workers=workers, **fields))
                 r = run_condition(root)
-                r["corners"] = run_seed(root)
+                r["corners"] = run_seed(root) if corners else {}
                 rows.append((seed, v, r))
                 print(f"{v} seed {seed}: {time.perf_counter() - t0:.0f} s", flush=True)
     print("\ncalibration (own = board warp estimated, measured print; flat = board taken "
@@ -328,13 +328,16 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--keep", type=Path, help="render the phantoms into this folder and keep "
                     "them (a rendered variant is reused)")
     ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--no-corners", action="store_true",
+                    help="conditions: skip the per-detector corner table (3 detectors)")
     args = ap.parse_args(argv if argv is not None else [])
     ok = True
     if args.part in ("all", "corners"):
         ok &= corners_benchmark(args.seeds, args.workers)
     if args.part in ("all", "conditions"):
         ok &= conditions_benchmark(args.condition_seeds, args.variants, frames=args.frames,
-                                   workers=args.workers, keep=args.keep)
+                                   workers=args.workers, keep=args.keep,
+                                   corners=not args.no_corners)
     return 0 if ok else 1
 
 
