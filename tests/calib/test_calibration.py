@@ -320,13 +320,16 @@ def test_realistic_phantom_half_scale_warp_is_estimated(tmp_path):
     """The realistic preset (MJPEG, Bayer, tone curve, defocus, auto-exposure; the board
     bent 0.5 mm and printed 0.1 % large) at half scale, 10 views, seed 78 (not used for
     tuning), calibrated with the measured print: the warp is estimated within its sigma,
-    and the focal length is freed of the bias that the flat-board calibration keeps."""
+    and the focal length is freed of the bias that the flat-board calibration keeps.
+    The preset's cockle (``board_waviness_mm``), which no board model absorbs and which
+    moves the bowl's estimate by its own low-order part, is left out here (its effect:
+    benchmarks/bench_conditions.py)."""
     if not _has_command("phantom"):
         pytest.skip("`opticnav phantom` is not written yet")
     out = tmp_path / "ph"
     assert main(["phantom", "markers", str(out), "--seed", "78", "--conditions", "realistic",
                  "--frames", "1", "--calib-views", "10", "--render-scale", "0.5",
-                 "--workers", "2"]) == 0
+                 "--board-waviness-mm", "0", "--workers", "2"]) == 0
     board = json.loads((out / "gt" / "board_true.json").read_text())
     true = load_rig(out / "gt" / "rig_true.yaml")
     results = {}

@@ -35,6 +35,7 @@ def test_presets():
     r = markers_options("realistic", n_frames=5)
     assert r.conditions == "realistic" and r.n_frames == 5 and not r.webcam.is_ideal
     assert r.board_warp_mm > 0 and r.board_print_scale != 1 and r.line_time_us > 0
+    assert r.board_waviness_mm > 0  # the cockle that sets the calibration RMS
     with pytest.raises(ValueError, match="conditions"):
         conditions_preset("surgery")
     o = options_with_overrides("realistic", jpeg_quality=0, bayer="none", focus_mm=0,

@@ -19,8 +19,9 @@ markers_conditions): ideal (the default: global shutter, no compression, no colo
 filter, in focus, fixed exposure, a flat board printed at scale) or realistic (a 1080p30
 webcam pair: MJPEG 80, Bayer RGGB + demosaicing + 2.2 tone curve, auto-exposure and gain
 under a varying light, fixed focus at 650 mm, 10 ms rolling-shutter readout, a board
-bent 0.5 mm and printed 0.1 % large). The options after it override the preset; every
-parameter is written to gt/phantom.json, the board as printed to gt/board_true.json.
+bent 0.5 mm, cockled 0.12 mm RMS and printed 0.1 % large). The options after it
+override the preset; every parameter is written to gt/phantom.json, the board as
+printed to gt/board_true.json.
 
 A non-empty OUT is refused unless --force; the phantom is written into OUT.tmp-XXXX
 and renamed to OUT when complete, so an error leaves no half-written output.
@@ -86,7 +87,8 @@ def add_arguments(parser) -> None:
     m.add_argument("--board-warp-mm", type=float, default=None,
                    help="printed board's bowl depth at its outer inner corners")
     m.add_argument("--board-waviness-mm", type=float, default=None,
-                   help="RMS height of the board's random cockle (not a bowl; default 0)")
+                   help="RMS height of the board's random cockle (not a bowl; ideal 0, "
+                   "realistic 0.12)")
     m.add_argument("--board-print-scale", type=float, default=None,
                    help="printed / nominal size of the board (1.001 = 0.1 %% large)")
     m.set_defaults(_phantom=_run_markers)

@@ -65,8 +65,18 @@ def conditions_preset(name: str) -> dict:
     * a fixed-focus lens, f = 3.7 mm at f/2.0, focused at 650 mm (circle of
       confusion 1.2 px at 450 mm, 0.5 px at 800 mm for f_px = 1400);
     * a rolling shutter of 10 ms readout (9.26 us per row of 1080);
-    * the board bent into a 0.5 mm bowl (at its outer inner corners) and printed
-      0.1 % large (25.025 mm squares; board.json keeps 25 mm).
+    * the board bent into a 0.5 mm bowl (at its outer inner corners), cockled by 0.12
+      mm RMS (``board_waviness_mm``: paper glued on card; no low-order board model
+      absorbs it) and printed 0.1 % large (25.025 mm squares; board.json keeps 25 mm).
+
+    The cockle sets the calibration RMS once the bowl is estimated: the image
+    conditions alone leave 0.025 px. 0.12 mm puts opticnav's calibration (warp
+    estimated) at 0.14-0.20 px on exact projections (+ 0.025 px noise) of seeds
+    1001-1004, where it was chosen (0.08 mm: 0.10-0.13, 0.16 mm: 0.19-0.26), and at
+    0.12-0.17 px on seeds 1005-1008; opticnav's calibrations of the real sets in
+    ``../shared/data`` measure 0.139-0.184 px (``benchmarks/bench_conditions.py``). The
+    cockle biases the calibration too (0.15-0.55 mm triangulation RMS at 600 mm on
+    seeds 1005-1008, against 0.10 mm without it).
     """
     if name == "ideal":
         return {"conditions": "ideal"}
@@ -80,5 +90,5 @@ def conditions_preset(name: str) -> dict:
                                        gain_max=16.0, camera_spread=0.08))
         return {"conditions": "realistic", "webcam": webcam, "exposure_ms": 16.0,
                 "line_time_us": 10000.0 / FULL_SIZE[1], "board_warp_mm": 0.5,
-                "board_print_scale": 1.001}
+                "board_print_scale": 1.001, "board_waviness_mm": 0.12}
     raise ValueError(f"conditions: one of {CONDITIONS}, got {name!r}")
