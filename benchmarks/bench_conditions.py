@@ -18,9 +18,11 @@ Run from the repository root: ``python -m benchmarks.bench_conditions [--seeds 3
    exact projections of the printed board's corners (``phantom_geometry``: the seed's
    rig, views and board) plus Gaussian corner noise of ``--corner-noise-px`` (0.025 px:
    the X-junction corners' RMS error against the truth on rendered realistic views),
-   once with the nominal board (``calibrate_rig`` as ``opticnav calibrate``: the
-   nominal square size, the board's warp estimated) and once with the bowl and the
-   print scale known (what a calibration could reach at best).
+   with the nominal board (``calibrate_rig`` as ``opticnav calibrate``: the nominal
+   square size, the board's warp estimated), with the print's measured size given (as
+   the README asks the user to), and with the bowl and the print scale known (what a
+   calibration could reach at best); the triangulation RMS of the calibrated rig as in
+   part 2. The realistic preset's cockle (``board_waviness_mm``) is what sets its RMS.
    On rendered seeds this reproduces the rendered recordings' RMS within 0.002 px:
    the image conditions move the corners by 0.025 px, the board's shape does the rest.
 
@@ -98,7 +100,7 @@ def phantom_calibration(root: Path) -> dict:
 
 
 def geometry_calibration(seed: int, conditions: str, *, noise_px: float, views: int,
-                         board_known: bool, **fields) -> dict:
+                         board_known: bool, print_measured: bool = False, **fields) -> dict:
     """Calibration of exact projections (+ noise) of a seed's printed board (no images).
 
     With the nominal board: ``calibrate_rig`` (as ``opticnav calibrate``: the nominal
@@ -116,13 +118,16 @@ def geometry_calibration(seed: int, conditions: str, *, noise_px: float, views: 
                        + rng.normal(0, noise_px / np.sqrt(2), (len(true_pts), 2))
                        for pose in g.world_from_board] for c in g.rig.cameras}
     if not board_known:
-        model = b.nominal_object_points()
+        # the nominal squares, or the print's measured size (``print_measured``)
+        model = b.nominal_object_points() * (b.print_scale if print_measured else 1.0)
         dets = {c: [Detection(px, model, np.arange(len(model)), (g.rig[c].width,
                                                                 g.rig[c].height),
                               symmetric=True) for px in pxs] for c, pxs in pixels.items()}
         est, rep = calibrate_rig(dets, board=b.to_json(), options=OPTIONS)
         rms = {c.name: c.rms_px for c in rep.cameras} | {"rig": rep.pairs[0].rms_final_px}
         K = {c: est[c].K for c in g.rig.names}
+        e = rig_triangulation_error(est, g.rig, _points_600(), a="left", b="right")
+        tri = float(np.sqrt(np.nanmean(e ** 2)))
     else:
         model = Chessboard(print_scale=b.print_scale, warp_mm=b.warp_mm).object_points()
         rms, K = {}, {}
@@ -133,7 +138,8 @@ def geometry_calibration(seed: int, conditions: str, *, noise_px: float, views: 
                 (cam.width, cam.height), cam.K.copy(), np.zeros((1, 5)),
                 flags=cv2.CALIB_USE_INTRINSIC_GUESS)
         rms["rig"] = float(np.sqrt(np.mean([rms[c] ** 2 for c in g.rig.names])))
-    return {"rms": rms, "focal_err_pct": max(abs(K[c][0, 0] / g.rig[c].K[0, 0] - 1) * 100
+    return {"rms": rms, "tri_rms_mm": tri if not board_known else float("nan"),
+            "focal_err_pct": max(abs(K[c][0, 0] / g.rig[c].K[0, 0] - 1) * 100
                                              for c in g.rig.names)}
 
 
@@ -145,8 +151,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--shared-data", type=Path, default=SHARED)
     ap.add_argument("--geometry-seeds", type=int, default=10,
-                    help="seeds (from 1001) of the calibration without images (0: none)")
+                    help="seeds (from --geometry-first-seed) of the calibration without "
+                    "images (0: none)")
     ap.add_argument("--corner-noise-px", type=float, default=0.025)
+    ap.add_argument("--geometry-first-seed", type=int, default=1001)
     args = ap.parse_args(argv if argv is not None else [])
     real = real_calibrations(args.shared_data)
     if not real:
@@ -178,14 +186,22 @@ def main(argv: list[str] | None = None) -> int:
     if args.geometry_seeds:
         print(f"\nwithout images, {args.geometry_seeds} seeds, corner noise "
               f"{args.corner_noise_px} px: rig RMS px (min / median / max), worst focal error")
-        for cond, known in (("ideal", False), ("realistic", False), ("realistic", True)):
-            res = [geometry_calibration(1001 + k, cond, noise_px=args.corner_noise_px,
-                                        views=args.views, board_known=known)
+        for cond, known, measured, label in (
+                ("ideal", False, False, "nominal board"),
+                ("realistic", False, False, "nominal board"),
+                ("realistic", False, True, "measured print"),
+                ("realistic", True, False, "bowl and scale known")):
+            res = [geometry_calibration(args.geometry_first_seed + k, cond,
+                                        noise_px=args.corner_noise_px, views=args.views,
+                                        board_known=known, print_measured=measured)
                    for k in range(args.geometry_seeds)]
             rig = np.array([r["rms"]["rig"] for r in res])
-            label = f"{cond}, {'bowl and scale known' if known else 'nominal board'}"
-            print(f"  {label:<34} {rig.min():.3f} / {np.median(rig):.3f} / {rig.max():.3f}"
-                  f"   focal {max(r['focal_err_pct'] for r in res):.3f} %")
+            tri = np.array([r["tri_rms_mm"] for r in res])
+            tri_text = ("" if known else f"   tri RMS at 600 mm {tri.min():.3f} - "
+                        f"{tri.max():.3f} mm")
+            print(f"  {cond + ', ' + label:<34} {rig.min():.3f} / {np.median(rig):.3f} / "
+                  f"{rig.max():.3f}   focal {max(r['focal_err_pct'] for r in res):.3f} %"
+                  + tri_text)
     if not rows:
         return 0
     inside = all(lo <= v <= hi for _, cond, r in rows if cond == "realistic"
