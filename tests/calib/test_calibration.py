@@ -10,8 +10,9 @@ import cv2
 import numpy as np
 import pytest
 
+from _calib_views import SPEC, make_rig, synthetic_views
 from _data import SHARED_DATA
-from opticnav.calib.boards import ChessboardSpec, parse_board_spec
+from opticnav.calib.boards import parse_board_spec
 from opticnav.calib.calibration import (
     CalibrationOptions,
     calibrate_rig,
@@ -20,53 +21,15 @@ from opticnav.calib.calibration import (
 from opticnav.calib.detection import Detection, detect_board
 from opticnav.cli.main import build_parser, main
 from opticnav.errors import InputError
-from opticnav.geometry.camera import Camera
-from opticnav.geometry.rig import Rig, load_rig
-from opticnav.geometry.rigid import Rigid3
-from opticnav.geometry.rotation import matrix_from_rodrigues
+from opticnav.geometry.rig import load_rig
 
 DATA = SHARED_DATA
 STEREO = DATA / "opencv_stereo_chessboard_9x6"
 CHARUCO = DATA / "opencv_aruco_charuco_tutorial"
-SPEC = ChessboardSpec(9, 6, 25.0)
 FAST = CalibrationOptions(holdout_folds=0)
 
 
 # -- synthetic rigs: exact projections of the board corners (+ noise) --------------------
-
-def make_rig(n=2, baseline_mm=123.0):
-    K = np.array([[1400.0, 0, 962.0], [0, 1402.0, 537.0], [0, 0, 1]])
-    dist = np.array([0.08, -0.15, 0.001, -0.0005, 0.05])
-    cams = []
-    for i in range(n):
-        R = matrix_from_rodrigues(np.array([0.0, -0.12 * i, 0.01 * i]))
-        t = -R @ np.array([baseline_mm * i, 0, 0])
-        cams.append(Camera(f"cam{i}", 1920, 1080, K + np.diag([3.0 * i, 3.0 * i, 0]), dist,
-                           Rigid3(R, t)))
-    return Rig(tuple(cams))
-
-
-def synthetic_views(rig, n_views=14, noise_px=0.0, seed=0):
-    """Board poses in front of the rig, seen whole by every camera."""
-    rng = np.random.default_rng(seed)
-    obj = SPEC.object_points()
-    ctr = obj.mean(0)
-    out = {c.name: [] for c in rig.cameras}
-    mid = np.mean([c.center_world for c in rig.cameras], axis=0)
-    while len(out[rig.names[0]]) < n_views:
-        rv = rng.normal(0, 0.5, 3) * [1, 1, 0.3]
-        p = mid + [rng.uniform(-250, 250), rng.uniform(-150, 150), rng.uniform(450, 800)]
-        R = matrix_from_rodrigues(rv)
-        pts_w = Rigid3(R, p - R @ ctr).apply(obj)
-        uv = {c.name: c.project(pts_w) for c in rig.cameras}
-        if not all(np.all(c.in_image(uv[c.name], margin_px=5)) for c in rig.cameras):
-            continue
-        for c in rig.cameras:
-            u = uv[c.name] + rng.normal(0, noise_px, uv[c.name].shape)
-            out[c.name].append(Detection(u, obj, np.arange(len(obj)), c.size, 2.0,
-                                         symmetric=True))
-    return out
-
 
 def test_exact_points_recover_the_rig():
     true = make_rig()
@@ -128,7 +91,7 @@ def test_blur_and_duplicate_rejection_and_counts():
                                      d.object_points, d.ids, d.image_size, 2.0, True))
         d = views[name][3]
         views[name].append(Detection(d.image_points + [40, 30], d.object_points, d.ids,
-                                     d.image_size, 6.0 if name == "cam1" else 2.0, True))
+                                     d.image_size, 12.0 if name == "cam1" else 2.0, True))
     views["cam0"].append(None)  # frame 10: board not seen
     views["cam1"].append(None)
     _, rep = calibrate_rig(views, options=FAST)
@@ -144,13 +107,15 @@ def test_blur_and_duplicate_rejection_and_counts():
 def test_too_few_views_says_how_many_and_why():
     true = make_rig(1)
     views = synthetic_views(true, n_views=2, noise_px=0.05)
-    views["cam0"].append(Detection(views["cam0"][0].image_points, SPEC.object_points(),
-                                   np.arange(54), (1920, 1080), 7.0, True))
-    with pytest.raises(InputError) as e:
-        calibrate_rig(views, options=FAST)
+    views["cam0"].append(Detection(views["cam0"][0].image_points + [60, 40],
+                                   SPEC.object_points(), np.arange(54), (1920, 1080), 30.0,
+                                   True))
+    with pytest.raises(InputError) as e:  # strict: the blurred view is not kept
+        calibrate_rig(views, options=CalibrationOptions(holdout_folds=0, strict_blur=True))
     msg = str(e.value)
     assert "camera 'cam0'" in msg and "only 2 usable views" in msg
-    assert "found in 3 of 3" in msg and "1 as blurred" in msg and "0 as near-duplicates" in msg
+    assert "found in 3 of 3" in msg and "1 as blurred (views 2)" in msg
+    assert "0 as near-duplicates" in msg
     with pytest.raises(InputError, match="board not found in any of the 2 images of camera 'x'"):
         calibrate_rig({"x": [None, None]})
 
@@ -191,7 +156,8 @@ def stereo_cli(tmp_path_factory):
     (rec / "board.json").write_text(json.dumps(SPEC.to_json()))
     out = root / "out"
     rc = main(["calibrate", str(rec), "--out", str(out / "rig.yaml"), "--quiet",
-               "--sksurgery", str(out / "sks")])
+               "--sksurgery", str(out / "sks"), "--line-time-us", "left=62.5",
+               "--line-time-us", "right=61"])
     assert rc == 0
     report = json.loads((out / "calibration_report.json").read_text())
     return load_rig(out / "rig.yaml"), report, out
@@ -212,15 +178,31 @@ def test_real_stereo_matches_opencv(stereo_cli):
     _, Kr, dr, _, _ = cv2.calibrateCamera(O, R, (640, 480), None, None)
     rms_cv, *_, T, _E, _F = cv2.stereoCalibrate(O, L, R, Kl, dl, Kr, dr, (640, 480),
                                                 flags=cv2.CALIB_FIX_INTRINSIC)
+    # with a flat board, the same maths as OpenCV's
+    dets = {"left": [detect_board(cv2.imread(str(f), cv2.IMREAD_GRAYSCALE), SPEC)
+                     for f in sorted(STEREO.glob("left*.jpg"))],
+            "right": [detect_board(cv2.imread(str(f), cv2.IMREAD_GRAYSCALE), SPEC)
+                      for f in sorted(STEREO.glob("right*.jpg"))]}
+    _, flat = calibrate_rig(dets, options=CalibrationOptions(estimate_warp=False))
+    assert flat.pairs[0].rms_fixed_px == pytest.approx(rms_cv, abs=1e-6)
+    assert flat.rms_px <= rms_cv + 1e-9                              # joint refinement
     pair = report["pairs"][0]
     # X-junction corners; 3 of right05.jpg's are refused (there the printed black squares do
     # not touch) and keep cornerSubPix's position
     assert all(c["xfit_share"] >= 0.99 for c in report["cameras"])
-    assert pair["rms_fixed_px"] == pytest.approx(rms_cv, abs=1e-6)  # same maths
-    assert report["rms_px"] <= rms_cv + 1e-9                         # joint refinement
     assert pair["rms_fixed_px"] < 0.45                               # reference ~0.45 px
+    # the default models the board's warp: smaller residuals, in the fit and held out
+    # (measured: rig 0.171 -> 0.160 px; hold-out 0.160 -> 0.150 px left, 0.162 -> 0.150
+    # right), a warp of a few tenths of a mm at most, well determined
+    assert report["rms_px"] < 0.97 * flat.rms_px
+    for c, f in zip(report["cameras"], flat.cameras):
+        assert c["holdout_rms_px"] < f.holdout_rms_px, (c["name"], c["holdout_rms_px"])
+    w = report["board_warp"]
+    assert abs(w["depth_mm"]) < 0.5 and w["depth_std_mm"] < 0.05
+    assert report["board_scale"]["median_board_distance_mm"] == pytest.approx(310, abs=30)
     assert abs(rig.baseline_mm("left", "right") - 83.6) < 0.5
     assert abs(float(np.linalg.norm(T)) - 83.6) < 0.5
+    assert rig.line_times_us == {"left": 62.5, "right": 61.0}  # --line-time-us
     # left intrinsics vs OpenCV's left_intrinsics.yml (f 535.9, cx 342.3, cy 235.6). Our
     # cornerSubPix window adapts to the corner spacing (OpenCV's sample: fixed 11 px), which
     # halves the RMS and moves f by ~0.5 %; within 1 % of f and 2 px of the centre.
@@ -240,7 +222,9 @@ def test_real_stereo_fixed_window_reproduces_opencv_reference():
     _need(STEREO)
     dets = [detect_board(cv2.imread(str(f), cv2.IMREAD_GRAYSCALE), SPEC, subpix_half_px=11,
                          refine="opencv") for f in sorted(STEREO.glob("left*.jpg"))]
-    _, rep = calibrate_rig({"left": dets}, options=FAST)
+    # OpenCV's own pipeline: a flat board
+    _, rep = calibrate_rig({"left": dets},
+                           options=CalibrationOptions(holdout_folds=0, estimate_warp=False))
     c = rep.camera("left")
     assert c.rms_px == pytest.approx(0.408, abs=0.005)  # SOURCE.txt's reference check
     assert c.K[0][0] == pytest.approx(536.07, abs=0.3)
@@ -332,8 +316,42 @@ def test_phantom_acceptance_half_scale(tmp_path):
                                              "--calib-views", "10"), pp_sigmas=3.0)
 
 
-# The full-scale acceptance (1920x1080, 20 views) runs in tests/test_markers_acceptance.py,
-# together with tracking on the calibrated rig.
+def test_realistic_phantom_half_scale_warp_is_estimated(tmp_path):
+    """The realistic preset (MJPEG, Bayer, tone curve, defocus, auto-exposure; the board
+    bent 0.5 mm and printed 0.1 % large) at half scale, 10 views, seed 78 (not used for
+    tuning), calibrated with the measured print: the warp is estimated within its sigma,
+    and the focal length is freed of the bias that the flat-board calibration keeps.
+    The preset's cockle (``board_waviness_mm``), which no board model absorbs and which
+    moves the bowl's estimate by its own low-order part, is left out here (its effect:
+    benchmarks/bench_conditions.py)."""
+    if not _has_command("phantom"):
+        pytest.skip("`opticnav phantom` is not written yet")
+    out = tmp_path / "ph"
+    assert main(["phantom", "markers", str(out), "--seed", "78", "--conditions", "realistic",
+                 "--frames", "1", "--calib-views", "10", "--render-scale", "0.5",
+                 "--board-waviness-mm", "0", "--workers", "2"]) == 0
+    board = json.loads((out / "gt" / "board_true.json").read_text())
+    true = load_rig(out / "gt" / "rig_true.yaml")
+    results = {}
+    for extra in ([], ["--no-board-warp"]):
+        rig_path = tmp_path / ("flat" if extra else "warp") / "rig.yaml"
+        assert main(["calibrate", "--board", f"chessboard:9x6:{board['printed_square_mm']}",
+                     str(out / "calib"), "--out", str(rig_path), "--quiet", *extra]) == 0
+        rep = json.loads(rig_path.with_name("calibration_report.json").read_text())
+        est = load_rig(rig_path)
+        focal = max(abs(est[c].focal_px / true[c].focal_px - 1) for c in true.names)
+        results["flat" if extra else "warp"] = (rep, focal)
+    rep, focal = results["warp"]
+    w = rep["board_warp"]
+    assert abs(w["depth_mm"] - board["warp_mm"]) < 3 * w["depth_std_mm"] + 0.02, w
+    assert focal < 0.001                          # measured 0.06 % on seed 77
+    assert results["flat"][1] > 3 * focal         # the flat board's bias (0.7 % on seed 7)
+    assert results["flat"][0]["board_warp"] is None
+
+
+# The full-scale acceptance (1920x1080, 20 views) runs in tests/markers/test_acceptance.py,
+# together with tracking on the calibrated rig; the conditions (ideal, warped board with a
+# rolling shutter, realistic) in benchmarks/bench_calibration.py.
 
 
 # -- bad input: InputError -> exit 2, naming the camera / file / field ----------------------
@@ -393,6 +411,35 @@ def test_cli_too_few_views(tmp_path, capsys):
                     f"left={STEREO}/left0[12].jpg", "--out", str(tmp_path / "o.yaml")], capsys)
     assert rc == 2 and "camera 'left': only 2 usable views, at least 3 needed" in err
     assert "found in 2 of 2 images" in err
+
+
+def test_cli_strict_blur_fails_naming_the_views(tmp_path, capsys):
+    _need(STEREO)
+    args = ["--board", "chessboard:9x6:25", "--camera", f"left={STEREO}/left0[123].jpg",
+            "--out", str(tmp_path / "o.yaml"), "--quiet", "--holdout-folds", "0"]
+    # the sharp real views (edges over 6-8 % of a square) are blurred at a 5 % limit: named,
+    # kept unless --strict-blur
+    assert main(["calibrate", *args, "--max-edge-width-frac", "0.05"]) == 0
+    report = json.loads((tmp_path / "calibration_report.json").read_text())
+    assert report["cameras"][0]["blurred_kept"] == [0, 1, 2]
+    assert any("are blurred" in w for w in report["warnings"])
+    (tmp_path / "o.yaml").unlink()
+    rc, err = _cli([*args, "--max-edge-width-frac", "0.05", "--strict-blur"], capsys)
+    assert rc == 2 and "3 as blurred (views 0, 1, 2)" in err
+    assert not (tmp_path / "o.yaml").exists()
+
+
+def test_cli_line_time_us_is_checked(tmp_path, capsys):
+    _need(STEREO)
+    base = ["--board", "chessboard:9x6:25", "--camera", f"left={STEREO}/left0[12].jpg",
+            "--out", str(tmp_path / "o.yaml")]
+    rc, err = _cli([*base, "--line-time-us", "right=9"], capsys)
+    assert rc == 2 and "--line-time-us" in err and "no camera named 'right'" in err
+    rc, err = _cli([*base, "--line-time-us", "left=-3"], capsys)
+    assert rc == 2 and "microseconds >= 0" in err
+    rc, err = _cli([*base, "--line-time-us", "9", "--line-time-us", "10"], capsys)
+    assert rc == 2 and "NAME=US" in err
+    assert not (tmp_path / "o.yaml").exists()
 
 
 def test_cli_needs_a_board_and_one_input(tmp_path, capsys):

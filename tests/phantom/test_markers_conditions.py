@@ -35,6 +35,7 @@ def test_presets():
     r = markers_options("realistic", n_frames=5)
     assert r.conditions == "realistic" and r.n_frames == 5 and not r.webcam.is_ideal
     assert r.board_warp_mm > 0 and r.board_print_scale != 1 and r.line_time_us > 0
+    assert r.board_waviness_mm > 0  # the cockle that sets the calibration RMS
     with pytest.raises(ValueError, match="conditions"):
         conditions_preset("surgery")
     o = options_with_overrides("realistic", jpeg_quality=0, bayer="none", focus_mm=0,
@@ -81,8 +82,8 @@ def test_realistic_writes_its_parameters_and_the_exposure_schedule(realistic):
         np.testing.assert_allclose([float(r["exposure_ms"]) for r in mine], e, rtol=1e-12)
     left = [r for r in rows if r["camera"] == "left"]
     poses = _rows(gt / "poses.csv")
-    for i, (p, r) in enumerate(zip(poses, left)):  # t_s: the left camera's middle row
-        expected = i / o.fps + (h - 1) / 2 * o.line_s + float(r["exposure_ms"]) / 2e3
+    for i, (p, r) in enumerate(zip(poses, left)):  # t_s: the left camera's row 0 (the
+        expected = i / o.fps + float(r["exposure_ms"]) / 2e3  # frame's time, capture-format)
         assert float(p["t_s"]) == pytest.approx(expected, abs=1e-12)
 
 

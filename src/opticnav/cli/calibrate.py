@@ -13,12 +13,24 @@ Board specs: chessboard:COLSxROWS:SQUARE_MM (inner corners), or
 charuco:COLSxROWS:SQUARE_MM:MARKER_MM:DICT[:legacy] (squares, e.g.
 charuco:5x7:40:20:DICT_6X6_250).
 
+--line-time-us writes each camera's rolling-shutter row time to the rig
+(line_time_us, shared/capture-format.md); the tracker then gives every pose at its
+frame's time (row 0's exposure).
+
 Writes rig.yaml (world = first camera) and calibration_report.json beside it
 (or --report PATH); --sksurgery DIR also writes SciKit-Surgery's text files
-(stereo rigs). Blur (board edge width, px) and near-duplicate views are
-rejected before calibrating; see opticnav.calib.calibration for the measures.
+(stereo rigs). Blurred views (board edge width over square size, relative to the
+camera's other views) and near-duplicate views are rejected before calibrating; a
+whole set is never rejected unless --strict-blur (warnings name the views); see
+opticnav.calib.blur and opticnav.calib.calibration for the measures.
 Chessboard corners are refined by a fit of the blurred X-junction model
 (opticnav.calib.xcorner; --corner-refine opencv keeps cornerSubPix's).
+
+The board's out-of-plane warp (a paraboloid with two parameters, opticnav.calib.warp)
+is estimated with the calibration and reported (--no-board-warp takes it as flat).
+The board's scale is not observable: an error s of the square size scales every length
+the rig measures (depth error s x z: 0.1 % is 0.6 mm at 600 mm). Measure the printed
+squares and give the measured size in --board.
 """
 
 from __future__ import annotations
@@ -52,8 +64,15 @@ def add_arguments(p) -> None:
     p.add_argument("--corner-refine", choices=CORNER_REFINEMENTS, default="xfit",
                    help="chessboard corners: xfit (fit of the blurred X-junction model, "
                         "default) or opencv (the detector's own sub-pixel corners)")
-    p.add_argument("--max-edge-width-px", type=float, default=4.0,
-                   help="reject views whose board edge width exceeds this (blur; default 4)")
+    p.add_argument("--blur-ratio", type=float, default=1.6, metavar="K",
+                   help="reject a view whose edge width over square size exceeds K x the "
+                        "camera's median (default 1.6)")
+    p.add_argument("--max-edge-width-frac", type=float, default=0.25, metavar="FRACTION",
+                   help="name views whose edges rise over more than this share of a square "
+                        "as blurred (default 0.25); kept unless --strict-blur")
+    p.add_argument("--strict-blur", action="store_true",
+                   help="also reject the views above --max-edge-width-frac, and fail if too "
+                        "few views remain")
     p.add_argument("--no-blur-check", action="store_true", help="keep blurred views")
     p.add_argument("--duplicate-shift", type=float, default=0.01, metavar="FRACTION",
                    help="near-duplicate if the median corner shift is below this fraction of "
@@ -64,6 +83,16 @@ def add_arguments(p) -> None:
     p.add_argument("--no-joint-refinement", action="store_true",
                    help="keep the mono intrinsics fixed when fitting the extrinsics")
     p.add_argument("--fix-k3", action="store_true", help="fix k3 = 0")
+    p.add_argument("--no-board-warp", action="store_true",
+                   help="take the board as flat (default: estimate its warp, a paraboloid "
+                        "with two parameters, with the calibration)")
+    p.add_argument("--board-scale-uncertainty", type=float, default=0.001, metavar="FRACTION",
+                   help="relative uncertainty of the board's square size, for the report's "
+                        "depth error (default 0.001: an unmeasured print; measure it)")
+    p.add_argument("--line-time-us", action="append", default=[], metavar="[NAME=]US",
+                   help="rolling-shutter row time written to the rig: US for every camera, "
+                        "or NAME=US per camera (repeat); measured, or the sensor's data "
+                        "sheet (readout time / rows)")
     p.add_argument("--quiet", action="store_true", help="print no tables")
 
 
@@ -95,6 +124,35 @@ def parse_camera_args(items: list[str]) -> dict[str, list[Path]]:
     return out
 
 
+def parse_line_times(items: list[str]) -> float | dict[str, float] | None:
+    """``--line-time-us`` items: one bare number (every camera) or NAME=US items."""
+    if not items:
+        return None
+
+    def number(text, item):
+        try:
+            v = float(text)
+        except ValueError:
+            v = float("nan")
+        if not (v >= 0 and v < float("inf")):
+            raise InputError(f"expected a number of microseconds >= 0, got {item!r}",
+                             field="--line-time-us")
+        return v
+
+    if len(items) == 1 and "=" not in items[0]:
+        return number(items[0], items[0])
+    out: dict[str, float] = {}
+    for it in items:
+        name, sep, value = it.partition("=")
+        if not sep or not NAME_RE.match(name):
+            raise InputError(f"expected NAME=US (one per camera) or a single US, got {it!r}",
+                             field="--line-time-us")
+        if name in out:
+            raise InputError(f"camera {name!r} given twice", field="--line-time-us")
+        out[name] = number(value, it)
+    return out
+
+
 # -- run ------------------------------------------------------------------------
 
 def run(args) -> int:
@@ -114,17 +172,20 @@ def run(args) -> int:
                          field="--board")
     try:
         options = CalibrationOptions(
-            max_edge_width_px=None if args.no_blur_check else args.max_edge_width_px,
+            blur_relative_factor=None if args.no_blur_check else args.blur_ratio,
+            max_edge_width_frac=None if args.no_blur_check else args.max_edge_width_frac,
+            strict_blur=args.strict_blur and not args.no_blur_check,
             duplicate_shift_frac=args.duplicate_shift or None, min_views=args.min_views,
             holdout_folds=args.holdout_folds, joint_refinement=not args.no_joint_refinement,
-            fix_k3=args.fix_k3)
+            fix_k3=args.fix_k3, estimate_warp=not args.no_board_warp,
+            board_scale_uncertainty=args.board_scale_uncertainty)
     except ValueError as e:
         raise InputError(str(e), field="options") from None
     result = run_calibration(
         spec, args.out, recording=Path(args.calib_dir) if args.calib_dir else None,
         images=parse_camera_args(args.camera) if args.camera else None, options=options,
         method=args.detector, refine=args.corner_refine, report_path=args.report,
-        sksurgery_dir=args.sksurgery)
+        sksurgery_dir=args.sksurgery, line_times_us=parse_line_times(args.line_time_us))
     if not args.quiet:
         print_report(result.report)
         print(f"wrote {result.rig_path} and {result.report_path}")
