@@ -1,15 +1,25 @@
-"""Run opticnav end to end on freshly rendered phantoms and print the results.
+"""Run opticnav end to end on freshly rendered phantoms, ideal and realistic, and compare.
 
-  opticnav demo [--out DIR] [--seed N] [--quick]
+  opticnav demo [--out DIR] [--seed N] [--quick] [--conditions ideal,realistic]
+
+For each image condition (the phantoms' ``--conditions`` presets):
 
 1. skin: renders a 4-camera 2592x1920 skin phantom (moles, pigment spots, adhesive
-   markers), runs the markerless pipeline (MSER and SURF), localizes the skin
-   markers, compares them with the ground truth and writes the HTML report;
-2. markers: renders a stereo-webcam phantom (ArUco marker on the XY-platform
-   square, checkerboard views), calibrates the rig from the checkerboard views,
-   tracks the marker with that calibration and evaluates against the truth.
+   markers; realistic: wet skin with highlights under surgical lamps, hair, iodine and
+   blood, the drape edge, lamps changing), runs the markerless pipeline (MSER and
+   SURF), localizes the skin markers, compares them with the ground truth and writes
+   the HTML report;
+2. markers: renders a stereo-webcam phantom (ArUco marker on the XY-platform square,
+   checkerboard views; realistic: 1080p webcams with MJPEG, Bayer, auto-exposure,
+   defocus, rolling shutter, and the board as printed, bent and off in scale),
+   calibrates the rig from the checkerboard views, tracks the marker with that
+   calibration and evaluates against the truth.
 
-Everything goes to DIR (default ``demo_out``), which is replaced.
+The ideal run goes to DIR (default ``demo_out``: skin_phantom/, skin_results/,
+markers_phantom/, markers_results/), the realistic run to DIR/realistic/ (the same
+folders). DIR/comparison.md and comparison.json put the figures of the conditions side
+by side (calibration RMS, marker RMSE, skin per-mole RMS, precision and recall,
+fiducials mean), which are also printed at the end. DIR is replaced.
 """
 
 from __future__ import annotations
@@ -25,6 +35,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--seed", type=int, default=2026, help="phantom seed")
     p.add_argument("--quick", action="store_true",
                    help="smaller images and fewer frames (for a smoke run)")
+    p.add_argument("--conditions", default="ideal,realistic", metavar="NAME,...",
+                   help="image conditions to run: ideal,realistic (default both)")
 
 
 def _step(con, title: str, argv: list[str]) -> float:
@@ -42,52 +54,94 @@ def _step(con, title: str, argv: list[str]) -> float:
     return dt
 
 
-def run(args) -> int:
-    from rich.console import Console
+def _conditions(text: str) -> tuple[str, ...]:
+    """The conditions named in ``text``: presets of both phantoms, in their order."""
+    from opticnav.errors import InputError
+    from opticnav.phantom.markers import CONDITIONS as MARKERS
+    from opticnav.phantom.skin_conditions import PRESETS as SKIN
 
-    con = Console()
-    out: Path = args.out
-    if out.exists():
-        shutil.rmtree(out)
-    out.mkdir(parents=True)
+    valid = tuple(c for c in MARKERS if c in SKIN)
+    names = tuple(x.strip().lower() for x in text.split(",") if x.strip())
+    bad = [n for n in names if n not in valid]
+    if not names or bad or len(set(names)) != len(names):
+        raise InputError(f"expected names from {', '.join(valid)} (no duplicates), "
+                         f"got {text!r}", field="--conditions")
+    return tuple(c for c in valid if c in names)
+
+
+def _run_condition(con, root: Path, cond: str, args, times: dict) -> None:
     s = str(args.seed)
-    skin, mk = out / "skin_phantom", out / "markers_phantom"
-    skin_res, mk_res = out / "skin_results", out / "markers_results"
+    skin, mk = root / "skin_phantom", root / "markers_phantom"
+    skin_res, mk_res = root / "skin_results", root / "markers_results"
     quick_skin = ["--set", "image_scale=0.5"] if args.quick else []
     # the XY platform's whole square with its diagonals (683 mm at 20 mm/s), sampled at 1 fps
     # so that frames fall on the four corners (the homography of the thesis needs them)
     quick_mk = ["--fps", "1", "--frames", "36",
                 "--calib-views", "12" if args.quick else "20"]
-    times = {}
-    times["skin phantom"] = _step(con, "render the skin phantom",
-                                  ["phantom", "skin", str(skin), "--seed", s, "--set", "workers=2",
-                                   *quick_skin])
-    times["skin pipeline"] = _step(con, "markerless skin features (MSER + SURF)",
-                                   ["skin", str(skin / "capture"), "--out", str(skin_res),
-                                    "--jobs", "2"])
-    times["fiducials"] = _step(con, "optical skin markers",
-                               ["fiducials", str(skin / "capture"), "--out", str(skin_res)])
-    times["compare"] = _step(con, "skin markers against ground truth (Table 4)",
-                             ["compare", str(skin_res / "fiducials.csv"),
-                              str(skin / "gt" / "fiducials.csv")])
-    times["report"] = _step(con, "HTML report",
-                            ["report", str(skin_res), "--gt", str(skin / "gt"),
-                             "--capture", str(skin / "capture")])
-    times["markers phantom"] = _step(con, "render the stereo webcam phantom",
-                                     ["phantom", "markers", str(mk), "--seed", s,
-                                      "--trajectory", "square", "--workers", "2", *quick_mk])
-    times["calibrate"] = _step(con, "stereo calibration from the checkerboard views",
-                               ["calibrate", "--board", "chessboard:9x6:25", str(mk / "calib"),
-                                "--out", str(mk_res / "rig.yaml")])
-    times["track"] = _step(con, "ArUco tracking with opticnav's calibration",
-                           ["markers", str(mk / "capture"), "--rig", str(mk_res / "rig.yaml"),
-                            "--dictionary", "DICT_4X4_50", "--marker-length-mm", "30",
-                            "--out", str(mk_res)])
-    times["evaluate"] = _step(con, "tracking against ground truth",
-                              ["evaluate", str(mk_res / "poses.csv"), str(mk / "gt" / "poses.csv"),
-                               "--xy-platform", "--out", str(mk_res)])
+    skin_cond = ["--conditions", cond] if cond != "ideal" else []
+    mk_cond = ["--conditions", cond] if cond != "ideal" else []
+
+    def step(key, title, argv):
+        times[f"{cond}: {key}"] = _step(con, f"{cond}: {title}", argv)
+
+    step("skin phantom", "render the skin phantom",
+         ["phantom", "skin", str(skin), "--seed", s, "--set", "workers=2", *skin_cond,
+          *quick_skin])
+    step("skin pipeline", "markerless skin features (MSER + SURF)",
+         ["skin", str(skin / "capture"), "--out", str(skin_res), "--jobs", "2"])
+    step("fiducials", "optical skin markers",
+         ["fiducials", str(skin / "capture"), "--out", str(skin_res)])
+    step("compare", "skin markers against ground truth (Table 4)",
+         ["compare", str(skin_res / "fiducials.csv"), str(skin / "gt" / "fiducials.csv"),
+          "--out", str(skin_res)])
+    step("report", "HTML report",
+         ["report", str(skin_res), "--gt", str(skin / "gt"), "--capture", str(skin / "capture")])
+    step("markers phantom", "render the stereo webcam phantom",
+         ["phantom", "markers", str(mk), "--seed", s, "--trajectory", "square",
+          "--workers", "2", *mk_cond, *quick_mk])
+    step("calibrate", "stereo calibration from the checkerboard views",
+         ["calibrate", "--board", "chessboard:9x6:25", str(mk / "calib"),
+          "--out", str(mk_res / "rig.yaml")])
+    step("track", "ArUco tracking with opticnav's calibration",
+         ["markers", str(mk / "capture"), "--rig", str(mk_res / "rig.yaml"),
+          "--dictionary", "DICT_4X4_50", "--marker-length-mm", "30", "--out", str(mk_res)])
+    step("evaluate", "tracking against ground truth",
+         ["evaluate", str(mk_res / "poses.csv"), str(mk / "gt" / "poses.csv"),
+          "--xy-platform", "--out", str(mk_res)])
+
+
+def run(args) -> int:
+    from rich.console import Console
+    from rich.table import Table
+
+    from opticnav.evaluation.demo_summary import write_comparison
+
+    con = Console()
+    conds = _conditions(args.conditions)
+    out: Path = args.out
+    if out.exists():
+        shutil.rmtree(out)
+    out.mkdir(parents=True)
+    # ideal at the top of DIR (the layout of earlier demos), other conditions in DIR/<name>
+    roots = {c: out if c == "ideal" else out / c for c in conds}
+    times: dict[str, float] = {}
+    for c in conds:
+        _run_condition(con, roots[c], c, args, times)
+    t0 = time.perf_counter()
+    result = write_comparison(out, roots)
+    times["comparison"] = time.perf_counter() - t0
     con.rule("[bold]done")
     for k, v in times.items():
-        con.print(f"{k:>18}: {v:7.1f} s")
-    con.print(f"report: {skin_res / 'report.html'}")
+        con.print(f"{k:>30}: {v:7.1f} s")
+    con.print(f"{'total':>30}: {sum(times.values()):7.1f} s")
+    table = Table(title="ideal vs realistic image conditions")
+    for i, col in enumerate(result["columns"]):
+        table.add_column(col, justify="left" if i in (0, len(result["columns"]) - 1)
+                         else "right")
+    for row in result["rows"]:
+        table.add_row(*row)
+    con.print(table)
+    for c in conds:
+        con.print(f"report ({c}): {roots[c] / 'skin_results' / 'report.html'}")
+    con.print(f"comparison: {out / 'comparison.md'}")
     return 0

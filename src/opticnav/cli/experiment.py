@@ -1,16 +1,23 @@
 """Re-run a thesis' evaluation on opticnav's phantoms and tabulate it beside the thesis.
 
-  opticnav experiment markers OUT [--quick] [--seed N] [--jobs 2 | --scheduler ADDRESS]
+  opticnav experiment markers OUT [--quick] [--seed N] [--conditions ideal,realistic]
+      [--jobs 2 | --scheduler ADDRESS]
 
 markers: the stereo-webcam ArUco thesis (two 1080p webcams 123 mm apart, OpenCV
 ArUco, RGB/HSV/HLS inRange masks, XY platform square, robot arm circle). Sweeps
 marker size x distance (grey card, XY platform) and colour space x marker size
 (colour card, square and circle) x corner refinement (OpenCV subpix as the
 thesis, opticnav's edge fit) x rig (true, calibrated by opticnav from the
-phantom's chessboard views); renders are reused when OUT already holds them.
+phantom's chessboard views); every cell under each image condition (--conditions:
+the markers phantom's presets, ideal and realistic by default; realistic = 1080p
+webcams: MJPEG, Bayer, auto-exposure, defocus, rolling shutter, and a chessboard
+printed bent and off in scale, calibrated as printed); renders are reused when OUT
+already holds them with the same settings.
 
 Writes OUT/tables.md, tables.json, tables.csv (the thesis' Tables 5.1-5.5, opticnav
-beside the thesis' published figures, 'n/a' where the thesis gives none),
+beside the thesis' published figures, 'n/a' where the thesis gives none; a
+'conditions' column puts each realistic row next to its ideal one; the 'conditions'
+table: the calibration and the reference cell per condition),
 OUT/plots/*.png, OUT/records.json, and the renders and tracks of every cell.
 --quick: one size and distance, few frames (about 2 minutes on 2 cores). The full
 run takes about 15-30 minutes on 2 cores. The tasks run on Dask (as `opticnav batch`):
@@ -59,6 +66,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     m.add_argument("--distances", metavar="MM,...",
                    help="distances, mm, in [500, 700] (default 500,600,700)")
     m.add_argument("--trajectories", metavar="NAME,...", help="square,circle (default both)")
+    m.add_argument("--conditions", metavar="NAME,...",
+                   help="image conditions of the phantom: ideal,realistic (default both)")
     m.add_argument("--colour-spaces", metavar="NAME,...",
                    help="rgb,hsv,hls (default all; 'none': no colour renders)")
     m.add_argument("--refinements", metavar="NAME,...", help="subpix,edge (default both)")
@@ -89,6 +98,8 @@ def options_from_args(args):
         fields["distances_mm"] = _numbers(args.distances, "distances")
     if args.trajectories is not None:
         fields["trajectories"] = _names(args.trajectories)
+    if args.conditions is not None:
+        fields["conditions"] = _names(args.conditions)
     if args.colour_spaces is not None:
         sp = _names(args.colour_spaces)
         fields["colour_spaces"] = () if sp == ("none",) else sp

@@ -18,6 +18,19 @@ chessboard recording rendered by the same phantom seed. The renders are
   card's brightness) for every trajectory and marker size at the reference
   distance (Tables 5.1-5.3, 5.5).
 
+**Image conditions** (``conditions``, default ``ideal`` and ``realistic``: the markers
+phantom's presets, ``opticnav.phantom.markers_conditions``). Every render, the
+calibration recording included, is made under each condition, with the same seed (the
+same rig, paths and cards): ``realistic`` films them as a 1080p webcam pair does (MJPEG,
+Bayer and demosaicing, auto-exposure and gain, fixed-focus defocus, a 10 ms
+rolling-shutter readout) and prints the chessboard bent and off in scale, and the rig is
+calibrated per condition from its own recording (board.json keeps the nominal board, as
+a user's would). The sweep's exposure (``motion_blur_mm``) holds under both. Every table
+has a ``conditions`` column, each realistic row next to its ideal one, and the
+``conditions`` table puts the calibration (RMS, focal, principal point and baseline
+errors) and the reference cell's tracking (RMSE with and without alignment, rotation
+median) of the conditions side by side; the plots have a row of panels per condition.
+
 **Sampling.** Frames sample one whole loop of the path. The square (A B C D A C D B
 A, 100 mm side) is sampled every ``side / square_samples_per_side`` mm, so the four
 corners A, B, C, D are frames (the thesis' homography uses them); the circle in
@@ -44,8 +57,10 @@ those frames have zero error by construction (as in the thesis' method).
 
 Outputs (atomic): ``OUT/tables.md``, ``tables.json``, ``tables.csv`` (one row per
 table cell), ``OUT/plots/*.png``, ``OUT/records.json`` (every variant's
-evaluation), per render ``OUT/renders/<key>/`` (capture, gt, ``done.json``) and per
-variant ``OUT/tracks/<key>/<rig>-<refine>-<space>/{poses.csv,evaluation.json}``,
-``OUT/calibration/{rig.yaml,calibration_report.json}``. Renders and the calibration
-are reused when ``done.json`` says they were made with the same settings.
+evaluation, with its ``conditions``), per render ``OUT/renders/<conditions>/<key>/``
+(capture, gt, ``done.json``; the calibration recording is ``<conditions>/calib``) and
+per variant ``OUT/tracks/<conditions>/<key>/<rig>-<refine>-<space>/{poses.csv,
+evaluation.json}``, ``OUT/calibration/<conditions>/{rig.yaml,calibration_report.json}``.
+Renders and the calibrations are reused when ``done.json`` says they were made with the
+same settings (the conditions and every parameter of their preset included).
 """

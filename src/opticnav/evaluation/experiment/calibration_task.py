@@ -5,6 +5,8 @@ from __future__ import annotations
 import time
 from pathlib import Path
 
+import numpy as np
+
 from opticnav.errors import InputError
 from opticnav.evaluation.experiment.cache import done_file, read_done
 from opticnav.io.atomic import write_json
@@ -48,19 +50,30 @@ def _calibration_digest(report: dict) -> dict:
     return out
 
 
-def calibration_summary(state: dict, out: Path) -> dict:
+def calibration_dir(out: Path, conditions: str) -> Path:
+    """Where the calibration of the ``conditions`` recording goes (rig.yaml, done.json)."""
+    return Path(out) / "calibration" / conditions
+
+
+def calibration_summary(state: dict, out: Path, conditions: str) -> dict:
+    """The calibration of one condition against its true rig (plain data)."""
+    from opticnav.evaluation.experiment.spec import calib_key
+
     if not state:
         return {"calibrated": False}
     s = {"calibrated": state.get("rc") == 0, "stderr": state.get("stderr", "")}
     if state.get("rc") == 0:
         from opticnav.geometry.rig import load_rig
 
-        true = load_rig(out / "renders" / "calib" / "gt" / "rig_true.yaml")
-        est = load_rig(out / "calibration" / "rig.yaml")
+        true = load_rig(Path(out) / "renders" / calib_key(conditions) / "gt" / "rig_true.yaml")
+        est = load_rig(calibration_dir(out, conditions) / "rig.yaml")
         s["baseline_true_mm"] = true.baseline_mm(*true.names[:2])
         s["baseline_calibrated_mm"] = est.baseline_mm(*est.names[:2])
+        s["focal_true_px"] = {c.name: float(c.K[0, 0]) for c in true.cameras}
         s["focal_error_px"] = {c.name: float(est[c.name].K[0, 0] - c.K[0, 0])
                                for c in true.cameras}
+        s["principal_point_error_px"] = {
+            c.name: float(np.hypot(*(est[c.name].K[:2, 2] - c.K[:2, 2])))
+            for c in true.cameras}
         s["report"] = state.get("report", {})
     return s
-

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import shutil
 import time
 from pathlib import Path
@@ -20,21 +21,35 @@ from opticnav.evaluation.experiment.spec import (
 from opticnav.io.atomic import write_json
 
 
+def render_options(spec: RenderSpec, options: ExperimentOptions, calib_views: int):
+    """The render's ``MarkersPhantomOptions``: its conditions preset, the sweep's fields."""
+    from opticnav.phantom.markers_conditions import markers_options
+    from opticnav.phantom.render import SensorOptions
+
+    fields = phantom_fields(spec, options, calib_views=calib_views)
+    ss = fields.pop("background_supersample")
+    return markers_options(spec.conditions, sensor=SensorOptions(supersample=ss), workers=1,
+                           **fields)
+
+
 def render_identity(spec: RenderSpec, options: ExperimentOptions, calib_views: int) -> dict:
+    """What the render is made from: a cached render is reused only when all of it (the
+    conditions and every parameter of their preset included) is the same."""
     from opticnav.phantom.render import RENDERER_VERSION
 
-    return {"seed": options.seed, "renderer": RENDERER_VERSION,
-            "fields": phantom_fields(spec, options, calib_views=calib_views),
-            "threshold_margin": options.threshold_margin, "hue_margin": options.hue_margin,
-            "threshold_frames": options.threshold_frames,
-            "colour_spaces": list(COLOUR_SPACES) if spec.colour else []}
+    ident = {"seed": options.seed, "renderer": RENDERER_VERSION,
+             "conditions": spec.conditions,
+             "phantom": render_options(spec, options, calib_views).to_json(),
+             "threshold_margin": options.threshold_margin, "hue_margin": options.hue_margin,
+             "threshold_frames": options.threshold_frames,
+             "colour_spaces": list(COLOUR_SPACES) if spec.colour else []}
+    return json.loads(json.dumps(ident))  # as done.json reads back (tuples are lists)
 
 
 def render_task(spec: RenderSpec, options: ExperimentOptions, out_dir: str,
                  calib_views: int) -> dict:
     """Render one phantom into out_dir (reused if done.json matches); returns done.json."""
     from opticnav.phantom.markers import make_markers_phantom
-    from opticnav.phantom.render import SensorOptions
 
     d = Path(out_dir)
     ident = render_identity(spec, options, calib_views)
@@ -44,10 +59,8 @@ def render_task(spec: RenderSpec, options: ExperimentOptions, out_dir: str,
     if d.exists():
         shutil.rmtree(d)
     t0 = time.perf_counter()
-    fields = phantom_fields(spec, options, calib_views=calib_views)
-    ss = fields.pop("background_supersample")
-    p = make_markers_phantom(d, seed=options.seed, workers=1,
-                             sensor=SensorOptions(supersample=ss), **fields)
+    p = make_markers_phantom(d, seed=options.seed,
+                             options=render_options(spec, options, calib_views))
     thresholds = {}
     if spec.colour:
         samples = []

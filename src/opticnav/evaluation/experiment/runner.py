@@ -15,13 +15,18 @@ import numpy as np
 
 from opticnav.errors import InputError
 from opticnav.evaluation.engine import Engine, EngineOptions
-from opticnav.evaluation.experiment.calibration_task import calibrate_task, calibration_summary
+from opticnav.evaluation.experiment.calibration_task import (
+    calibrate_task,
+    calibration_dir,
+    calibration_summary,
+)
 from opticnav.evaluation.experiment.plots import write_plots
 from opticnav.evaluation.experiment.render_task import render_task
 from opticnav.evaluation.experiment.spec import (
     THESIS,
     ExperimentOptions,
     TrackSpec,
+    calib_key,
     calibration_spec,
     plan_renders,
     plan_tracks,
@@ -37,7 +42,7 @@ class ExperimentResult:
     options: ExperimentOptions
     records: list
     tables: dict
-    calibration: dict
+    calibration: dict  # conditions -> calibration_summary
     seconds: dict
 
 
@@ -79,8 +84,9 @@ def run_experiment(out_dir: str | Path, options: ExperimentOptions, *,
     renders = plan_renders(options)
     by_key = {r.key: r for r in renders}
     tracks = {r.key: plan_tracks(r, options) for r in renders}
-    calib = calibration_spec(options) if options.calibrate else None
-    total = len(renders) + sum(len(t) for t in tracks.values()) + (2 if calib else 0)
+    calibs = ([calibration_spec(options, c) for c in options.conditions] if options.calibrate
+              else [])
+    total = len(renders) + sum(len(t) for t in tracks.values()) + 2 * len(calibs)
     n_done = 0
 
     def event(msg):
@@ -90,11 +96,11 @@ def run_experiment(out_dir: str | Path, options: ExperimentOptions, *,
     engine = Engine(engine_options(options, scheduler))
     pending: dict[Future, tuple] = {}
     render_done: dict[str, dict] = {}
-    calib_state: dict = {}
+    calib_state: dict[str, dict] = {}  # conditions -> calibrate_task's result
     records: list[dict] = []
     waiting_tracks: list[TrackSpec] = []
     timings = {"render_s": 0.0, "track_s": 0.0, "calibrate_s": 0.0}
-    true_rig = None
+    first_rig = None
 
     def submit_render(spec, calib_views):
         d = out / "renders" / spec.key
@@ -103,8 +109,9 @@ def run_experiment(out_dir: str | Path, options: ExperimentOptions, *,
 
     def submit_track(t: TrackSpec):
         spec = by_key[t.render]
-        rig_path = (true_rig if t.rig == "true" else
-                    str(out / "calibration" / "rig.yaml"))
+        # the true rig: the render's own; calibrated: opticnav's of the render's conditions
+        rig_path = str(out / "renders" / t.render / "gt" / "rig_true.yaml" if t.rig == "true"
+                       else calibration_dir(out, spec.conditions) / "rig.yaml")
         bounds = render_done[t.render]["thresholds"].get(t.colour_space)
         f = engine.submit(track_task, t, str(out / "renders" / t.render), rig_path,
                           spec.marker_mm, spec.trajectory, bounds,
@@ -115,10 +122,11 @@ def run_experiment(out_dir: str | Path, options: ExperimentOptions, *,
         for t in list(waiting_tracks):
             if t.render not in render_done:
                 continue
-            if t.rig == "calibrated" and "rc" not in calib_state:
+            cond = by_key[t.render].conditions
+            if t.rig == "calibrated" and "rc" not in calib_state.get(cond, {}):
                 continue
             waiting_tracks.remove(t)
-            if t.rig == "calibrated" and calib_state["rc"] != 0:
+            if t.rig == "calibrated" and calib_state[cond]["rc"] != 0:
                 records.append(make_record(t, by_key[t.render], None,
                                        note="calibration failed"))
                 continue
@@ -126,7 +134,7 @@ def run_experiment(out_dir: str | Path, options: ExperimentOptions, *,
 
     try:
         engine.open()
-        if calib is not None:
+        for calib in calibs:
             submit_render(calib, options.calib_views)
         for spec in renders:
             submit_render(spec, 0)
@@ -139,25 +147,26 @@ def run_experiment(out_dir: str | Path, options: ExperimentOptions, *,
                 if kind == "render":
                     timings["render_s"] += 0.0 if result["reused"] else result["render_s"]
                     rig_file = out / "renders" / what.key / "gt" / "rig_true.yaml"
-                    if true_rig is None:
-                        true_rig = str(rig_file)
-                    _check_same_rig(rig_file, Path(true_rig))
-                    if what.key == "calib":
+                    if first_rig is None:
+                        first_rig = rig_file
+                    _check_same_rig(rig_file, first_rig)
+                    if what.key == calib_key(what.conditions):
                         ident = {"render": result["identity"], "corner_refine": "xfit"}
-                        cf = engine.submit(calibrate_task, str(out / "renders" / "calib"),
-                                           str(out / "calibration"), ident)
-                        pending[cf] = ("calibrate", None)
-                        event("rendered the calibration recording"
+                        cf = engine.submit(calibrate_task, str(out / "renders" / what.key),
+                                           str(calibration_dir(out, what.conditions)), ident)
+                        pending[cf] = ("calibrate", what.conditions)
+                        event(f"rendered the {what.conditions} calibration recording"
                               + (" (reused)" if result["reused"] else ""))
                         continue
                     render_done[what.key] = result
                     waiting_tracks.extend(tracks[what.key])
                     event(f"rendered {what.key}" + (" (reused)" if result["reused"] else ""))
                 elif kind == "calibrate":
-                    calib_state.update(result)
-                    timings["calibrate_s"] += result.get("calibrate_s", 0.0)
-                    event("calibrated the rig" if result["rc"] == 0 else
-                          f"calibration failed: {result['stderr']}")
+                    calib_state[what] = result
+                    timings["calibrate_s"] += 0.0 if result["reused"] else \
+                        result.get("calibrate_s", 0.0)
+                    event(f"calibrated the rig ({what})" if result["rc"] == 0 else
+                          f"calibration failed ({what}): {result['stderr']}")
                 else:
                     timings["track_s"] += result["track_s"]
                     records.append(make_record(what, by_key[what.render], result["evaluation"]))
@@ -167,8 +176,9 @@ def run_experiment(out_dir: str | Path, options: ExperimentOptions, *,
         engine.close()  # cancels what is left after an exception
 
     records.sort(key=lambda r: (r["render"], r["rig"], r["refine"], r["colour_space"]))
-    tables = build_tables(records, options)
-    calibration = calibration_summary(calib_state, out)
+    calibration = {c: calibration_summary(calib_state.get(c, {}), out, c)
+                   for c in options.conditions} if options.calibrate else {}
+    tables = build_tables(records, options, calibration)
     seconds = {**timings, "wall_s": time.perf_counter() - t_start}
     write_outputs(out, options, records, tables, calibration, seconds,
                   {k: v.get("thresholds", {}) for k, v in render_done.items()})

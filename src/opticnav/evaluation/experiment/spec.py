@@ -8,6 +8,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from opticnav.phantom.markers import CONDITIONS as PHANTOM_CONDITIONS
+
 REFINEMENTS = ("subpix", "edge")
 
 
@@ -21,6 +23,10 @@ RIGS = ("true", "calibrated")
 
 
 TRAJECTORIES = ("square", "circle")
+
+
+# the markers phantom's presets (phantom.markers_conditions): ideal, realistic
+CONDITIONS = PHANTOM_CONDITIONS
 
 
 NA = "n/a"
@@ -47,6 +53,7 @@ class ExperimentOptions:
     """Settings of the sweep (validated on construction; ValueError naming the field)."""
 
     seed: int = 0
+    conditions: tuple[str, ...] = CONDITIONS  # image conditions: every cell under each
     marker_sizes_mm: tuple[float, ...] = (15.0, 20.0, 30.0, 40.0)
     distances_mm: tuple[float, ...] = (500.0, 600.0, 700.0)
     trajectories: tuple[str, ...] = TRAJECTORIES
@@ -117,6 +124,7 @@ class ExperimentOptions:
         integer("seed", 0, 2**63 - 1)
         numbers("marker_sizes_mm", 15, 40)      # the phantom's marker range
         numbers("distances_mm", 500, 700)       # the thesis' working range
+        names("conditions", CONDITIONS)
         names("trajectories", TRAJECTORIES)
         names("colour_spaces", COLOUR_SPACES, allow_empty=True)
         names("refinements", REFINEMENTS)
@@ -164,9 +172,11 @@ class ExperimentOptions:
 
 @dataclass(frozen=True)
 class RenderSpec:
-    """One phantom render: what ``make_markers_phantom`` is given."""
+    """One phantom render: what ``make_markers_phantom`` is given (its ``conditions``
+    preset, then these fields over it)."""
 
-    key: str
+    key: str  # "<conditions>/<name>": also the render's folder under OUT/renders/
+    conditions: str
     colour: bool
     trajectory: str
     marker_mm: float
@@ -194,8 +204,8 @@ class TrackSpec:
         return f"{self.rig}-{self.refine}-{self.colour_space}"
 
 
-def _render_spec(options: ExperimentOptions, *, colour: bool, trajectory: str,
-                 marker_mm: float, distance_mm: float) -> RenderSpec:
+def _render_spec(options: ExperimentOptions, *, conditions: str, colour: bool,
+                 trajectory: str, marker_mm: float, distance_mm: float) -> RenderSpec:
     fps = 1.0
     if trajectory == "square":
         step = options.square_mm / options.square_samples_per_side
@@ -206,30 +216,35 @@ def _render_spec(options: ExperimentOptions, *, colour: bool, trajectory: str,
         step = 2 * math.pi * options.circle_radius_mm / n
     speed = step * fps
     exposure_ms = 1000.0 * options.motion_blur_mm / speed
-    key = (f"{'colour' if colour else 'grey'}-{trajectory}-m{fmt_mm(marker_mm)}"
+    key = (f"{conditions}/{'colour' if colour else 'grey'}-{trajectory}-m{fmt_mm(marker_mm)}"
            f"-d{fmt_mm(distance_mm)}")
-    return RenderSpec(key, colour, trajectory, float(marker_mm), float(distance_mm), n, fps,
-                      speed, exposure_ms)
+    return RenderSpec(key, conditions, colour, trajectory, float(marker_mm), float(distance_mm),
+                      n, fps, speed, exposure_ms)
 
 
 def plan_renders(options: ExperimentOptions) -> list[RenderSpec]:
-    """The renders of the sweep (see the module docstring), in a stable order."""
+    """The renders of the sweep (see the module docstring), in a stable order: the same
+    cells under every condition."""
     out = []
-    if "square" in options.trajectories:
-        for s in options.marker_sizes_mm:
-            for d in options.distances_mm:
-                out.append(_render_spec(options, colour=False, trajectory="square",
-                                        marker_mm=s, distance_mm=d))
-    if options.colour_spaces:
-        for traj in options.trajectories:
+    for cond in options.conditions:
+        def spec(cond=cond, **kw):
+            return _render_spec(options, conditions=cond, **kw)
+
+        if "square" in options.trajectories:
             for s in options.marker_sizes_mm:
-                out.append(_render_spec(options, colour=True, trajectory=traj, marker_mm=s,
-                                        distance_mm=options.reference_distance_mm))
-    if "square" not in options.trajectories:
-        # the circle alone: a grey circle at the reference cell for the grey comparisons
-        out.append(_render_spec(options, colour=False, trajectory="circle",
-                                marker_mm=options.reference_marker_mm,
-                                distance_mm=options.reference_distance_mm))
+                for d in options.distances_mm:
+                    out.append(spec(colour=False, trajectory="square", marker_mm=s,
+                                    distance_mm=d))
+        if options.colour_spaces:
+            for traj in options.trajectories:
+                for s in options.marker_sizes_mm:
+                    out.append(spec(colour=True, trajectory=traj, marker_mm=s,
+                                    distance_mm=options.reference_distance_mm))
+        if "square" not in options.trajectories:
+            # the circle alone: a grey circle at the reference cell for the grey comparisons
+            out.append(spec(colour=False, trajectory="circle",
+                            marker_mm=options.reference_marker_mm,
+                            distance_mm=options.reference_distance_mm))
     return out
 
 
@@ -241,7 +256,10 @@ def plan_tracks(render: RenderSpec, options: ExperimentOptions) -> list[TrackSpe
 
 def phantom_fields(spec: RenderSpec, options: ExperimentOptions, *, calib_views: int = 0,
                    ) -> dict:
-    """Keyword fields of ``MarkersPhantomOptions`` for a render (JSON-able)."""
+    """Keyword fields of ``MarkersPhantomOptions`` for a render (JSON-able), set over the
+    render's ``conditions`` preset. The exposure is the sweep's (``motion_blur_mm`` of
+    travel) under every condition, so that conditions differ in the image only; with
+    auto-exposure it is the longest exposure, and the brightness does not depend on it."""
     return {"marker_mm": spec.marker_mm, "distance_mm": spec.distance_mm,
             "trajectory": spec.trajectory, "n_frames": spec.n_frames, "fps": spec.fps,
             "speed_mm_s": spec.speed_mm_s, "exposure_ms": spec.exposure_ms,
@@ -252,10 +270,16 @@ def phantom_fields(spec: RenderSpec, options: ExperimentOptions, *, calib_views:
             "background_supersample": options.background_supersample}
 
 
-def calibration_spec(options: ExperimentOptions) -> RenderSpec:
-    """The chessboard recording: one marker frame (unused) and ``calib_views`` views."""
-    s = _render_spec(options, colour=False, trajectory="square",
+def calibration_spec(options: ExperimentOptions, conditions: str) -> RenderSpec:
+    """The chessboard recording under ``conditions`` (the board as printed there): one
+    marker frame (unused) and ``calib_views`` views."""
+    s = _render_spec(options, conditions=conditions, colour=False, trajectory="square",
                      marker_mm=options.reference_marker_mm,
                      distance_mm=options.reference_distance_mm)
-    return dataclasses.replace(s, key="calib", n_frames=1)
+    return dataclasses.replace(s, key=calib_key(conditions), n_frames=1)
+
+
+def calib_key(conditions: str) -> str:
+    """The calibration recording's render key (its folder under OUT/renders/)."""
+    return f"{conditions}/calib"
 

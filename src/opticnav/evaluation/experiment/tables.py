@@ -21,7 +21,8 @@ from opticnav.io.atomic import write_csv, write_json, write_text
 
 
 def make_record(t: TrackSpec, spec: RenderSpec, ev: dict | None, *, note: str = "") -> dict:
-    r = {"render": spec.key, "phantom": "colour" if spec.colour else "grey",
+    r = {"render": spec.key, "conditions": spec.conditions,
+         "phantom": "colour" if spec.colour else "grey",
          "trajectory": spec.trajectory, "marker_mm": spec.marker_mm,
          "distance_mm": spec.distance_mm, "rig": t.rig, "refine": t.refine,
          "colour_space": t.colour_space,
@@ -54,6 +55,10 @@ def _stat(r: dict | None, what: str, stat: str) -> float:
     return float(r[what][stat])
 
 
+def _nan(v) -> float:
+    return float("nan") if v is None else float(v)
+
+
 def _pooled_detection(rs: Sequence[dict | None]) -> float:
     rs = [r for r in rs if r is not None and r.get("n_truth")]
     n = sum(r["n_truth"] for r in rs)
@@ -81,86 +86,101 @@ def _space_label(sp: str) -> str:
     return {"none": "none (grey)", "rgb": "RGB", "hsv": "HSV", "hls": "HLS (HSL)"}[sp]
 
 
-def build_tables(records: Sequence[dict], options: ExperimentOptions) -> dict:
-    """Tables 5.1-5.5 from the variants' records (floats; the thesis' cells or ``n/a``)."""
+def build_tables(records: Sequence[dict], options: ExperimentOptions,
+                 calibration: dict | None = None) -> dict:
+    """Tables 5.1-5.5 from the variants' records (floats; the thesis' cells or ``n/a``),
+    and the ``conditions`` table (calibration and the reference cell per condition).
+
+    Every table has a ``conditions`` column: each row of the thesis' table is given once
+    per image condition of the sweep, the conditions' rows next to each other."""
     o = options
     spaces = (NO_MASK, *o.colour_spaces)
     ref_s, ref_d = o.reference_marker_mm, o.reference_distance_mm
+    conds = o.conditions
     tables = {}
     cal = "calibrated" if "calibrated" in o.rigs else None
 
     # 5.1 detection % per colour space and marker size (colour renders, trajectories pooled)
     if o.colour_spaces:
-        cols = ["colour space", "refinement"] + [f"{fmt_mm(s)} mm (%)"
-                                                 for s in o.marker_sizes_mm] + ["thesis"]
+        cols = ["colour space", "refinement", "conditions"] + [
+            f"{fmt_mm(s)} mm (%)" for s in o.marker_sizes_mm] + ["thesis"]
         rows = []
         for sp in spaces:
             for ref in o.refinements:
-                vals = [_pooled_detection([_find(records, phantom="colour", trajectory=t,
-                                                 marker_mm=s, rig="true", refine=ref,
-                                                 colour_space=sp)
-                                           for t in o.trajectories])
-                        for s in o.marker_sizes_mm]
-                rows.append([_space_label(sp), ref, *vals, NA])
+                for c in conds:
+                    vals = [_pooled_detection([_find(records, conditions=c, phantom="colour",
+                                                     trajectory=t, marker_mm=s, rig="true",
+                                                     refine=ref, colour_space=sp)
+                                               for t in o.trajectories])
+                            for s in o.marker_sizes_mm]
+                    rows.append([_space_label(sp), ref, c, *vals, NA])
         tables["5.1"] = _table(
             "Table 5.1: detection percentage per colour space and marker size "
             f"(colour card at {fmt_mm(ref_d)} mm, {' + '.join(o.trajectories)} pooled, "
             "true rig)", cols, rows,
             "Thesis cells: no per-cell numbers known (n/a); the related paper reports RGB "
-            "as the colour space of highest detection percentage.")
+            "as the colour space of highest detection percentage.", label_columns=3)
 
     # 5.2 XY-platform homography error per colour space
     if o.colour_spaces and "square" in o.trajectories:
-        cols = ["colour space", "refinement", "detection (%)",
+        cols = ["colour space", "refinement", "conditions", "detection (%)",
                 "true rig: mean (mm)", "true rig: RMS (mm)",
                 "calibrated rig: mean (mm)", "calibrated rig: RMS (mm)", "thesis accuracy (mm)"]
         rows = []
         for sp in spaces:
             for ref in o.refinements:
-                rt = _find(records, phantom="colour", trajectory="square", marker_mm=ref_s,
-                           rig="true", refine=ref, colour_space=sp)
-                rc = _find(records, phantom="colour", trajectory="square", marker_mm=ref_s,
-                           rig="calibrated", refine=ref, colour_space=sp) if cal else None
-                thesis = (THESIS["xy_platform_accuracy_mm"] if (sp, ref) == ("rgb", "subpix")
-                          else NA)
-                rows.append([_space_label(sp), ref, _pooled_detection([rt]),
-                             _stat(rt, "homography_error_mm", "mean"),
-                             _stat(rt, "homography_error_mm", "rms"),
-                             _stat(rc, "homography_error_mm", "mean"),
-                             _stat(rc, "homography_error_mm", "rms"), thesis])
+                for c in conds:
+                    def one(rig, sp=sp, ref=ref, c=c):
+                        return _find(records, conditions=c, phantom="colour",
+                                     trajectory="square", marker_mm=ref_s, rig=rig,
+                                     refine=ref, colour_space=sp)
+                    rt = one("true")
+                    rc = one("calibrated") if cal else None
+                    thesis = (THESIS["xy_platform_accuracy_mm"]
+                              if (sp, ref) == ("rgb", "subpix") else NA)
+                    rows.append([_space_label(sp), ref, c, _pooled_detection([rt]),
+                                 _stat(rt, "homography_error_mm", "mean"),
+                                 _stat(rt, "homography_error_mm", "rms"),
+                                 _stat(rc, "homography_error_mm", "mean"),
+                                 _stat(rc, "homography_error_mm", "rms"), thesis])
         tables["5.2"] = _table(
             "Table 5.2: XY-platform homography error per colour space "
             f"({fmt_mm(ref_s)} mm colour marker at {fmt_mm(ref_d)} mm, square with diagonals)",
             cols, rows,
             "Thesis: 5.5 mm accuracy with RGB (white marker, OpenCV SUBPIX), other cells "
-            "n/a. The homography maps the four corner frames exactly (zero error there).")
+            "n/a. The homography maps the four corner frames exactly (zero error there).",
+            label_columns=3)
 
     # 5.3 RMSE after SVD alignment on the inclined circle per colour space
     if o.colour_spaces and "circle" in o.trajectories:
-        cols = ["colour space", "refinement", "detection (%)",
+        cols = ["colour space", "refinement", "conditions", "detection (%)",
                 "true rig: RMSE aligned (mm)", "calibrated rig: RMSE aligned (mm)",
                 "calibrated rig: mean error, no alignment (mm)", "thesis RMSE (mm)"]
         rows = []
         for sp in spaces:
             for ref in o.refinements:
-                rt = _find(records, phantom="colour", trajectory="circle", marker_mm=ref_s,
-                           rig="true", refine=ref, colour_space=sp)
-                rc = _find(records, phantom="colour", trajectory="circle", marker_mm=ref_s,
-                           rig="calibrated", refine=ref, colour_space=sp) if cal else None
-                thesis = (THESIS["robot_rmse_aligned_mm"] if (sp, ref) == ("rgb", "subpix")
-                          else NA)
-                rows.append([_space_label(sp), ref, _pooled_detection([rt]),
-                             _stat(rt, "aligned_error_mm", "rms"),
-                             _stat(rc, "aligned_error_mm", "rms"),
-                             _stat(rc, "error_mm", "mean"), thesis])
+                for c in conds:
+                    def one(rig, sp=sp, ref=ref, c=c):
+                        return _find(records, conditions=c, phantom="colour",
+                                     trajectory="circle", marker_mm=ref_s, rig=rig,
+                                     refine=ref, colour_space=sp)
+                    rt = one("true")
+                    rc = one("calibrated") if cal else None
+                    thesis = (THESIS["robot_rmse_aligned_mm"]
+                              if (sp, ref) == ("rgb", "subpix") else NA)
+                    rows.append([_space_label(sp), ref, c, _pooled_detection([rt]),
+                                 _stat(rt, "aligned_error_mm", "rms"),
+                                 _stat(rc, "aligned_error_mm", "rms"),
+                                 _stat(rc, "error_mm", "mean"), thesis])
         tables["5.3"] = _table(
             "Table 5.3: RMSE after SVD (Kabsch) alignment on the inclined circle per colour "
             f"space ({fmt_mm(ref_s)} mm colour marker at {fmt_mm(ref_d)} mm)", cols, rows,
-            "Thesis: 2.27 mm with RGB (white marker, robot arm), other cells n/a.")
+            "Thesis: 2.27 mm with RGB (white marker, robot arm), other cells n/a.",
+            label_columns=3)
 
     # 5.4 error per marker size x distance (grey card, XY platform)
     if "square" in o.trajectories:
-        cols = ["marker (mm)", "distance (mm)", "detection (%)"]
+        cols = ["marker (mm)", "distance (mm)", "conditions", "detection (%)"]
         for rig in o.rigs:
             for ref in o.refinements:
                 cols.append(f"{rig} rig, {ref}: mean error (mm)")
@@ -170,69 +190,118 @@ def build_tables(records: Sequence[dict], options: ExperimentOptions) -> dict:
         rows = []
         for s in o.marker_sizes_mm:
             for d in o.distances_mm:
-                rec = {(rig, ref): _find(records, phantom="grey", trajectory="square",
-                                         marker_mm=s, distance_mm=d, rig=rig, refine=ref,
-                                         colour_space=NO_MASK)
-                       for rig in o.rigs for ref in o.refinements}
-                row = [s, d, _pooled_detection([rec[("true", o.refinements[0])]])]
-                row += [_stat(rec[(rig, ref)], "error_mm", "mean")
-                        for rig in o.rigs for ref in o.refinements]
-                if cal:
-                    row += [_stat(rec[("calibrated", ref)], "homography_error_mm", "mean")
-                            for ref in o.refinements]
-                rows.append([*row, NA])
+                for c in conds:
+                    rec = {(rig, ref): _find(records, conditions=c, phantom="grey",
+                                             trajectory="square", marker_mm=s, distance_mm=d,
+                                             rig=rig, refine=ref, colour_space=NO_MASK)
+                           for rig in o.rigs for ref in o.refinements}
+                    row = [s, d, c, _pooled_detection([rec[("true", o.refinements[0])]])]
+                    row += [_stat(rec[(rig, ref)], "error_mm", "mean")
+                            for rig in o.rigs for ref in o.refinements]
+                    if cal:
+                        row += [_stat(rec[("calibrated", ref)], "homography_error_mm", "mean")
+                                for ref in o.refinements]
+                    rows.append([*row, NA])
         tables["5.4"] = _table(
             "Table 5.4: position error (no alignment) per marker size and distance "
             "(grey card, XY platform square)", cols, rows,
-            "Thesis cells: n/a (no per-cell numbers known).")
+            "Thesis cells: n/a (no per-cell numbers known).", label_columns=3)
 
     # 5.5 summary: opticnav vs thesis vs infrared
     conf = [("calibrated", "subpix"), ("calibrated", "edge"), ("true", "edge")]
     conf = [(rig, ref) for rig, ref in conf if rig in o.rigs and ref in o.refinements]
-    cols = ["quantity"] + [f"opticnav ({ref}, {rig} rig)" for rig, ref in conf] + \
+    cols = ["quantity", "conditions"] + [f"opticnav ({ref}, {rig} rig)" for rig, ref in conf] + \
         ["thesis", "infrared"]
     rows = []
 
-    def cell(rig, ref, traj, sp):
-        return _find(records, phantom="colour", trajectory=traj, marker_mm=ref_s, rig=rig,
-                     refine=ref, colour_space=sp)
+    def cell(c, rig, ref, traj, sp):
+        return _find(records, conditions=c, phantom="colour", trajectory=traj,
+                     marker_mm=ref_s, rig=rig, refine=ref, colour_space=sp)
 
     ir = THESIS["infrared_accuracy_mm"]
     if "rgb" in o.colour_spaces and "square" in o.trajectories:
-        rows.append(["XY platform accuracy, RGB: homography error mean (mm)"]
-                    + [_stat(cell(rig, ref, "square", "rgb"), "homography_error_mm", "mean")
-                       for rig, ref in conf] + [THESIS["xy_platform_accuracy_mm"], ir])
+        for c in conds:
+            rows.append(["XY platform accuracy, RGB: homography error mean (mm)", c]
+                        + [_stat(cell(c, rig, ref, "square", "rgb"), "homography_error_mm",
+                                 "mean") for rig, ref in conf]
+                        + [THESIS["xy_platform_accuracy_mm"], ir])
     if "rgb" in o.colour_spaces and "circle" in o.trajectories:
-        rows.append(["Robot circle, RGB: RMSE after SVD alignment (mm)"]
-                    + [_stat(cell(rig, ref, "circle", "rgb"), "aligned_error_mm", "rms")
-                       for rig, ref in conf] + [THESIS["robot_rmse_aligned_mm"], ir])
+        for c in conds:
+            rows.append(["Robot circle, RGB: RMSE after SVD alignment (mm)", c]
+                        + [_stat(cell(c, rig, ref, "circle", "rgb"), "aligned_error_mm", "rms")
+                           for rig, ref in conf] + [THESIS["robot_rmse_aligned_mm"], ir])
     if "hls" in o.colour_spaces:
-        rows.append(["HLS (HSL): positional mean error, no alignment, trajectories pooled (mm)"]
-                    + [_pooled_mean([cell(rig, ref, t, "hls") for t in o.trajectories],
-                                    "error_mm") for rig, ref in conf]
-                    + [THESIS["paper_hsl_mean_error_mm"], ir])
+        for c in conds:
+            rows.append(["HLS (HSL): positional mean error, no alignment, trajectories "
+                         "pooled (mm)", c]
+                        + [_pooled_mean([cell(c, rig, ref, t, "hls") for t in o.trajectories],
+                                        "error_mm") for rig, ref in conf]
+                        + [THESIS["paper_hsl_mean_error_mm"], ir])
     if o.colour_spaces:
-        best = []
-        for _rig, ref in conf:  # detection is measured with the true rig
-            det = {sp: _pooled_detection([_find(records, phantom="colour", trajectory=t,
-                                                marker_mm=s, rig="true", refine=ref,
-                                                colour_space=sp)
-                                          for t in o.trajectories for s in o.marker_sizes_mm])
-                   for sp in o.colour_spaces}
-            fin = {k: v for k, v in det.items() if np.isfinite(v)}
-            top = max(fin.values()) if fin else None
-            best.append(" = ".join(_space_label(k) for k, v in fin.items() if v == top)
-                        if fin else NA)
-        rows.append(["Colour space of highest detection percentage"] + best
-                     + [_space_label(THESIS["paper_best_detection_space"]), NA])
+        for c in conds:
+            best = []
+            for _rig, ref in conf:  # detection is measured with the true rig
+                det = {sp: _pooled_detection([_find(records, conditions=c, phantom="colour",
+                                                    trajectory=t, marker_mm=s, rig="true",
+                                                    refine=ref, colour_space=sp)
+                                              for t in o.trajectories
+                                              for s in o.marker_sizes_mm])
+                       for sp in o.colour_spaces}
+                fin = {k: v for k, v in det.items() if np.isfinite(v)}
+                top = max(fin.values()) if fin else None
+                best.append(" = ".join(_space_label(k) for k, v in fin.items() if v == top)
+                            if fin else NA)
+            rows.append(["Colour space of highest detection percentage", c] + best
+                        + [_space_label(THESIS["paper_best_detection_space"]), NA])
     tables["5.5"] = _table(
         f"Table 5.5: summary, opticnav vs thesis vs infrared ({fmt_mm(ref_s)} mm colour "
         f"marker at {fmt_mm(ref_d)} mm)", cols, rows,
         "Thesis: 5.5 mm (XY platform, RGB, white marker), 2.27 mm (robot, RMSE after SVD, "
         "RGB, white marker); related paper: HSL mean error 5.38 mm, RGB highest detection. "
         "Infrared trackers: about 0.25 mm. The phantom's card is coloured, not white.",
-        label_columns=1)
+        label_columns=2)
+
+    tables["conditions"] = _conditions_table(records, o, calibration or {})
     return tables
+
+
+def _conditions_table(records: Sequence[dict], o: ExperimentOptions, calibration: dict
+                      ) -> dict:
+    """Ideal next to realistic: the calibration and the reference cell's tracking."""
+    ref_s, ref_d = o.reference_marker_mm, o.reference_distance_mm
+    grey = "square" in o.trajectories
+    traj = "square" if grey else "circle"
+    cols = ["conditions", "rig", "refinement", "calibration RMS (px)",
+            "calibrated fx error (%)", "calibrated principal point error (px)",
+            "calibrated baseline error (mm)", "detection (%)", "RMSE, no alignment (mm)",
+            "RMSE after SVD (mm)", "rotation error median (deg)"]
+    rows = []
+    for c in o.conditions:
+        cs = calibration.get(c, {})
+        for rig in o.rigs:
+            for ref in o.refinements:
+                r = _find(records, conditions=c, phantom="grey", trajectory=traj,
+                          marker_mm=ref_s, distance_mm=ref_d, rig=rig, refine=ref,
+                          colour_space=NO_MASK)
+                if rig == "calibrated" and cs.get("calibrated"):
+                    calib = [_nan(cs["report"].get("rms_px")),
+                             100.0 * max(abs(v) / cs["focal_true_px"][k]
+                                         for k, v in cs["focal_error_px"].items()),
+                             max(cs["principal_point_error_px"].values()),
+                             cs["baseline_calibrated_mm"] - cs["baseline_true_mm"]]
+                else:
+                    calib = [float("nan")] * 4
+                rows.append([c, rig, ref, *calib, _pooled_detection([r]),
+                             _stat(r, "error_mm", "rms"), _stat(r, "aligned_error_mm", "rms"),
+                             _stat(r, "rotation_error_deg", "median")])
+    return _table(
+        f"Image conditions: calibration and tracking of the {fmt_mm(ref_s)} mm grey marker at "
+        f"{fmt_mm(ref_d)} mm ({'XY platform square' if grey else 'inclined circle'}), "
+        "ideal next to realistic", cols, rows,
+        "Calibration columns: opticnav's calibration of each condition's chessboard "
+        "recording (realistic: the board as printed, bent and off in scale, filmed through "
+        "the webcam pipeline) against the true rig; fx error = the larger of the two "
+        "cameras'. '-' on the true rig: no calibration involved.", label_columns=3)
 
 
 def _cell_text(v) -> str:
@@ -262,18 +331,25 @@ def tables_markdown(tables: dict, options: ExperimentOptions, calibration: dict,
              f"{', '.join(fmt_mm(s) for s in options.marker_sizes_mm)} mm; distances "
              f"{', '.join(fmt_mm(d) for d in options.distances_mm)} mm; trajectories "
              f"{', '.join(options.trajectories)}; colour spaces "
-             f"{', '.join(options.colour_spaces) or 'none'}; refinements "
+             f"{', '.join(options.colour_spaces) or 'none'}; image conditions "
+             f"{', '.join(options.conditions)}; refinements "
              f"{', '.join(options.refinements)}; render scale {options.render_scale:g}.",
              "'-' = not measured (no frames), 'n/a' = the thesis has no published number.", ""]
-    if calibration.get("calibrated"):
-        lines.append(f"Calibrated rig: baseline {calibration['baseline_calibrated_mm']:.2f} mm "
-                     f"(true {calibration['baseline_true_mm']:.2f} mm); fx error "
-                     + ", ".join(f"{k} {v:+.2f} px"
-                                 for k, v in calibration["focal_error_px"].items()) + ".")
-        lines.append("")
-    elif options.calibrate:
-        lines += [f"Calibration failed: {calibration.get('stderr', '')}", ""]
-    for key in sorted(tables):
+    for cond in options.conditions:
+        c = calibration.get(cond, {})
+        if c.get("calibrated"):
+            lines.append(
+                f"Calibrated rig, {cond}: RMS {_cell_text(c['report'].get('rms_px'))} px; "
+                f"baseline {c['baseline_calibrated_mm']:.2f} mm "
+                f"(true {c['baseline_true_mm']:.2f} mm); fx error "
+                + ", ".join(f"{k} {v:+.2f} px" for k, v in c["focal_error_px"].items())
+                + "; principal point error "
+                + ", ".join(f"{k} {v:.2f} px"
+                            for k, v in c["principal_point_error_px"].items()) + ".")
+            lines.append("")
+        elif options.calibrate:
+            lines += [f"Calibration failed, {cond}: {c.get('stderr', '')}", ""]
+    for key in sorted(tables, key=lambda k: (k != "conditions", k)):  # conditions first
         t = tables[key]
         lines += [f"## {t['title']}", "", "| " + " | ".join(t["columns"]) + " |",
                   "|" + "---|" * len(t["columns"])]
