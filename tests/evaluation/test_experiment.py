@@ -66,7 +66,7 @@ def _row(table, *labels):
 def test_tiny_sweep_outputs(sweep):
     out, tables = sweep
     for name in ("tables.md", "tables.csv", "records.json", "experiment.json",
-                 "calibration/rig.yaml", "plots/trajectory_square.png",
+                 "calibration/ideal/rig.yaml", "plots/trajectory_square.png",
                  "plots/error_vs_distance.png", "plots/error_vs_marker.png"):
         assert (out / name).is_file(), name
     assert sorted(p.name for p in (out / "renders").iterdir()) == ["ideal"]
@@ -109,7 +109,7 @@ def test_tables_match_evaluate_run_directly(sweep):
     # 5.5: the XY-platform line is 5.2's calibrated RGB value
     s = _row(t["5.5"], "XY platform accuracy, RGB: homography error mean (mm)", "ideal")
     assert s["opticnav (subpix, calibrated rig)"] == _row(
-        t["5.2"], "RGB", "subpix")["calibrated rig: mean (mm)"]
+        t["5.2"], "RGB", "subpix", "ideal")["calibrated rig: mean (mm)"]
     # the tracked values are real measurements: finite, and the phantom is well tracked
     assert 0 < s["opticnav (subpix, calibrated rig)"] < 5
     assert r["detection (%)"] == 100.0
