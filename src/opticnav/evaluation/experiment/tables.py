@@ -75,6 +75,32 @@ def _pooled_mean(rs: Sequence[dict | None], what: str) -> float:
     return sum(r[what]["n"] * r[what]["mean"] for r in rs if r[what]["n"]) / n
 
 
+def _true_and_calibrated(records: Sequence[dict], o: ExperimentOptions, **cell
+                         ) -> tuple[dict | None, dict | None]:
+    """The colour card's reference-size records of a cell with the true and the calibrated
+    rig (None for the calibrated one when the sweep does not calibrate)."""
+    def one(rig):
+        return _find(records, phantom="colour", marker_mm=o.reference_marker_mm, rig=rig,
+                     **cell)
+    return one("true"), (one("calibrated") if "calibrated" in o.rigs else None)
+
+
+def _colour_cell_rows(records: Sequence[dict], o: ExperimentOptions, trajectory: str,
+                      thesis: float, cells) -> list[list]:
+    """Rows (colour space, refinement, conditions, detection %, *cells(true, calibrated),
+    thesis) of the reference colour card on ``trajectory``; the thesis' value on the
+    (RGB, subpix) rows only."""
+    rows = []
+    for sp in (NO_MASK, *o.colour_spaces):
+        for ref in o.refinements:
+            for c in o.conditions:
+                rt, rc = _true_and_calibrated(records, o, conditions=c, trajectory=trajectory,
+                                              refine=ref, colour_space=sp)
+                rows.append([_space_label(sp), ref, c, _pooled_detection([rt]), *cells(rt, rc),
+                             thesis if (sp, ref) == ("rgb", "subpix") else NA])
+    return rows
+
+
 def _table(title: str, columns: list[str], rows: list[list], note: str = "", *,
            label_columns: int = 2) -> dict:
     """A table: rows of cells (float, or str), the first ``label_columns`` name the row."""
@@ -126,23 +152,11 @@ def build_tables(records: Sequence[dict], options: ExperimentOptions,
         cols = ["colour space", "refinement", "conditions", "detection (%)",
                 "true rig: mean (mm)", "true rig: RMS (mm)",
                 "calibrated rig: mean (mm)", "calibrated rig: RMS (mm)", "thesis accuracy (mm)"]
-        rows = []
-        for sp in spaces:
-            for ref in o.refinements:
-                for c in conds:
-                    def one(rig, sp=sp, ref=ref, c=c):
-                        return _find(records, conditions=c, phantom="colour",
-                                     trajectory="square", marker_mm=ref_s, rig=rig,
-                                     refine=ref, colour_space=sp)
-                    rt = one("true")
-                    rc = one("calibrated") if cal else None
-                    thesis = (THESIS["xy_platform_accuracy_mm"]
-                              if (sp, ref) == ("rgb", "subpix") else NA)
-                    rows.append([_space_label(sp), ref, c, _pooled_detection([rt]),
-                                 _stat(rt, "homography_error_mm", "mean"),
-                                 _stat(rt, "homography_error_mm", "rms"),
-                                 _stat(rc, "homography_error_mm", "mean"),
-                                 _stat(rc, "homography_error_mm", "rms"), thesis])
+        rows = _colour_cell_rows(records, o, "square", THESIS["xy_platform_accuracy_mm"],
+                                 lambda rt, rc: [_stat(rt, "homography_error_mm", "mean"),
+                                                 _stat(rt, "homography_error_mm", "rms"),
+                                                 _stat(rc, "homography_error_mm", "mean"),
+                                                 _stat(rc, "homography_error_mm", "rms")])
         tables["5.2"] = _table(
             "Table 5.2: XY-platform homography error per colour space "
             f"({fmt_mm(ref_s)} mm colour marker at {fmt_mm(ref_d)} mm, square with diagonals)",
@@ -156,22 +170,10 @@ def build_tables(records: Sequence[dict], options: ExperimentOptions,
         cols = ["colour space", "refinement", "conditions", "detection (%)",
                 "true rig: RMSE aligned (mm)", "calibrated rig: RMSE aligned (mm)",
                 "calibrated rig: mean error, no alignment (mm)", "thesis RMSE (mm)"]
-        rows = []
-        for sp in spaces:
-            for ref in o.refinements:
-                for c in conds:
-                    def one(rig, sp=sp, ref=ref, c=c):
-                        return _find(records, conditions=c, phantom="colour",
-                                     trajectory="circle", marker_mm=ref_s, rig=rig,
-                                     refine=ref, colour_space=sp)
-                    rt = one("true")
-                    rc = one("calibrated") if cal else None
-                    thesis = (THESIS["robot_rmse_aligned_mm"]
-                              if (sp, ref) == ("rgb", "subpix") else NA)
-                    rows.append([_space_label(sp), ref, c, _pooled_detection([rt]),
-                                 _stat(rt, "aligned_error_mm", "rms"),
-                                 _stat(rc, "aligned_error_mm", "rms"),
-                                 _stat(rc, "error_mm", "mean"), thesis])
+        rows = _colour_cell_rows(records, o, "circle", THESIS["robot_rmse_aligned_mm"],
+                                 lambda rt, rc: [_stat(rt, "aligned_error_mm", "rms"),
+                                                 _stat(rc, "aligned_error_mm", "rms"),
+                                                 _stat(rc, "error_mm", "mean")])
         tables["5.3"] = _table(
             "Table 5.3: RMSE after SVD (Kabsch) alignment on the inclined circle per colour "
             f"space ({fmt_mm(ref_s)} mm colour marker at {fmt_mm(ref_d)} mm)", cols, rows,
