@@ -108,7 +108,8 @@ def write_plots(out: Path, options: ExperimentOptions, records: Sequence[dict]) 
                 ax.set_xlabel("platform plane u (mm)")
                 ax.set_ylabel("platform plane v (mm)")
                 ax.set_title(f"{cond}: XY platform, {fmt_mm(ref_s)} mm {phantom} marker at "
-                             f"{fmt_mm(options.reference_distance_mm)} mm (no alignment)")
+                             f"{fmt_mm(options.reference_distance_mm)} mm (no alignment)",
+                             fontsize=9)
             else:
                 phi = np.linspace(0, 2 * np.pi, 200)
                 cen, e1, e2 = (np.asarray(traj[k]) for k in ("centre_mm", "e1", "e2"))
@@ -134,12 +135,12 @@ def write_plots(out: Path, options: ExperimentOptions, records: Sequence[dict]) 
                 ax.set_ylabel("y (mm)")
                 ax.set_zlabel("z (mm)")
                 ax.set_title(f"{cond}: robot circle, {fmt_mm(ref_s)} mm {phantom} marker at "
-                             f"{fmt_mm(options.reference_distance_mm)} mm")
+                             f"{fmt_mm(options.reference_distance_mm)} mm", fontsize=9)
             ax.legend(fontsize=7, loc="best")
             ax_err.set_xlabel("frame")
             ax_err.set_ylabel("position error (mm)")
             ax_err.set_title(f"{cond}: per-frame error, no alignment (solid), after SVD "
-                             "(dotted)")
+                             "(dotted)", fontsize=9)
             ax_err.grid(alpha=0.3)
             ax_err.legend(fontsize=7)
         fig.tight_layout()
