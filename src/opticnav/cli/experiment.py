@@ -19,10 +19,14 @@ beside the thesis' published figures, 'n/a' where the thesis gives none; a
 'conditions' column puts each realistic row next to its ideal one; the 'conditions'
 table: the calibration and the reference cell per condition),
 OUT/plots/*.png, OUT/records.json, and the renders and tracks of every cell.
---quick: one size and distance, few frames (about 2 minutes on 2 cores). The full
-run takes about 15-30 minutes on 2 cores. The tasks run on Dask (as `opticnav batch`):
---jobs N local worker processes (1: in this process), or --scheduler tcp://HOST:PORT on an
-existing cluster whose workers have opticnav and see OUT at the same absolute path.
+--quick: one size and distance, few frames (with --conditions ideal about 2 minutes on
+2 cores; the full run about 15-30 minutes). Every condition adds its own renders,
+calibration and tracks, and a realistic render takes about twice as long as an ideal
+one (the calibration recording: 1342 s against 676 s side by side, on a shared machine),
+so the default (ideal and realistic) takes about three times as long. The tasks run on
+Dask (as `opticnav batch`): --jobs N local worker processes (1: in this process), or
+--scheduler tcp://HOST:PORT on an existing cluster whose workers have opticnav and see
+OUT at the same absolute path.
 """
 
 from __future__ import annotations
@@ -54,7 +58,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     m.add_argument("out", type=Path, metavar="OUT", help="output folder (new, empty or ours)")
     m.add_argument("--quick", action="store_true",
-                   help="small sweep: 30 mm at 600 mm, few frames (< 2 min)")
+                   help="small sweep: 30 mm at 600 mm, few frames")
     m.add_argument("--seed", type=int, default=0, help="phantom seed (the rig; default 0)")
     where = m.add_mutually_exclusive_group()
     where.add_argument("--jobs", type=int, default=None,

@@ -156,7 +156,8 @@ class ExperimentOptions:
 
     @staticmethod
     def quick(**changes) -> ExperimentOptions:
-        """The smoke-test sweep: one size and distance, few frames (< 2 min on 2 cores)."""
+        """The smoke-test sweep: one size and distance, few frames (ideal alone: < 2 min on
+        2 cores; every condition of ``conditions``, both by default, adds its renders)."""
         base = {"marker_sizes_mm": (30.0,), "distances_mm": (600.0,),
                 "square_samples_per_side": 1, "circle_frames": 6, "calib_views": 10}
         base.update(changes)
