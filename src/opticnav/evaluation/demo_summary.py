@@ -2,11 +2,12 @@
 
 ``demo_figures(root)`` reads what the demo's steps wrote under ``root`` (one condition):
 ``markers_results/calibration_report.json`` (rig RMS), ``markers_results/evaluation.json``
-(the marker against its truth), ``skin_results/features.csv`` with
-``skin_phantom/gt`` (``skin_scores``) and ``skin_results/compare.json`` (the skin
-markers against their truth). ``write_comparison(out, roots)`` writes
-``comparison.json`` and ``comparison.md`` with one column per condition and the
-acceptance target of issue 12 for the realistic phantoms.
+(the marker against its truth), ``skin_results/features.csv`` with ``skin_phantom/gt``
+(``evaluation.skin_truth``, frame 0: the demo renders one) and
+``skin_results/compare.json`` (the skin markers against their truth).
+``write_comparison(out, roots)`` writes ``comparison.json`` and ``comparison.md`` with
+one column per condition and the acceptance target of issue 12 for the realistic
+phantoms.
 """
 
 from __future__ import annotations
@@ -49,7 +50,7 @@ def _float(v) -> float:
 
 def demo_figures(root: str | Path) -> dict:
     """The figures of one condition's demo outputs under ``root`` (keys of QUANTITIES)."""
-    from opticnav.evaluation.skin_scores import skin_scores
+    from opticnav.evaluation.skin_truth import inliers_of_table, score_skin
     from opticnav.skin.results_io import read_features
 
     root = Path(root)
@@ -64,11 +65,12 @@ def demo_figures(root: str | Path) -> dict:
            "marker_rmse_aligned_mm": _float(ev["aligned_error_mm"]["rms"]),
            "marker_rotation_median_deg": _float(ev["rotation_error_deg"]["median"]),
            "marker_detection_pct": 100.0 * _float(ev["detection_rate"])}
-    scores = skin_scores(read_features(skin / "features.csv"), root / "skin_phantom" / "gt")
+    table = read_features(skin / "features.csv")
     for det in ("mser", "surf"):
-        s = scores.get(det, {})
-        for k in ("per_mole_rms_mm", "precision", "recall"):
-            out[f"skin_{det}_{k}"] = _float(s.get(k))
+        s = score_skin(root / "skin_phantom", inliers_of_table(table, det, 0))
+        out[f"skin_{det}_per_mole_rms_mm"] = s.rms_mm
+        out[f"skin_{det}_precision"] = s.precision
+        out[f"skin_{det}_recall"] = s.recall
     cmp = _json(skin / "compare.json")
     total = cmp["groups"][0]["total"] if cmp["groups"] else None
     out["fiducials_mean_mm"] = (_float(total["distance_to_gt_mm"]["mean"]) if total
