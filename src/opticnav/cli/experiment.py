@@ -1,21 +1,32 @@
 """Re-run a thesis' evaluation on opticnav's phantoms and tabulate it beside the thesis.
 
-  opticnav experiment markers OUT [--quick] [--seed N] [--jobs 2 | --scheduler ADDRESS]
+  opticnav experiment markers OUT [--quick] [--seed N] [--conditions ideal,realistic]
+      [--jobs 2 | --scheduler ADDRESS]
 
 markers: the stereo-webcam ArUco thesis (two 1080p webcams 123 mm apart, OpenCV
 ArUco, RGB/HSV/HLS inRange masks, XY platform square, robot arm circle). Sweeps
 marker size x distance (grey card, XY platform) and colour space x marker size
 (colour card, square and circle) x corner refinement (OpenCV subpix as the
 thesis, opticnav's edge fit) x rig (true, calibrated by opticnav from the
-phantom's chessboard views); renders are reused when OUT already holds them.
+phantom's chessboard views); every cell under each image condition (--conditions:
+the markers phantom's presets, ideal and realistic by default; realistic = 1080p
+webcams: MJPEG, Bayer, auto-exposure, defocus, rolling shutter, and a chessboard
+printed bent and off in scale, calibrated as printed); renders are reused when OUT
+already holds them with the same settings.
 
 Writes OUT/tables.md, tables.json, tables.csv (the thesis' Tables 5.1-5.5, opticnav
-beside the thesis' published figures, 'n/a' where the thesis gives none),
+beside the thesis' published figures, 'n/a' where the thesis gives none; a
+'conditions' column puts each realistic row next to its ideal one; the 'conditions'
+table: the calibration and the reference cell per condition),
 OUT/plots/*.png, OUT/records.json, and the renders and tracks of every cell.
---quick: one size and distance, few frames (about 2 minutes on 2 cores). The full
-run takes about 15-30 minutes on 2 cores. The tasks run on Dask (as `opticnav batch`):
---jobs N local worker processes (1: in this process), or --scheduler tcp://HOST:PORT on an
-existing cluster whose workers have opticnav and see OUT at the same absolute path.
+--quick: one size and distance, few frames (with --conditions ideal about 2 minutes on
+2 cores; the full run about 15-30 minutes). Every condition adds its own renders,
+calibration and tracks, and a realistic render takes about twice as long as an ideal
+one (the calibration recording: 1342 s against 676 s side by side, on a shared machine),
+so the default (ideal and realistic) takes about three times as long. The tasks run on
+Dask (as `opticnav batch`): --jobs N local worker processes (1: in this process), or
+--scheduler tcp://HOST:PORT on an existing cluster whose workers have opticnav and see
+OUT at the same absolute path.
 """
 
 from __future__ import annotations
@@ -47,7 +58,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     m.add_argument("out", type=Path, metavar="OUT", help="output folder (new, empty or ours)")
     m.add_argument("--quick", action="store_true",
-                   help="small sweep: 30 mm at 600 mm, few frames (< 2 min)")
+                   help="small sweep: 30 mm at 600 mm, few frames")
     m.add_argument("--seed", type=int, default=0, help="phantom seed (the rig; default 0)")
     where = m.add_mutually_exclusive_group()
     where.add_argument("--jobs", type=int, default=None,
@@ -59,6 +70,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     m.add_argument("--distances", metavar="MM,...",
                    help="distances, mm, in [500, 700] (default 500,600,700)")
     m.add_argument("--trajectories", metavar="NAME,...", help="square,circle (default both)")
+    m.add_argument("--conditions", metavar="NAME,...",
+                   help="image conditions of the phantom: ideal,realistic (default both)")
     m.add_argument("--colour-spaces", metavar="NAME,...",
                    help="rgb,hsv,hls (default all; 'none': no colour renders)")
     m.add_argument("--refinements", metavar="NAME,...", help="subpix,edge (default both)")
@@ -89,6 +102,8 @@ def options_from_args(args):
         fields["distances_mm"] = _numbers(args.distances, "distances")
     if args.trajectories is not None:
         fields["trajectories"] = _names(args.trajectories)
+    if args.conditions is not None:
+        fields["conditions"] = _names(args.conditions)
     if args.colour_spaces is not None:
         sp = _names(args.colour_spaces)
         fields["colour_spaces"] = () if sp == ("none",) else sp
