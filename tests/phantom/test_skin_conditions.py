@@ -27,7 +27,8 @@ from opticnav.phantom.skin import (
     make_skin_phantom,
     surface_at,
 )
-from opticnav.phantom.skin_conditions import SurgeryConditions
+from opticnav.phantom.skin_conditions import SurgeryConditions, iodine_raster
+from opticnav.phantom.skin_texture import _band_limited_noise
 
 SCALE = 0.2
 REALISTIC = SurgeryConditions.preset("realistic")
@@ -255,6 +256,24 @@ def test_iodine_darkens_where_the_mask_says(plain, tmp_path_factory):
         ratio = ib[core] / ia[core]
         assert np.median(ratio) == pytest.approx(1 - cond.iodine_darkening, abs=0.06)
         assert np.mean(ratio < 0.97) > 0.95
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_iodine_streaks_are_not_mole_sized_blots(seed):
+    """The paint's brush streaks are 6-12 mm apart (meandering), its density varies over
+    5-20 mm: its log-albedo holds little at 1-2 mm wavelengths (the size of the moles),
+    where a phase wobbled at the density's own scale put twice as much (0.020)."""
+    cond = dataclasses.replace(REALISTIC, iodine_coverage=1.0)
+    r, _, texel = iodine_raster(cond, (-60.0, 60.0, -40.0, 40.0), np.random.default_rng(seed),
+                                band_limited_noise=_band_limited_noise)
+    a = np.log(r.astype(np.float64))
+    spec = np.fft.fft2(a - a.mean())
+    f = np.hypot(np.fft.fftfreq(a.shape[0], texel)[:, None],
+                 np.fft.fftfreq(a.shape[1], texel)[None, :])
+    band = np.real(np.fft.ifft2(spec * ((f >= 0.5) & (f < 1.0))))  # 1-2 mm wavelengths
+    total = np.real(np.fft.ifft2(spec * (f > 0)))
+    assert total.std() > 0.05  # the paint does vary (0.09: +-25 % density, streaks)
+    assert band.std() < 0.015
 
 
 def test_drape_hides_what_visible_leaves_out(ideal, tmp_path_factory):

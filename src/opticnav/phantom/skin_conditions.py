@@ -334,8 +334,9 @@ def iodine_raster(conditions: SurgeryConditions, patch_mm, rng, *, band_limited_
                   texel_mm: float = 0.5) -> tuple[np.ndarray, tuple[float, float], float]:
     """Multiplicative albedo raster of the iodine paint (1 where clean), its origin and
     texel: ``iodine_coverage`` of the patch painted (smooth-edged regions, ~2 mm edges),
-    unevenly (the coat's density varies by +-40 % over 5-20 mm, in streaks along one
-    brush direction), darkening ``iodine_darkening`` on average where painted."""
+    unevenly (the coat's density varies by +-25 % (1 sigma) over 5-20 mm, and by +-15 % in
+    streaks 6-12 mm apart along one brush direction, meandering over tens of mm),
+    darkening ``iodine_darkening`` on average where painted."""
     u0, u1, v0, v1 = patch_mm
     pad = 10.0
     w = int(np.ceil((u1 - u0 + 2 * pad) / texel_mm)) + 2
@@ -353,7 +354,12 @@ def iodine_raster(conditions: SurgeryConditions, patch_mm, rng, *, band_limited_
                                                           / 0.5) ** 2))
     yy, xx = np.mgrid[0:h, 0:w].astype(np.float64)
     along = (xx * math.cos(ang) + yy * math.sin(ang)) * texel_mm
-    streak = np.cos(2 * np.pi * along / rng.uniform(6.0, 12.0) + 2.0 * density)
+    period_mm = rng.uniform(6.0, 12.0)
+    # the strokes meander over tens of mm (a smooth phase field, wavelengths >~ 50 mm):
+    # a phase wobbled by ``density`` itself (3-20 mm) would shift the stripes' local period
+    # down to 1-3 mm, an isotropic mottle of mole-sized blots that no brush paints
+    wobble = band_limited_noise((h, w), texel_mm, rng, lambda f: np.exp(-0.5 * (f / 0.02) ** 2))
+    streak = np.cos(2 * np.pi * along / period_mm + 2.0 * wobble)
     thick = np.clip(1.0 + 0.25 * density + 0.15 * streak, 0.3, 1.7)
     out = (1.0 - conditions.iodine_darkening * cover * thick).astype(np.float32)
     return out, (u0 - pad, v0 - pad), texel_mm
