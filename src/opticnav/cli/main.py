@@ -24,6 +24,8 @@ COMMANDS = {
     "calibrate": "calibrate",
     "markers": "markers",
     "evaluate": "evaluate",
+    "track-patient": "track_patient",
+    "evaluate-motion": "evaluate_motion",
     "experiment": "experiment",
     "stream": "stream",
     "pivot": "pivot",

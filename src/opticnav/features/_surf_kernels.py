@@ -635,3 +635,98 @@ def descriptors(ii, xy, scale, angle, extended):
         valid[p] = ok
     return out, valid
 
+
+
+# ---------------------------------------------------------------------------------------------
+# Fast-Hessian in windows (tracking: maxima near predicted positions only)
+# ---------------------------------------------------------------------------------------------
+
+
+@njit(cache=True)
+def _det32(ii, y, x, size):
+    return np.float32(_det_px(ii, y, x, size))
+
+
+@njit(cache=True)
+def _is_max_px(ii, sizes, k, r, c, step, v, n_layers):
+    """v = det at grid sample (k, r, c) beats its 26 neighbours, evaluated on demand, with the
+    streamed detector's tie rules (an earlier neighbour in raster / layer order wins)."""
+    y = r * step
+    x = c * step
+    s = sizes[k]
+    if _det32(ii, y, x - step, s) >= v or _det32(ii, y, x + step, s) > v:
+        return False
+    for dc in range(-1, 2):
+        if _det32(ii, y - step, x + dc * step, s) >= v:
+            return False
+        if _det32(ii, y + step, x + dc * step, s) > v:
+            return False
+    for dr in range(-1, 2):
+        for dc in range(-1, 2):
+            if _det32(ii, y + dr * step, x + dc * step, sizes[k - 1]) >= v:
+                return False
+            if _det32(ii, y + dr * step, x + dc * step, sizes[k + 1]) > v:
+                return False
+    return True
+
+
+@njit(cache=True, parallel=True)
+def detect_windows(ii, sizes_tab, n_layers_tab, steps, cx, cy, octave, layer, radius,
+                   threshold, cap, max_iter):
+    """Fast-Hessian maxima inside discs around given positions (one window per row).
+
+    Window m searches the grid of octave ``octave[m]`` (sizes ``sizes_tab[o, :n_layers_tab[o]]``,
+    step ``steps[o]``) at the samples within ``radius[m]`` px of (cx[m], cy[m]), in the inner
+    layers ``layer[m] - 1 .. layer[m] + 1``, for strict 3x3x3 maxima above ``threshold``,
+    interpolated as ``detect_octave`` does. Returns counts (M,) and per window up to ``cap``
+    rows of x, y, L, value, sign and the final sample key (as ``detect_octave``; the octave is
+    in the key's top bits: o * 2**58). ``counts[m] > cap``: window m overflowed.
+    """
+    h_img = ii.shape[0] - 1
+    w_img = ii.shape[1] - 1
+    M = cx.shape[0]
+    counts = np.zeros(M, np.int64)
+    xs = np.zeros((M, cap))
+    ys = np.zeros((M, cap))
+    ls = np.zeros((M, cap))
+    resp = np.zeros((M, cap))
+    sign = np.zeros((M, cap), np.int8)
+    key = np.zeros((M, cap), np.int64)
+    for m in prange(M):
+        o = octave[m]
+        nl = n_layers_tab[o]
+        sizes = sizes_tab[o, :nl]
+        step = steps[o]
+        n_rows = (h_img - 1) // step + 1
+        n_cols = (w_img - 1) // step + 1
+        rad = radius[m]
+        r_lo = int(math.ceil((cy[m] - rad) / step))
+        r_hi = int(math.floor((cy[m] + rad) / step))
+        c_lo = int(math.ceil((cx[m] - rad) / step))
+        c_hi = int(math.floor((cx[m] + rad) / step))
+        n_found = 0
+        for k in range(max(1, layer[m] - 1), min(nl - 2, layer[m] + 1) + 1):
+            lo_r, hi_r, lo_c, hi_c = _row_limits(sizes, k, step, n_rows, n_cols, h_img, w_img)
+            for r in range(max(r_lo, lo_r), min(r_hi, hi_r) + 1):
+                dy = r * step - cy[m]
+                for c in range(max(c_lo, lo_c), min(c_hi, hi_c) + 1):
+                    dx = c * step - cx[m]
+                    if dx * dx + dy * dy > rad * rad:
+                        continue
+                    v = _det32(ii, r * step, c * step, sizes[k])
+                    if v <= threshold or not _is_max_px(ii, sizes, k, r, c, step, v, nl):
+                        continue
+                    ok, x, y, L, val, sg, fk, fr, fc = _refine(
+                        ii, sizes, k, r, c, step, threshold, max_iter)
+                    if not ok:
+                        continue
+                    if n_found < cap:
+                        xs[m, n_found] = x
+                        ys[m, n_found] = y
+                        ls[m, n_found] = L
+                        resp[m, n_found] = val
+                        sign[m, n_found] = sg
+                        key[m, n_found] = (np.int64(o) << 58) + (fk << 42) + (fr << 21) + fc
+                    n_found += 1
+        counts[m] = n_found
+    return counts, xs, ys, ls, resp, sign, key

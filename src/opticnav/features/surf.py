@@ -76,6 +76,9 @@ __all__ = [
     "detect_surf",
     "describe_surf",
     "detect_and_describe_surf",
+    "surf_layers",
+    "detect_surf_windows",
+    "describe_surf_integral",
 ]
 
 _MAX_FIT_ITER = 5
@@ -344,3 +347,105 @@ def detect_and_describe_surf(image, *, options: SurfOptions = SurfOptions(),
     if options.max_keypoints is not None:
         idx = idx[: options.max_keypoints]
     return kp.subset(idx), desc[idx]
+
+
+# -- windows (tracking) --------------------------------------------------------------------
+
+def _octave_table(options: SurfOptions) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(sizes (O, Lmax) padded with 0, layers per octave (O,), steps (O,))."""
+    per = [filter_sizes(o, options.n_scales_per_octave, extra_fine=options.extra_fine_layer)
+           for o in range(options.n_octaves)]
+    width = max(len(p) for p in per)
+    tab = np.zeros((len(per), width), np.int64)
+    for o, p in enumerate(per):
+        tab[o, :len(p)] = p
+    steps = np.array([options.initial_step_px * 2 ** o for o in range(options.n_octaves)],
+                     np.int64)
+    return tab, np.array([len(p) for p in per], np.int64), steps
+
+
+def surf_layers(sigma_px, *, options: SurfOptions = SurfOptions()) -> tuple[np.ndarray,
+                                                                           np.ndarray]:
+    """(octave, layer) (N,) of the inner filter layer whose size is nearest (in log scale) to
+    that of a keypoint of Gaussian-equivalent scale ``sigma_px`` (filter size 5.5 sigma):
+    where ``detect_surf`` finds a blob of that scale."""
+    sig = np.asarray(sigma_px, np.float64).reshape(-1)
+    if not np.all(np.isfinite(sig) & (sig > 0)):
+        raise ValueError("sigma_px: expected finite scales > 0")
+    tab, nl, _ = _octave_table(options)
+    cand_o, cand_k, cand_l = [], [], []
+    for o in range(len(nl)):
+        for k in range(1, nl[o] - 1):
+            cand_o.append(o)
+            cand_k.append(k)
+            cand_l.append(tab[o, k])
+    L = sig / SIGMA_PER_FILTER_SIZE
+    best = np.argmin(np.abs(np.log(L[:, None] / np.asarray(cand_l, np.float64)[None, :])),
+                     axis=1)
+    return (np.asarray(cand_o, np.int64)[best], np.asarray(cand_k, np.int64)[best])
+
+
+def detect_surf_windows(ii, centres_xy, sigma_px, *, radius_px,
+                        options: SurfOptions = SurfOptions()
+                        ) -> tuple[np.ndarray, Keypoints, np.ndarray]:
+    """Fast-Hessian keypoints near given positions: the tracker's detector.
+
+    ii: integral image (``integral_image``) of the image (or of a crop of it: positions are
+    then in the crop's pixels; a crop whose origin is a multiple of the coarsest step keeps
+    the detector's sampling grid). centres_xy (N, 2) px, sigma_px (N,) the expected scale,
+    radius_px (N,) or a number: window n searches the samples within ``radius_px`` of its
+    centre, in the octave and layer of ``surf_layers(sigma_px)`` and its two neighbouring
+    layers, for maxima above ``options.hessian_threshold``, interpolated as ``detect_surf``.
+    No sidelobe suppression and no mask.
+
+    Returns ``(window, keypoints, key)``: the window (N,) index of each keypoint, the
+    keypoints (angles 0), and a key that is equal for the same maximum found from two
+    windows. Within a window each maximum appears once.
+    """
+    if not isinstance(options, SurfOptions):
+        raise ValueError(f"options: expected SurfOptions, got {type(options).__name__}")
+    ii = np.ascontiguousarray(ii, np.float64)
+    if ii.ndim != 2 or ii.shape[0] < 3 or ii.shape[1] < 3:
+        raise ValueError(f"ii: expected an integral image (H+1, W+1), got {ii.shape}")
+    c = np.asarray(centres_xy, np.float64).reshape(-1, 2)
+    n = len(c)
+    sig = np.asarray(sigma_px, np.float64).reshape(-1)
+    if sig.shape != (n,):
+        raise ValueError(f"sigma_px: expected shape ({n},), got {sig.shape}")
+    rad = np.broadcast_to(np.asarray(radius_px, np.float64), (n,)).copy()
+    if not (np.all(np.isfinite(c)) and np.all(np.isfinite(rad)) and np.all(rad >= 0)):
+        raise ValueError("centres_xy, radius_px: expected finite values, radius >= 0")
+    if n == 0:
+        return np.zeros(0, np.int64), Keypoints.empty(), np.zeros(0, np.int64)
+    octave, layer = surf_layers(sig, options=options)
+    tab, nl, steps = _octave_table(options)
+    cap = 8
+    while True:
+        counts, xs, ys, ls, resp, sign, key = _k.detect_windows(
+            ii, tab, nl, steps, np.ascontiguousarray(c[:, 0]), np.ascontiguousarray(c[:, 1]),
+            octave, layer, rad, float(options.hessian_threshold), cap, _MAX_FIT_ITER)
+        if counts.max() <= cap:
+            break
+        cap = int(counts.max())
+    sel = np.arange(cap)[None, :] < counts[:, None]
+    win = np.repeat(np.arange(n), counts)
+    key = key[sel]
+    # one row per (window, maximum): two starting samples can refine to the same one
+    _, first = np.unique(np.column_stack([win, key]), axis=0, return_index=True)
+    first.sort()
+    ls_ = ls[sel][first]
+    kp = Keypoints(np.column_stack([xs[sel][first], ys[sel][first]]),
+                   SIGMA_PER_FILTER_SIZE * ls_, np.zeros(len(first)), resp[sel][first],
+                   sign[sel][first])
+    return win[first], kp, key[first]
+
+
+def describe_surf_integral(ii, keypoints: Keypoints, *, upright: bool = True,
+                           extended: bool = False) -> tuple[Keypoints, np.ndarray, np.ndarray]:
+    """``describe_surf`` on a precomputed integral image (of the image or a crop of it: the
+    keypoints are then in the crop's pixels; ``valid`` is False where the descriptor window
+    leaves the crop)."""
+    ii = np.ascontiguousarray(ii, np.float64)
+    if not isinstance(keypoints, Keypoints):
+        raise ValueError(f"keypoints: expected Keypoints, got {type(keypoints).__name__}")
+    return _describe(ii, keypoints, upright, True, extended)

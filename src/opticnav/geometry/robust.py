@@ -11,9 +11,10 @@ A model is anything satisfying the ``Model`` protocol: ``min_samples``,
 ``residuals(params, data) -> (N,)``. Data is an array whose first axis indexes
 the observations (e.g. (N, 3) points, or (N, 4) stacked correspondences).
 
-Models here: ``PlaneModel`` (residual: point-plane distance, mm) and
+Models here: ``PlaneModel`` (residual: point-plane distance, mm),
 ``QuadricModel`` (general quadric, Taubin-fitted, residual: first-order geometric
-distance, mm).
+distance, mm) and ``RigidModel`` (a rigid motion from 3-D/3-D correspondences, residual:
+the distance, or with information matrices the Mahalanobis distance).
 """
 
 from __future__ import annotations
@@ -26,6 +27,8 @@ from typing import Any, Generic, Protocol, TypeVar
 import numpy as np
 
 from opticnav._checks import as_array, as_points
+from opticnav.geometry.rigid import Rigid3, align
+from opticnav.geometry.rotation import matrix_from_rodrigues, project_to_rotation
 
 P = TypeVar("P")
 
@@ -465,3 +468,94 @@ class FunctionModel(Generic[P]):
 
     def residuals(self, params: P, data: np.ndarray) -> np.ndarray:
         return self.residuals_fn(params, data)
+
+
+# -- rigid motions ------------------------------------------------------------------------
+
+def _rigid_rows(src: np.ndarray, dst: np.ndarray, information: np.ndarray | None) -> np.ndarray:
+    n = len(src)
+    W = (np.broadcast_to(np.eye(3), (n, 3, 3)) if information is None else information)
+    return np.concatenate([src, dst, W.reshape(n, 9)], axis=1)
+
+
+def fit_rigid_weighted(src, dst, information=None, *, iterations: int = 5) -> Rigid3 | None:
+    """``dst ≈ R src + t`` minimising ``sum d_i^T W_i d_i`` (d_i = dst_i - R src_i - t).
+
+    src, dst (N >= 3, 3) mm; information W (N, 3, 3) symmetric positive definite (e.g. the
+    inverse covariance of each correspondence's difference), None = identity (Kabsch).
+    Kabsch start, then Gauss-Newton on the 6 pose parameters (left rotation perturbation).
+    None for fewer than 3 points or a collinear set.
+    """
+    src = as_points(src, 3, "src", allow_nan=False)
+    dst = as_points(dst, 3, "dst", allow_nan=False)
+    if src.shape != dst.shape:
+        raise ValueError(f"dst: expected shape {src.shape} like src, got {dst.shape}")
+    a = align(src, dst)
+    if not a:
+        return None
+    if information is None:
+        return a.dst_from_src
+    W = as_array(information, (len(src), 3, 3), "information")
+    R, t = a.dst_from_src.R, a.dst_from_src.t
+    for _ in range(int(iterations)):
+        x = src @ R.T
+        d = dst - x - t
+        # d(p) = d + [x]_x w - dt for x -> exp(w) x + t + dt
+        J = np.zeros((len(src), 3, 6))
+        J[:, 0, 1], J[:, 0, 2] = x[:, 2], -x[:, 1]
+        J[:, 1, 0], J[:, 1, 2] = -x[:, 2], x[:, 0]
+        J[:, 2, 0], J[:, 2, 1] = x[:, 1], -x[:, 0]
+        J[:, :, 3:] = -np.eye(3)
+        JW = np.einsum("nki,nkl->nil", J, W)
+        H = np.einsum("nil,nlj->ij", JW, J)
+        g = np.einsum("nil,nl->i", JW, d)
+        try:
+            step = -np.linalg.solve(H, g)
+        except np.linalg.LinAlgError:
+            return None
+        if not np.all(np.isfinite(step)):
+            return None
+        R = project_to_rotation(matrix_from_rodrigues(step[:3]) @ R)
+        t = t + step[3:]
+        if np.linalg.norm(step[:3]) < 1e-12 and np.linalg.norm(step[3:]) < 1e-9:
+            break
+    return Rigid3(R, t)
+
+
+class RigidModel:
+    """Rigid motion for ``msac`` from rows ``[src (3), dst (3), W (9)]`` (``rigid_rows``):
+    minimal sample 3 (Kabsch), refit ``fit_rigid_weighted``; residual
+    ``sqrt(d^T W d)`` (mm for W = I, else the Mahalanobis distance)."""
+
+    min_samples = 3
+
+    def fit(self, data: np.ndarray) -> Rigid3 | None:
+        W = data[:, 6:].reshape(-1, 3, 3)
+        return fit_rigid_weighted(data[:, :3], data[:, 3:6],
+                                  None if len(data) == 3 else W)
+
+    def residuals(self, params: Rigid3, data: np.ndarray) -> np.ndarray:
+        d = data[:, 3:6] - params.apply(data[:, :3])
+        W = data[:, 6:].reshape(-1, 3, 3)
+        return np.sqrt(np.maximum(np.einsum("ni,nij,nj->n", d, W, d), 0.0))
+
+
+def fit_rigid_msac(src, dst, *, information=None, threshold: float,
+                   rng: np.random.Generator, max_iterations: int = 1000,
+                   confidence: float = 0.999, min_inliers: int | None = None
+                   ) -> MsacResult[Rigid3]:
+    """MSAC rigid motion ``dst ≈ R src + t`` from (N, 3) correspondences (mm).
+
+    ``information`` (N, 3, 3): inverse covariances of the differences; then ``threshold``
+    is a Mahalanobis distance (e.g. 3.4 keeps 99 % of inliers of 3-D Gaussian noise), else
+    a distance in mm. Falsy on failure.
+    """
+    src = as_points(src, 3, "src")
+    dst = as_points(dst, 3, "dst")
+    if src.shape != dst.shape:
+        raise ValueError(f"dst: expected shape {src.shape} like src, got {dst.shape}")
+    W = None if information is None else as_array(information, (len(src), 3, 3),
+                                                  "information")
+    opts = MsacOptions(threshold=threshold, max_iterations=max_iterations,
+                       confidence=confidence, min_inliers=min_inliers)
+    return msac(RigidModel(), _rigid_rows(src, dst, W), options=opts, rng=rng)

@@ -1,0 +1,246 @@
+"""The patient's rigid motion from the reference grid's features seen again in one frame.
+
+``estimate_motion(grid, cameras, pixels)``: ``pixels`` (C, N, 2) are the raw pixels at
+which the grid's N features were found in the frame's C cameras (NaN = not found).
+
+1. **3-D/3-D MSAC**: features found in >= 2 cameras are triangulated (DLT + reprojection
+   refinement; a reprojection RMS above ``max_triangulation_rms_px`` marks a wrong match
+   and drops it) with their covariance ``S_k``; MSAC (``geometry.robust.fit_rigid_msac``)
+   fits ``y ≈ R x + t`` between the reference points x and these points y, residual the
+   Mahalanobis distance under ``S_ref + S_k + e^2 I`` (e = ``model_error_mm``: what no
+   covariance of the pixel noise holds: the skin's non-rigid motion, detector biases
+   under a changed view).
+2. **Refinement, all cameras at once, in 2-D**: the maximum-likelihood pose
+   (``geometry.pose.refine_pose_weighted``) of the reference points, each with its
+   covariance ``S_ref + e^2 I``, from every observation of the inliers, features seen
+   in one camera included. The inliers are the features whose whitened residual is within
+   the ``inlier_quantile`` of chi^2 with 2 x views degrees of freedom; refinement and
+   inliers are iterated until the set is stable (at most 4 times).
+3. **Quality**: inliers (features), residual (RMS 3-D distance of the multi-view
+   inliers to the moved reference points, mm; RMS reprojection error of all inlier
+   observations, px), chi^2 per degree of freedom, spread (RMS extent of the inliers'
+   reference points along their second principal axis, mm) and the predicted uncertainty
+   (RMS 3-D standard error, mm, of the grid's target point under the pose covariance).
+   The pose is trusted (``status`` OK) only when each is within its bound; otherwise the
+   result is LOST with the reason, and carries no pose.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.stats import chi2 as chi2_dist
+
+from opticnav.geometry.camera import Camera
+from opticnav.geometry.pose import point_covariance_under_pose, refine_pose_weighted
+from opticnav.geometry.rigid import Rigid3
+from opticnav.geometry.robust import fit_rigid_msac
+from opticnav.geometry.triangulation import point_covariance, triangulate_points
+
+__all__ = ["STATUS_OK", "STATUS_LOST", "MotionOptions", "MotionEstimate", "estimate_motion"]
+
+STATUS_OK = "OK"
+STATUS_LOST = "LOST"
+
+
+def _num(v) -> bool:
+    return isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v)
+
+
+@dataclass(frozen=True)
+class MotionOptions:
+    """Estimation and trust bounds (validated; see the module docstring).
+
+    model_error_mm:           isotropic 3-D error added to every point's covariance.
+    msac_threshold:           MSAC inlier bound, Mahalanobis distance (3 dof).
+    msac_max_iterations:      cap on MSAC samples.
+    max_triangulation_rms_px: a frame's multi-view feature with a larger reprojection
+                              RMS is a wrong match.
+    inlier_quantile:          chi^2 quantile of the refinement's inliers.
+    min_inliers:              fewest inlier features of a trusted pose.
+    min_inlier_ratio:         fewest inliers per found feature.
+    min_spread_mm:            smallest spread of the inliers (second principal axis, RMS).
+    max_residual_mm:          largest RMS 3-D residual.
+    max_chi2_per_dof:         largest chi^2 per degree of freedom (the residual measured
+                              against what the covariances predict).
+    max_uncertainty_mm:       largest predicted RMS error at the target.
+    """
+
+    model_error_mm: float = 0.05
+    msac_threshold: float = 3.5
+    msac_max_iterations: int = 300
+    max_triangulation_rms_px: float = 1.5
+    inlier_quantile: float = 0.999
+    min_inliers: int = 12
+    min_inlier_ratio: float = 0.3
+    min_spread_mm: float = 10.0
+    max_residual_mm: float = 0.5
+    max_chi2_per_dof: float = 4.0
+    max_uncertainty_mm: float = 0.25
+
+    def __post_init__(self):
+        for f in ("model_error_mm",):
+            if not (_num(getattr(self, f)) and getattr(self, f) >= 0):
+                raise ValueError(f"MotionOptions.{f}: expected a number >= 0, got "
+                                 f"{getattr(self, f)!r}")
+        for f in ("msac_threshold", "max_triangulation_rms_px", "min_spread_mm",
+                  "max_residual_mm", "max_chi2_per_dof", "max_uncertainty_mm"):
+            if not (_num(getattr(self, f)) and getattr(self, f) > 0):
+                raise ValueError(f"MotionOptions.{f}: expected a number > 0, got "
+                                 f"{getattr(self, f)!r}")
+        if not (_num(self.inlier_quantile) and 0.5 < self.inlier_quantile < 1):
+            raise ValueError(f"MotionOptions.inlier_quantile: expected in (0.5, 1), got "
+                             f"{self.inlier_quantile!r}")
+        if not (_num(self.min_inlier_ratio) and 0 <= self.min_inlier_ratio <= 1):
+            raise ValueError(f"MotionOptions.min_inlier_ratio: expected in [0, 1], got "
+                             f"{self.min_inlier_ratio!r}")
+        for f, lo in (("msac_max_iterations", 1), ("min_inliers", 4)):
+            v = getattr(self, f)
+            if isinstance(v, bool) or not isinstance(v, int) or v < lo:
+                raise ValueError(f"MotionOptions.{f}: expected an integer >= {lo}, got {v!r}")
+
+
+@dataclass(frozen=True, eq=False)
+class MotionEstimate:
+    """One frame's motion ``world_k_from_reference`` (None unless OK; falsy when LOST).
+
+    inlier (N,) bool per grid feature; found: features found in >= 1 camera; residual_mm,
+    residual_px, chi2_per_dof, spread_mm, uncertainty_mm as in the module docstring (NaN
+    where not reached); candidate: the pose before the trust checks (None if none), for
+    diagnostics only; reason: why it is LOST ("" when OK).
+    """
+
+    status: str
+    world_k_from_reference: Rigid3 | None
+    inlier: np.ndarray
+    found: int
+    residual_mm: float
+    residual_px: float
+    chi2_per_dof: float
+    spread_mm: float
+    uncertainty_mm: float
+    covariance: np.ndarray
+    candidate: Rigid3 | None
+    reason: str = ""
+
+    def __bool__(self) -> bool:
+        return self.status == STATUS_OK
+
+    @property
+    def n_inliers(self) -> int:
+        return int(np.count_nonzero(self.inlier))
+
+
+def _lost(n: int, found: int, reason: str, candidate=None, **kw) -> MotionEstimate:
+    vals = dict(residual_mm=math.nan, residual_px=math.nan, chi2_per_dof=math.nan,
+                spread_mm=math.nan, uncertainty_mm=math.nan)
+    vals.update(kw)
+    inl = vals.pop("inlier", np.zeros(n, bool))
+    cov = vals.pop("covariance", np.full((6, 6), np.nan))
+    return MotionEstimate(STATUS_LOST, None, inl, found, candidate=candidate, covariance=cov,
+                          reason=reason, **vals)
+
+
+def _spread(points: np.ndarray) -> float:
+    if len(points) < 3:
+        return 0.0
+    ev = np.linalg.eigvalsh(np.cov((points - points.mean(axis=0)).T))
+    return float(math.sqrt(max(ev[1], 0.0)))
+
+
+def estimate_motion(grid, cameras: Sequence[Camera], pixels, *, options: MotionOptions,
+                    rng: np.random.Generator) -> MotionEstimate:
+    """The motion of ``grid`` (``skin.reference_grid.ReferenceGrid``) from its features'
+    ``pixels`` (C, N, 2) in ``cameras`` (the grid's, in order). See the module docstring."""
+    cams = list(cameras)
+    X = grid.points_mm
+    N, C = len(X), len(cams)
+    px = np.asarray(pixels, np.float64)
+    if px.shape != (C, N, 2):
+        raise ValueError(f"pixels: expected shape ({C}, {N}, 2), got {px.shape}")
+    obs = np.all(np.isfinite(px), axis=2)
+    n_views = obs.sum(axis=0)
+    found = int(np.count_nonzero(n_views))
+    sigma = float(grid.sigma_px)
+    e2 = options.model_error_mm ** 2
+    S_ref = grid.cov_mm2 + e2 * np.eye(3)
+    multi = np.flatnonzero(n_views >= 2)
+    if len(multi) < 3:
+        return _lost(N, found, f"{len(multi)} features found in two or more cameras")
+    tri = triangulate_points(cams, px[:, multi])
+    good = (np.all(np.isfinite(tri.points), axis=1)
+            & (tri.rms_px <= options.max_triangulation_rms_px))
+    multi, Y = multi[good], tri.points[good]
+    if len(multi) < 3:
+        return _lost(N, found, f"{len(multi)} consistent multi-view features")
+    S_k = point_covariance(cams, Y, sigma_px=sigma, observed=obs[:, multi])
+    W = np.linalg.inv(S_ref[multi] + S_k)
+    ms = fit_rigid_msac(X[multi], Y, information=W, threshold=options.msac_threshold, rng=rng,
+                        max_iterations=options.msac_max_iterations,
+                        min_inliers=options.min_inliers)
+    if ms.params is None:
+        return _lost(N, found, f"MSAC: {ms.reason}")
+    pose = ms.params
+    use = np.zeros(N, bool)
+    use[multi[ms.inliers]] = True
+    # single-view features join if consistent with the MSAC pose
+    dof = 2.0 * n_views
+    bound = np.where(n_views > 0, chi2_dist.ppf(options.inlier_quantile, np.maximum(dof, 1)),
+                     0.0)
+    res = None
+    for _ in range(4):
+        res = refine_pose_weighted(cams, X, px, pose, sigma_px=sigma, point_covariance=S_ref,
+                                   use=use)
+        if not res:
+            return _lost(N, found, "refinement failed (degenerate inliers)", candidate=pose)
+        pose = res.world_from_object
+        chi = refine_pose_weighted(cams, X, px, pose, sigma_px=sigma, point_covariance=S_ref,
+                                   max_iterations=0).chi2
+        new = (n_views > 0) & (chi <= bound)
+        if np.array_equal(new, use):
+            break
+        use = new
+        if np.count_nonzero(use) < 3:
+            return _lost(N, found, "too few inliers after refinement", candidate=pose)
+    res = refine_pose_weighted(cams, X, px, pose, sigma_px=sigma, point_covariance=S_ref,
+                               use=use, max_iterations=0)
+    n_inl = int(np.count_nonzero(use))
+    # residuals
+    moved = pose.apply(X)
+    m_in = np.isin(multi, np.flatnonzero(use))
+    d3 = np.linalg.norm(Y[m_in] - moved[multi[m_in]], axis=1)
+    residual_mm = float(np.sqrt(np.mean(d3 ** 2))) if len(d3) else math.nan
+    r2, n_obs = 0.0, 0
+    for ci, cam in enumerate(cams):
+        o = obs[ci] & use
+        if o.any():
+            r2 += float(np.sum((cam.project(moved[o]) - px[ci, o]) ** 2))
+            n_obs += int(o.sum())
+    residual_px = math.sqrt(r2 / max(n_obs, 1))
+    chi2_per_dof = float(res.cost / max(np.sum(dof[use]) - 6, 1))
+    spread = _spread(X[use])
+    cov_t = point_covariance_under_pose(pose, res.covariance, grid.target_mm)
+    unc = float(math.sqrt(max(np.trace(cov_t), 0.0)))
+    stats = dict(residual_mm=residual_mm, residual_px=residual_px, chi2_per_dof=chi2_per_dof,
+                 spread_mm=spread, uncertainty_mm=unc, inlier=use, covariance=res.covariance)
+    checks = [
+        (n_inl >= options.min_inliers, f"{n_inl} inliers < {options.min_inliers}"),
+        (n_inl >= options.min_inlier_ratio * found,
+         f"{n_inl} inliers of {found} found features (< {options.min_inlier_ratio:.0%})"),
+        (spread >= options.min_spread_mm,
+         f"inliers spread {spread:.1f} mm < {options.min_spread_mm} mm"),
+        (not residual_mm > options.max_residual_mm,
+         f"residual {residual_mm:.3f} mm > {options.max_residual_mm} mm"),
+        (chi2_per_dof <= options.max_chi2_per_dof,
+         f"chi2/dof {chi2_per_dof:.2f} > {options.max_chi2_per_dof}"),
+        (unc <= options.max_uncertainty_mm,
+         f"predicted uncertainty {unc:.3f} mm > {options.max_uncertainty_mm} mm"),
+    ]
+    failed = [why for ok, why in checks if not ok]
+    if failed:
+        return _lost(N, found, "; ".join(failed), candidate=pose, **stats)
+    return MotionEstimate(STATUS_OK, pose, use, found, residual_mm, residual_px, chi2_per_dof,
+                          spread, unc, res.covariance, pose)
