@@ -14,10 +14,13 @@ from opticnav.features.repeatability import map_points, repeatability
 from opticnav.features.surf import (
     SurfOptions,
     describe_surf,
+    describe_surf_integral,
     detect_and_describe_surf,
     detect_surf,
+    detect_surf_windows,
     filter_sizes,
     integral_image,
+    surf_layers,
 )
 
 ISIC = SHARED_DATA / "isic_uda1_dermoscopy_cc0" / "ISIC_0000000.jpg"
@@ -443,3 +446,87 @@ def test_rotation_matching_phantom_all_angles():
         rate, n_both = match_rate(img, a, ref, LOW_CONTRAST)
         assert n_both > 100, (a, n_both)
         assert rate >= 0.90, (a, rate)
+
+
+# ------------------------------------------------------------ windows (the tracker's detector)
+
+
+def test_windows_find_the_full_detectors_keypoints():
+    """Around each keypoint of ``detect_surf`` (the reference implementation), a window
+    finds that keypoint again, to the last bit; and a crop aligned to the coarsest step
+    gives the same keypoints, shifted."""
+    img = skin_texture(np.random.default_rng(5), 320, 400)
+    opts = SurfOptions(hessian_threshold=4.0, upright=True, sidelobe_ratio=0.0)
+    kp = detect_surf(img, options=opts)
+    assert len(kp) > 100
+    ii = integral_image(img)
+    win, wk, key = detect_surf_windows(ii, kp.xy + 0.7, kp.scale, radius_px=3.0, options=opts,
+                                       fine_step_px=None)
+    assert np.all((win >= 0) & (win < len(kp)))
+    found = 0
+    for i in range(len(kp)):
+        d = np.linalg.norm(wk.xy[win == i] - kp.xy[i], axis=1)
+        found += bool(d.size and d.min() == 0.0)
+        # every keypoint of a window lies in it (radius + the fit's half-sample move)
+        assert np.all(np.linalg.norm(wk.xy[win == i] - kp.xy[i] - 0.7, axis=1)
+                      <= 3.0 + 0.5 * 2 ** 4)
+    assert found >= 0.97 * len(kp)
+    x0, y0 = 32, 48
+    crop = img[y0:, x0:]
+    w2, k2, _ = detect_surf_windows(integral_image(crop), kp.xy - (x0, y0), kp.scale,
+                                    radius_px=2.0, options=opts)
+    w1, k1, _ = detect_surf_windows(ii, kp.xy, kp.scale, radius_px=2.0, options=opts)
+    # away from the crop's edge by the filters' reach (a filter cut by it reads 0)
+    inner = np.all(kp.xy - (x0, y0) > (2 * 5.5 * kp.scale + 16)[:, None], axis=1)
+    assert inner.sum() > 50
+    for i in np.flatnonzero(inner):
+        a = np.sort(k1.xy[w1 == i], axis=0)
+        b = np.sort(k2.xy[w2 == i] + (x0, y0), axis=0)
+        np.testing.assert_allclose(a, b, atol=1e-9)
+
+
+def test_windows_follow_a_shifted_image():
+    """The image shifted by whole pixels (not multiples of the coarser octaves' steps):
+    refined on the pixel grid, the keypoints move by exactly the shift, at every octave;
+    refined on each octave's own grid (``detect_surf``'s way), those of the coarser octaves
+    move by the shift +- a sampling bias (measured: median 0.14 px at step 2)."""
+    img = skin_texture(np.random.default_rng(6), 300, 300)
+    opts = SurfOptions(hessian_threshold=4.0, upright=True)
+    ii = integral_image(img)
+    kp = detect_surf(img, options=opts)
+    shifted = np.full_like(img, 200)
+    shifted[5:, 3:] = img[:-5, :-3]
+    iis = integral_image(shifted)
+    inner = np.flatnonzero(np.all((kp.xy > 60) & (kp.xy < 240), axis=1))
+    coarse = kp.scale[inner] * 5.5 > 24  # octave 1 and up: steps 2, 4, 8
+    assert coarse.sum() > 10
+    for fine in (1, None):
+        w0, k0, _ = detect_surf_windows(ii, kp.xy, kp.scale, radius_px=3.0, options=opts,
+                                        fine_step_px=fine)
+        w1, k1, _ = detect_surf_windows(iis, kp.xy + (3, 5), kp.scale, radius_px=3.0,
+                                        options=opts, fine_step_px=fine)
+        hits = np.zeros(len(inner), bool)
+        for n, i in enumerate(inner):
+            a, b = k0.xy[w0 == i], k1.xy[w1 == i] - (3, 5)
+            if len(a) and len(b):
+                hits[n] = np.min(np.linalg.norm(a[:, None] - b[None], axis=2)) < 1e-9
+        if fine == 1:
+            assert hits[~coarse].all() and hits[coarse].mean() >= 0.8
+        else:
+            assert hits[~coarse].all() and hits[coarse].mean() < 0.2
+
+
+def test_surf_layers_and_describe_integral():
+    opts = SurfOptions()
+    o, k = surf_layers(np.array([9, 15, 21, 27, 39, 51]) / 5.5, options=opts)
+    assert o.tolist() == [0, 0, 0, 1, 1, 2] and k.tolist() == [1, 2, 3, 1, 2, 1]
+    with pytest.raises(ValueError, match="sigma_px"):
+        surf_layers([0.0])
+    img = skin_texture(np.random.default_rng(7), 200, 220)
+    kp = detect_surf(img, options=SurfOptions(hessian_threshold=8.0))
+    a, da, va = describe_surf(img, kp, upright=True)
+    b, db, vb = describe_surf_integral(integral_image(img), kp, upright=True)
+    np.testing.assert_array_equal(da, db)
+    np.testing.assert_array_equal(va, vb)
+    with pytest.raises(ValueError, match="radius"):
+        detect_surf_windows(integral_image(img), kp.xy, kp.scale, radius_px=-1.0)

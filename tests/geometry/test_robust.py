@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from opticnav.geometry.rigid import Rigid3
 from opticnav.geometry.robust import (
     FunctionModel,
     MsacOptions,
@@ -14,10 +15,12 @@ from opticnav.geometry.robust import (
     fit_plane_msac,
     fit_quadric,
     fit_quadric_msac,
+    fit_rigid_msac,
+    fit_rigid_weighted,
     msac,
     required_iterations,
 )
-from opticnav.geometry.rotation import matrix_from_rodrigues
+from opticnav.geometry.rotation import matrix_from_rodrigues, rotation_angle
 
 SEEDS = [0, 1, 2, 3, 4, 5]
 
@@ -239,3 +242,75 @@ def test_quadric_msac_noisy_cylinder_with_outliers(seed):
     assert np.mean(res.inliers == ~out) > 0.98
     # the fitted surface passes within the noise of the true surface
     assert np.sqrt(np.mean(res.params.distance(clean) ** 2)) < 0.05
+
+
+# -- rigid motions ---------------------------------------------------------------------------
+
+def _rigid_data(rng, n=120, outliers=0.3):
+    src = rng.uniform(-100, 100, (n, 3)) + [0, 0, 650]
+    truth = Rigid3.from_rodrigues(rng.normal(0, 0.05, 3), rng.normal(0, 10, 3))
+    dst = truth.apply(src)
+    bad = rng.random(n) < outliers
+    dst[bad] += rng.normal(0, 20, (bad.sum(), 3))
+    return src, dst, truth, bad
+
+
+@pytest.mark.parametrize("seed", SEEDS[:3])
+def test_rigid_msac_exact_with_outliers(seed):
+    rng = np.random.default_rng(seed)
+    src, dst, truth, bad = _rigid_data(rng)
+    r = fit_rigid_msac(src, dst, threshold=0.01, rng=rng)
+    assert r
+    assert np.array_equal(r.inliers, ~bad)
+    assert np.abs(r.params.R - truth.R).max() < 1e-9
+    assert np.abs(r.params.t - truth.t).max() < 1e-6
+
+
+def test_rigid_weighted_follows_the_information():
+    """Anisotropic noise, 10x larger along z: with the true information matrices the
+    weighted fit's error at a target beneath the points is the minimum-variance one,
+    (sum J^T W J)^-1 propagated to the target (an analytic figure), and smaller than
+    unweighted Kabsch's (the Gauss-Markov property); with W = I it is Kabsch."""
+    from opticnav.geometry.rotation import skew_rows
+
+    rng = np.random.default_rng(3)
+    n = 60
+    src = rng.uniform(-100, 100, (n, 3)) + [0, 0, 650]
+    truth = Rigid3.from_rodrigues([0.02, -0.01, 0.03], [1, 2, 3])
+    cov = np.diag([0.01, 0.01, 1.0])
+    W = np.broadcast_to(np.linalg.inv(cov), (n, 3, 3))
+    target = np.array([0.0, 0.0, 710.0])
+    x = src @ truth.R.T
+    J = np.concatenate([skew_rows(x), np.broadcast_to(-np.eye(3), (n, 3, 3))], axis=2)
+    H = np.einsum("nki,nkl,nlj->ij", J, W, J)
+    Jt = np.concatenate([-skew_rows((truth.R @ target)[None])[0], np.eye(3)], axis=1)
+    predicted = np.trace(Jt @ np.linalg.inv(H) @ Jt.T)
+    e_w, e_k = [], []
+    for _ in range(300):
+        dst = truth.apply(src) + rng.multivariate_normal(np.zeros(3), cov, n)
+        w = fit_rigid_weighted(src, dst, W)
+        k = fit_rigid_weighted(src, dst)
+        e_w.append(np.sum((w.apply(target[None]) - truth.apply(target[None])) ** 2))
+        e_k.append(np.sum((k.apply(target[None]) - truth.apply(target[None])) ** 2))
+    assert np.mean(e_w) == pytest.approx(predicted, rel=0.2)
+    assert np.mean(e_w) < 0.8 * np.mean(e_k)
+    dst = truth.apply(src) + rng.normal(0, 0.1, (n, 3))
+    a = fit_rigid_weighted(src, dst)
+    b = fit_rigid_weighted(src, dst, np.broadcast_to(np.eye(3), (n, 3, 3)))
+    assert rotation_angle(a.R @ b.R.T) < 1e-10 and np.abs(a.t - b.t).max() < 1e-7
+
+
+def test_rigid_mahalanobis_threshold_and_failures():
+    rng = np.random.default_rng(4)
+    src, dst, truth, bad = _rigid_data(rng, outliers=0.2)
+    sigma = 0.05
+    dst_noisy = dst + rng.normal(0, sigma, dst.shape)
+    W = np.broadcast_to(np.eye(3) / sigma ** 2, (len(src), 3, 3))
+    r = fit_rigid_msac(src, dst_noisy, information=W, threshold=4.0, rng=rng)
+    assert r and np.array_equal(r.inliers, ~bad)
+    # collinear data: no motion, a falsy result
+    line = np.outer(np.linspace(0, 1, 20), [1.0, 2.0, 3.0])
+    assert not fit_rigid_msac(line, line + 1.0, threshold=0.1, rng=rng)
+    assert fit_rigid_weighted(line[:3], line[:3]) is None
+    with pytest.raises(ValueError, match="dst"):
+        fit_rigid_msac(src, dst[:5], threshold=1.0, rng=rng)

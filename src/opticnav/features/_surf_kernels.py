@@ -672,15 +672,17 @@ def _is_max_px(ii, sizes, k, r, c, step, v, n_layers):
 
 @njit(cache=True, parallel=True)
 def detect_windows(ii, sizes_tab, n_layers_tab, steps, cx, cy, octave, layer, radius,
-                   threshold, cap, max_iter):
+                   threshold, cap, max_iter, fine):
     """Fast-Hessian maxima inside discs around given positions (one window per row).
 
     Window m searches the grid of octave ``octave[m]`` (sizes ``sizes_tab[o, :n_layers_tab[o]]``,
     step ``steps[o]``) at the samples within ``radius[m]`` px of (cx[m], cy[m]), in the inner
     layers ``layer[m] - 1 .. layer[m] + 1``, for strict 3x3x3 maxima above ``threshold``,
-    interpolated as ``detect_octave`` does. Returns counts (M,) and per window up to ``cap``
-    rows of x, y, L, value, sign and the final sample key (as ``detect_octave``; the octave is
-    in the key's top bits: o * 2**58). ``counts[m] > cap``: window m overflowed.
+    interpolated as ``detect_octave`` does on the grid of ``min(fine, step)`` px (``fine`` =
+    1: every octave's maxima are refined on the pixel grid, so a position does not depend on
+    where the octave's coarser samples fall). Returns counts (M,) and per window up to
+    ``cap`` rows of x, y, L, value, sign and the final sample key (as ``detect_octave``;
+    the octave is in the key's top bits: o * 2**58). ``counts[m] > cap``: overflow.
     """
     h_img = ii.shape[0] - 1
     w_img = ii.shape[1] - 1
@@ -697,6 +699,8 @@ def detect_windows(ii, sizes_tab, n_layers_tab, steps, cx, cy, octave, layer, ra
         nl = n_layers_tab[o]
         sizes = sizes_tab[o, :nl]
         step = steps[o]
+        f = min(fine, step)
+        ratio = step // f
         n_rows = (h_img - 1) // step + 1
         n_cols = (w_img - 1) // step + 1
         rad = radius[m]
@@ -717,7 +721,7 @@ def detect_windows(ii, sizes_tab, n_layers_tab, steps, cx, cy, octave, layer, ra
                     if v <= threshold or not _is_max_px(ii, sizes, k, r, c, step, v, nl):
                         continue
                     ok, x, y, L, val, sg, fk, fr, fc = _refine(
-                        ii, sizes, k, r, c, step, threshold, max_iter)
+                        ii, sizes, k, r * ratio, c * ratio, f, threshold, max_iter)
                     if not ok:
                         continue
                     if n_found < cap:

@@ -386,7 +386,7 @@ def surf_layers(sigma_px, *, options: SurfOptions = SurfOptions()) -> tuple[np.n
 
 
 def detect_surf_windows(ii, centres_xy, sigma_px, *, radius_px,
-                        options: SurfOptions = SurfOptions()
+                        options: SurfOptions = SurfOptions(), fine_step_px: int | None = 1
                         ) -> tuple[np.ndarray, Keypoints, np.ndarray]:
     """Fast-Hessian keypoints near given positions: the tracker's detector.
 
@@ -395,8 +395,12 @@ def detect_surf_windows(ii, centres_xy, sigma_px, *, radius_px,
     the detector's sampling grid). centres_xy (N, 2) px, sigma_px (N,) the expected scale,
     radius_px (N,) or a number: window n searches the samples within ``radius_px`` of its
     centre, in the octave and layer of ``surf_layers(sigma_px)`` and its two neighbouring
-    layers, for maxima above ``options.hessian_threshold``, interpolated as ``detect_surf``.
-    No sidelobe suppression and no mask.
+    layers, for maxima above ``options.hessian_threshold``, interpolated as ``detect_surf``
+    but on the grid of ``fine_step_px`` (default 1: the maxima of every octave are refined
+    on the pixel grid, which makes a position independent of the phase of the octave's
+    coarser sampling grid, so a feature moving by a pixel moves by a pixel; None = each
+    octave's own step, exactly ``detect_surf``'s positions). No sidelobe suppression and no
+    mask.
 
     Returns ``(window, keypoints, key)``: the window (N,) index of each keypoint, the
     keypoints (angles 0), and a key that is equal for the same maximum found from two
@@ -417,13 +421,18 @@ def detect_surf_windows(ii, centres_xy, sigma_px, *, radius_px,
         raise ValueError("centres_xy, radius_px: expected finite values, radius >= 0")
     if n == 0:
         return np.zeros(0, np.int64), Keypoints.empty(), np.zeros(0, np.int64)
+    if fine_step_px is not None and (isinstance(fine_step_px, bool) or
+                                     not isinstance(fine_step_px, int) or fine_step_px < 1):
+        raise ValueError(f"fine_step_px: expected None or an integer >= 1, got "
+                         f"{fine_step_px!r}")
     octave, layer = surf_layers(sig, options=options)
     tab, nl, steps = _octave_table(options)
+    fine = int(steps.max()) if fine_step_px is None else int(fine_step_px)
     cap = 8
     while True:
         counts, xs, ys, ls, resp, sign, key = _k.detect_windows(
             ii, tab, nl, steps, np.ascontiguousarray(c[:, 0]), np.ascontiguousarray(c[:, 1]),
-            octave, layer, rad, float(options.hessian_threshold), cap, _MAX_FIT_ITER)
+            octave, layer, rad, float(options.hessian_threshold), cap, _MAX_FIT_ITER, fine)
         if counts.max() <= cap:
             break
         cap = int(counts.max())

@@ -107,46 +107,64 @@ class WeightedPose:
         return self.ok
 
 
-def _whitened(cameras, X, px, obs, point_cov, sigma_px, R, t):
-    """Whitened residuals (N, 2C) and Jacobians (N, 2C, 6) at pose (R, t)."""
-    N, C = len(X), len(cameras)
+def _reduced(cameras, X, px, obs, info_ref, sigma_px, R, t):
+    """Per point, at pose (R, t): chi2 (N,), and the reduced normal-equation terms M (N, 3, 3),
+    m (N, 3) in the 3-D space of the moved point, and B (N, 3, 6) its pose Jacobian.
+
+    With J the stacked projection Jacobians, r the residuals and S the point's covariance,
+    C = s^2 I + J S J^T is the residual's covariance; by the Woodbury identity
+    J^T C^-1 J = (G - G P^-1 G) / s^2, J^T C^-1 r = (h - G P^-1 h) / s^2 and
+    r^T C^-1 r = (r.r - h^T P^-1 h) / s^2, with G = J^T J, h = J^T r and
+    P = s^2 S^-1 + G: 3 x 3 algebra per point, whatever the number of cameras.
+    """
+    N = len(X)
     xr = X @ R.T
     x = xr + t
-    r = np.zeros((N, 2 * C))
-    Jx = np.zeros((N, 2 * C, 3))
+    G = np.zeros((N, 3, 3))
+    h = np.zeros((N, 3))
+    rr = np.zeros(N)
     for i, cam in enumerate(cameras):
         proj, J = projection_jacobian(cam, x)
         m = obs[i] & np.all(np.isfinite(proj), axis=1)
-        r[m, 2 * i:2 * i + 2] = proj[m] - px[i, m]
-        Jx[m, 2 * i:2 * i + 2] = J[m]
-    # covariance of the stacked residual: pixel noise + the point's own uncertainty
-    S = np.einsum("ij,njk,lk->nil", R, point_cov, R)
-    Cr = sigma_px**2 * np.eye(2 * C) + np.einsum("nai,nij,nbj->nab", Jx, S, Jx)
-    L = np.linalg.cholesky(Cr)
-    Jp = np.concatenate([-np.einsum("nai,nij->naj", Jx, skew_rows(xr)), Jx], axis=2)
-    z = np.linalg.solve(L, r[:, :, None])[:, :, 0]
-    A = np.linalg.solve(L, Jp)
-    return z, A
+        if not m.any():
+            continue
+        Jm = J[m]
+        r = proj[m] - px[i, m]
+        G[m] += np.einsum("nai,naj->nij", Jm, Jm)
+        h[m] += np.einsum("nai,na->ni", Jm, r)
+        rr[m] += np.sum(r * r, axis=1)
+    s2 = sigma_px ** 2
+    S_inv = np.einsum("ij,njk,lk->nil", R, info_ref, R)  # (R S R^T)^-1 = R S^-1 R^T
+    P_inv = np.linalg.inv(s2 * S_inv + G)
+    GP = np.einsum("nij,njk->nik", G, P_inv)
+    M = (G - np.einsum("nij,njk->nik", GP, G)) / s2
+    mvec = (h - np.einsum("nij,nj->ni", GP, h)) / s2
+    chi2 = (rr - np.einsum("ni,nij,nj->n", h, P_inv, h)) / s2
+    B = np.concatenate([-skew_rows(xr), np.broadcast_to(np.eye(3), (N, 3, 3))], axis=2)
+    return chi2, M, mvec, B
 
 
 def refine_pose_weighted(cameras: Sequence[Camera], points, pixels, world_from_object: Rigid3,
                          *, sigma_px: float, point_covariance=None, use=None,
-                         max_iterations: int = 15, step_tol_rad: float = 1e-10,
-                         step_tol_mm: float = 1e-8) -> WeightedPose:
+                         max_iterations: int = 15, step_tol_rad: float = 1e-9,
+                         step_tol_mm: float = 1e-6, cost_rtol: float = 1e-9) -> WeightedPose:
     """Maximum-likelihood pose of uncertain points seen in several cameras (LM, 6 params).
 
     cameras: C cameras; points (N, 3) mm in the object frame; pixels (C, N, 2) raw
     (distorted) observations, NaN = not seen; ``point_covariance`` (N, 3, 3) mm^2 of the
-    points in the object frame (None = exact points); ``use`` (N,) bool: points taken into
-    the cost (default all with an observation).
+    points in the object frame, positive definite (None = exact points: a tiny 1e-12 mm^2
+    is used); ``use`` (N,) bool: points taken into the cost (default all with an
+    observation).
 
     Each point's stacked residual (its predicted minus observed pixels in the cameras that
     saw it) is whitened by its first-order covariance ``sigma_px^2 I + J R S R^T J^T``
     (J its projection Jacobians, S its covariance): points seen once count, points
     triangulated poorly in depth count less along their depth. The covariance of the pose
     is the inverse of the whitened normal matrix at the solution (not scaled by the
-    residual). Falsy when there are fewer than 3 used points or the normal matrix is
-    singular.
+    residual). ``chi2`` is given for every observed point (used or not), at the final pose.
+    Stops when a step is below both step tolerances or the cost falls by less than
+    ``cost_rtol`` relatively.
+    Falsy when there are fewer than 3 used points or the normal matrix is singular.
     """
     cams = list(cameras)
     X = as_array(points, (None, 3), "points")
@@ -156,46 +174,57 @@ def refine_pose_weighted(cameras: Sequence[Camera], points, pixels, world_from_o
         raise ValueError(f"pixels: expected shape ({C}, {N}, 2), got {px.shape}")
     if not (np.isfinite(sigma_px) and sigma_px > 0):
         raise ValueError(f"sigma_px: must be finite and > 0, got {sigma_px!r}")
-    S = (np.zeros((N, 3, 3)) if point_covariance is None
+    S = (np.broadcast_to(1e-12 * np.eye(3), (N, 3, 3)) if point_covariance is None
          else as_array(point_covariance, (N, 3, 3), "point_covariance"))
     obs = np.all(np.isfinite(px), axis=2)
-    u = obs.any(axis=0) if use is None else (np.asarray(use, bool).reshape(N) & obs.any(axis=0))
-    idx = np.flatnonzero(u)
+    seen = obs.any(axis=0)
+    u = seen if use is None else (np.asarray(use, bool).reshape(N) & seen)
     dof = 2.0 * obs.sum(axis=0)
     nan6 = np.full((6, 6), np.nan)
-    if len(idx) < 3:
+    if np.count_nonzero(u) < 3:
         return WeightedPose(None, nan6, np.full(N, np.nan), dof, np.inf, False)
-    Xu, pxu, obsu, Su = X[idx], px[:, idx], obs[:, idx], S[idx]
+    idx = np.flatnonzero(seen)
+    Xs, pxs, obss = X[idx], px[:, idx], obs[:, idx]
+    info = np.linalg.inv(S[idx])
+    us = u[idx]
     R, t = world_from_object.R.copy(), world_from_object.t.copy()
-    z, A = _whitened(cams, Xu, pxu, obsu, Su, sigma_px, R, t)
-    cost = float(np.sum(z * z))
+
+    def terms(R, t):
+        chi2, M, m, B = _reduced(cams, Xs, pxs, obss, info, sigma_px, R, t)
+        Mu, mu, Bu = M[us], m[us], B[us]
+        H = np.einsum("nai,nab,nbj->ij", Bu, Mu, Bu)
+        g = np.einsum("nai,na->i", Bu, mu)
+        return chi2, float(np.sum(chi2[us])), H, g
+
+    chi2, cost, H, g = terms(R, t)
     lam = 1e-6
     for _ in range(int(max_iterations)):
-        H = np.einsum("nai,naj->ij", A, A)
-        g = np.einsum("nai,na->i", A, z)
         try:
             step = -np.linalg.solve(H + lam * np.diag(np.diag(H)), g)
         except np.linalg.LinAlgError:
             break
         Rn = project_to_rotation(cv2.Rodrigues(step[:3].reshape(3, 1))[0] @ R)
         tn = t + step[3:]
-        zn, An = _whitened(cams, Xu, pxu, obsu, Su, sigma_px, Rn, tn)
-        cn = float(np.sum(zn * zn))
+        chi2n, cn, Hn, gn = terms(Rn, tn)
         if np.isfinite(cn) and cn <= cost:
-            R, t, z, A, cost = Rn, tn, zn, An, cn
+            small = (np.linalg.norm(step[:3]) < step_tol_rad
+                     and np.linalg.norm(step[3:]) < step_tol_mm) \
+                or cost - cn <= cost_rtol * max(cost, 1e-30)
+            R, t, chi2, cost, H, g = Rn, tn, chi2n, cn, Hn, gn
             lam = max(lam / 10, 1e-12)
-            if np.linalg.norm(step[:3]) < step_tol_rad and np.linalg.norm(step[3:]) < step_tol_mm:
+            if small:
                 break
         else:
+            if np.isfinite(cn) and cn - cost <= cost_rtol * max(cost, 1e-30):
+                break  # at the minimum to rounding: nothing left to gain
             lam *= 10
             if lam > 1e6:
                 break
-    H = np.einsum("nai,naj->ij", A, A)
     if not np.all(np.isfinite(H)) or np.linalg.cond(H) > 1e15:
         return WeightedPose(None, nan6, np.full(N, np.nan), dof, np.inf, False)
-    chi2 = np.full(N, np.nan)
-    chi2[idx] = np.sum(z * z, axis=1)
-    return WeightedPose(Rigid3(R, t), np.linalg.inv(H), chi2, dof, cost, True)
+    out = np.full(N, np.nan)
+    out[idx] = chi2
+    return WeightedPose(Rigid3(R, t), np.linalg.inv(H), out, dof, cost, True)
 
 
 def point_covariance_under_pose(pose: Rigid3, covariance, point) -> np.ndarray:

@@ -28,7 +28,7 @@ import numpy as np
 
 from opticnav._checks import as_array, as_points
 from opticnav.geometry.rigid import Rigid3, align
-from opticnav.geometry.rotation import matrix_from_rodrigues, project_to_rotation
+from opticnav.geometry.rotation import matrix_from_rodrigues, project_to_rotation, skew_rows
 
 P = TypeVar("P")
 
@@ -501,11 +501,8 @@ def fit_rigid_weighted(src, dst, information=None, *, iterations: int = 5) -> Ri
         x = src @ R.T
         d = dst - x - t
         # d(p) = d + [x]_x w - dt for x -> exp(w) x + t + dt
-        J = np.zeros((len(src), 3, 6))
-        J[:, 0, 1], J[:, 0, 2] = x[:, 2], -x[:, 1]
-        J[:, 1, 0], J[:, 1, 2] = -x[:, 2], x[:, 0]
-        J[:, 2, 0], J[:, 2, 1] = x[:, 1], -x[:, 0]
-        J[:, :, 3:] = -np.eye(3)
+        J = np.concatenate([skew_rows(x), np.broadcast_to(-np.eye(3), (len(x), 3, 3))],
+                           axis=2)
         JW = np.einsum("nki,nkl->nil", J, W)
         H = np.einsum("nil,nlj->ij", JW, J)
         g = np.einsum("nil,nl->i", JW, d)

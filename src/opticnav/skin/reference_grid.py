@@ -9,7 +9,10 @@ restricted to windows, tracks it): the nearest keypoint of the same Laplacian si
 ``relocate_radius_px`` of the pipeline's pixel in every camera where the pipeline saw it,
 and of the projection of its point in the cameras where it did not (then also within a
 descriptor SSD of its other views). A keypoint claimed by two features is given to neither.
-The features seen in >= 2 cameras are triangulated from those raw keypoints (DLT and
+Each keypoint is then localized once more by the window detector itself (within 1 px,
+``detect_in_windows``: SURF maxima refined on the pixel grid), so that the reference
+positions and descriptors come from the same estimator as every tracked frame's. The
+features seen in >= 2 cameras are triangulated from those raw keypoints (DLT and
 reprojection refinement); those with a reprojection RMS above ``max_rms_px`` are dropped.
 
 The grid holds, per feature: its 3-D point (mm, world, at the reference frame), the
@@ -48,7 +51,12 @@ from opticnav.geometry.rig import Rig
 from opticnav.geometry.robust import Plane, Quadric
 from opticnav.geometry.triangulation import point_covariance, triangulate_points
 from opticnav.io.atomic import atomic_path
-from opticnav.skin.grid_features import Candidates, FeatureOptions, detect_full
+from opticnav.skin.grid_features import (
+    Candidates,
+    FeatureOptions,
+    detect_full,
+    detect_in_windows,
+)
 from opticnav.skin.pipeline import SkinOptions, process_frame
 
 __all__ = ["GRID_VERSION", "GridOptions", "RigIdentity", "ReferenceGrid", "build_reference_grid",
@@ -247,10 +255,35 @@ def _beneath(surface, point: np.ndarray, rig: Rig) -> np.ndarray:
     return -n if np.dot(n, cams - point) > 0 else n
 
 
-def grid_from_frame(rig: Rig, result, candidates: Mapping[str, Candidates], *,
-                    frame: int, options: GridOptions) -> ReferenceGrid:
-    """The grid from the pipeline's ``DetectorResult`` of the reference frame and the raw
-    images' features (``detect_full`` per camera). ``InputError`` for too few features."""
+def _relocalized(image, camera, cands: Candidates, used: np.ndarray,
+                 options: GridOptions) -> tuple[Candidates, np.ndarray]:
+    """The ``used`` keypoints of ``cands`` found again by the window detector (within 1 px,
+    same sign, the nearest), so that the grid's positions and descriptors come from the
+    tracker's own estimator. Returns the new candidates and, per old index, the new one (-1:
+    not found again)."""
+    kp = cands.keypoints.subset(used)
+    w = detect_in_windows(image, camera, kp.xy, kp.scale, radius_px=1.0,
+                          options=options.features)
+    remap = np.full(len(cands), -1, np.int64)
+    if len(w) == 0:
+        return Candidates.empty(), remap
+    d = np.linalg.norm(w.keypoints.xy - kp.xy[w.window], axis=1)
+    d[w.keypoints.sign != kp.sign[w.window]] = np.inf
+    order = np.lexsort((d, w.window))
+    first = order[np.r_[True, w.window[order][1:] != w.window[order][:-1]]]
+    first = first[np.isfinite(d[first])]
+    remap[used[w.window[first]]] = np.arange(len(first))
+    k = w.keypoints.subset(first)
+    return Candidates(np.full(len(first), -1, np.int64), k, w.descriptors[first],
+                      np.arange(len(first), dtype=np.int64)), remap
+
+
+def grid_from_frame(rig: Rig, result, images: Mapping[str, np.ndarray], *, frame: int,
+                    options: GridOptions) -> ReferenceGrid:
+    """The grid from the pipeline's ``DetectorResult`` of the reference frame and its raw
+    ``images`` (module docstring). ``InputError`` for too few features."""
+    candidates = {name: detect_full(img, rig[name], options=options.features)
+                  for name, img in images.items() if name in rig}
     names = rig.names
     C = len(names)
     sel = np.flatnonzero(result.tracks.inlier & result.tracks.consistent
@@ -294,6 +327,14 @@ def grid_from_frame(rig: Rig, result, candidates: Mapping[str, Candidates], *,
         h = hit[ci]
         vals, cnt = np.unique(h[h >= 0], return_counts=True)
         hit[ci, np.isin(h, vals[cnt > 1])] = -1
+    # the positions and descriptors of the tracker's window detector
+    for ci, name in enumerate(names):
+        if name not in candidates:
+            continue
+        got = hit[ci] >= 0
+        candidates[name], remap = _relocalized(images[name], rig[name], candidates[name],
+                                               hit[ci, got], options)
+        hit[ci, got] = remap[hit[ci, got]]
     px = _pixels(candidates, names, hit)
     keep = np.sum(np.isfinite(px[..., 0]), axis=0) >= 2
     cams = [rig[n] for n in names]
@@ -362,9 +403,7 @@ def build_reference_grid(rig: Rig, images: Mapping[str, np.ndarray], *, frame: i
     det = options.features.detector
     res = process_frame(rig, images, options=options.skin.with_(detectors=(det,)), rng=rng,
                         frame=frame)
-    cands = {name: detect_full(img, rig[name], options=options.features)
-             for name, img in images.items()}
-    return grid_from_frame(rig, res.detectors[det], cands, frame=frame, options=options)
+    return grid_from_frame(rig, res.detectors[det], images, frame=frame, options=options)
 
 
 # -- reference_grid.npz -----------------------------------------------------------------------

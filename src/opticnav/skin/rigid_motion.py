@@ -12,10 +12,12 @@ which the grid's N features were found in the frame's C cameras (NaN = not found
    under a changed view).
 2. **Refinement, all cameras at once, in 2-D**: the maximum-likelihood pose
    (``geometry.pose.refine_pose_weighted``) of the reference points, each with its
-   covariance ``S_ref + e^2 I``, from every observation of the inliers, features seen
-   in one camera included. The inliers are the features whose whitened residual is within
-   the ``inlier_quantile`` of chi^2 with 2 x views degrees of freedom; refinement and
-   inliers are iterated until the set is stable (at most 4 times).
+   covariance ``S_ref + e^2 I``, from every inlier observation, features seen in one
+   camera included. Each observation (a feature in one camera) is an inlier if its
+   whitened residual under the pose is within the ``inlier_quantile`` of chi^2 with 2
+   degrees of freedom (so a feature hidden in one camera, where its window found something
+   else, keeps its other views); refinement and inliers are iterated until the set is
+   stable (at most 5 times). A feature is an inlier if any of its observations is.
 3. **Quality**: inliers (features), residual (RMS 3-D distance of the multi-view
    inliers to the moved reference points, mm; RMS reprojection error of all inlier
    observations, px), chi^2 per degree of freedom, spread (RMS extent of the inliers'
@@ -38,7 +40,11 @@ from opticnav.geometry.camera import Camera
 from opticnav.geometry.pose import point_covariance_under_pose, refine_pose_weighted
 from opticnav.geometry.rigid import Rigid3
 from opticnav.geometry.robust import fit_rigid_msac
-from opticnav.geometry.triangulation import point_covariance, triangulate_points
+from opticnav.geometry.triangulation import (
+    point_covariance,
+    projection_jacobian,
+    triangulate_points,
+)
 
 __all__ = ["STATUS_OK", "STATUS_LOST", "MotionOptions", "MotionEstimate", "estimate_motion"]
 
@@ -107,7 +113,8 @@ class MotionOptions:
 class MotionEstimate:
     """One frame's motion ``world_k_from_reference`` (None unless OK; falsy when LOST).
 
-    inlier (N,) bool per grid feature; found: features found in >= 1 camera; residual_mm,
+    inlier (N,) bool per grid feature (some observation of it used); used (C, N) the
+    observations used; found: features found in >= 1 camera; residual_mm,
     residual_px, chi2_per_dof, spread_mm, uncertainty_mm as in the module docstring (NaN
     where not reached); candidate: the pose before the trust checks (None if none), for
     diagnostics only; reason: why it is LOST ("" when OK).
@@ -125,6 +132,7 @@ class MotionEstimate:
     covariance: np.ndarray
     candidate: Rigid3 | None
     reason: str = ""
+    used: np.ndarray | None = None
 
     def __bool__(self) -> bool:
         return self.status == STATUS_OK
@@ -140,8 +148,9 @@ def _lost(n: int, found: int, reason: str, candidate=None, **kw) -> MotionEstima
     vals.update(kw)
     inl = vals.pop("inlier", np.zeros(n, bool))
     cov = vals.pop("covariance", np.full((6, 6), np.nan))
+    used = vals.pop("used", None)
     return MotionEstimate(STATUS_LOST, None, inl, found, candidate=candidate, covariance=cov,
-                          reason=reason, **vals)
+                          reason=reason, used=used, **vals)
 
 
 def _spread(points: np.ndarray) -> float:
@@ -149,6 +158,24 @@ def _spread(points: np.ndarray) -> float:
         return 0.0
     ev = np.linalg.eigvalsh(np.cov((points - points.mean(axis=0)).T))
     return float(math.sqrt(max(ev[1], 0.0)))
+
+
+def _view_chi2(cams, X, px, obs, S_ref, sigma: float, pose: Rigid3) -> np.ndarray:
+    """(C, N) squared Mahalanobis residual of every observation under ``pose`` (its
+    covariance sigma^2 I + J R S R^T J^T); inf where not observed."""
+    out = np.full(obs.shape, np.inf)
+    x = pose.apply(X)
+    S = np.einsum("ij,njk,lk->nil", pose.R, S_ref, pose.R)
+    for ci, cam in enumerate(cams):
+        o = obs[ci]
+        if not o.any():
+            continue
+        proj, J = projection_jacobian(cam, x[o])
+        r = proj - px[ci, o]
+        C = sigma ** 2 * np.eye(2) + np.einsum("nai,nij,nbj->nab", J, S[o], J)
+        m = np.einsum("na,nab,nb->n", r, np.linalg.inv(C), r)
+        out[ci, o] = np.where(np.isfinite(m), m, np.inf)
+    return out
 
 
 def estimate_motion(grid, cameras: Sequence[Camera], pixels, *, options: MotionOptions,
@@ -184,29 +211,29 @@ def estimate_motion(grid, cameras: Sequence[Camera], pixels, *, options: MotionO
     if ms.params is None:
         return _lost(N, found, f"MSAC: {ms.reason}")
     pose = ms.params
-    use = np.zeros(N, bool)
-    use[multi[ms.inliers]] = True
-    # single-view features join if consistent with the MSAC pose
-    dof = 2.0 * n_views
-    bound = np.where(n_views > 0, chi2_dist.ppf(options.inlier_quantile, np.maximum(dof, 1)),
-                     0.0)
+    # every observation is judged on its own (a hand hides a feature in one camera, the
+    # window there finds something else): kept if its residual is within the chi^2(2)
+    # bound under the pose; the pose is refined on the kept ones, until they are stable
+    b2 = chi2_dist.ppf(options.inlier_quantile, 2)
+    used = obs & (_view_chi2(cams, X, px, obs, S_ref, sigma, pose) <= b2)
     res = None
-    for _ in range(4):
-        res = refine_pose_weighted(cams, X, px, pose, sigma_px=sigma, point_covariance=S_ref,
-                                   use=use)
+    for _ in range(5):
+        res = refine_pose_weighted(cams, X, np.where(used[..., None], px, np.nan), pose,
+                                   sigma_px=sigma, point_covariance=S_ref)
         if not res:
             return _lost(N, found, "refinement failed (degenerate inliers)", candidate=pose)
         pose = res.world_from_object
-        chi = refine_pose_weighted(cams, X, px, pose, sigma_px=sigma, point_covariance=S_ref,
-                                   max_iterations=0).chi2
-        new = (n_views > 0) & (chi <= bound)
-        if np.array_equal(new, use):
+        new = obs & (_view_chi2(cams, X, px, obs, S_ref, sigma, pose) <= b2)
+        if np.array_equal(new, used):
             break
-        use = new
-        if np.count_nonzero(use) < 3:
+        used = new
+        if np.count_nonzero(used.any(axis=0)) < 3:
             return _lost(N, found, "too few inliers after refinement", candidate=pose)
-    res = refine_pose_weighted(cams, X, px, pose, sigma_px=sigma, point_covariance=S_ref,
-                               use=use, max_iterations=0)
+    else:
+        res = refine_pose_weighted(cams, X, np.where(used[..., None], px, np.nan), pose,
+                                   sigma_px=sigma, point_covariance=S_ref, max_iterations=0)
+    use = used.any(axis=0)
+    dof = 2.0 * used.sum(axis=0)
     n_inl = int(np.count_nonzero(use))
     # residuals
     moved = pose.apply(X)
@@ -215,7 +242,7 @@ def estimate_motion(grid, cameras: Sequence[Camera], pixels, *, options: MotionO
     residual_mm = float(np.sqrt(np.mean(d3 ** 2))) if len(d3) else math.nan
     r2, n_obs = 0.0, 0
     for ci, cam in enumerate(cams):
-        o = obs[ci] & use
+        o = used[ci]
         if o.any():
             r2 += float(np.sum((cam.project(moved[o]) - px[ci, o]) ** 2))
             n_obs += int(o.sum())
@@ -225,7 +252,8 @@ def estimate_motion(grid, cameras: Sequence[Camera], pixels, *, options: MotionO
     cov_t = point_covariance_under_pose(pose, res.covariance, grid.target_mm)
     unc = float(math.sqrt(max(np.trace(cov_t), 0.0)))
     stats = dict(residual_mm=residual_mm, residual_px=residual_px, chi2_per_dof=chi2_per_dof,
-                 spread_mm=spread, uncertainty_mm=unc, inlier=use, covariance=res.covariance)
+                 spread_mm=spread, uncertainty_mm=unc, inlier=use, covariance=res.covariance,
+                 used=used)
     checks = [
         (n_inl >= options.min_inliers, f"{n_inl} inliers < {options.min_inliers}"),
         (n_inl >= options.min_inlier_ratio * found,
@@ -243,4 +271,4 @@ def estimate_motion(grid, cameras: Sequence[Camera], pixels, *, options: MotionO
     if failed:
         return _lost(N, found, "; ".join(failed), candidate=pose, **stats)
     return MotionEstimate(STATUS_OK, pose, use, found, residual_mm, residual_px, chi2_per_dof,
-                          spread, unc, res.covariance, pose)
+                          spread, unc, res.covariance, pose, used=used)
