@@ -25,9 +25,10 @@ the tracked motion) and the body truth only.
 
 The TRE of a target p in frame k is ``|E_k p - T_k p|`` (E the estimate, T the truth,
 both relative to the reference frame: ``T_k = G_k G_ref^-1`` for the body truth G).
-Statistics are over every trusted (OK) frame but the reference frame, and every target.
-The rotation error is the angle of ``R_E R_T^T`` (degrees). The share of frames tracked
-is OK frames / frames, the reference frame not counted.
+Statistics are over every trusted (OK) frame but the tracker's own reference frame (its
+identity row; a frame tracked by a grid built elsewhere counts, even at the reference
+moment), and every target. The rotation error is the angle of ``R_E R_T^T`` (degrees).
+The share of frames tracked is OK frames / frames, the reference row not counted.
 """
 
 from __future__ import annotations
@@ -133,12 +134,16 @@ def evaluate_motion(est_rows, gt_rows, *, reference_frame: int, targets: np.ndar
                 st[f] = a.dst_from_src
                 nonrigid[f] = a.rms_mm
         truths = {"skin": st, "body": body}
-    frames = [r.frame for r in est_rows if r.frame != reference_frame]
+    # the tracker's own reference row (the identity by definition) is not a measurement;
+    # a frame tracked by a grid from elsewhere (even of the reference moment) is
+    own = reference_frame_of(est_rows) == reference_frame
+    skip = reference_frame if own else None
+    frames = [r.frame for r in est_rows if r.frame != skip]
     missing = [f for f in frames if f not in body]
     if missing:
         raise InputError(f"the ground truth has no frame(s) {missing[:5]}", field="frame")
-    ok = [r for r in est_rows if r and r.frame != reference_frame]
-    lost = [r.frame for r in est_rows if not r and r.frame != reference_frame]
+    ok = [r for r in est_rows if r and r.frame != skip]
+    lost = [r.frame for r in est_rows if not r and r.frame != skip]
     out: dict = {"reference_frame": int(reference_frame), "n_frames": len(frames),
                  "n_ok": len(ok), "lost_frames": lost,
                  "tracked_share": len(ok) / len(frames) if frames else math.nan,

@@ -15,7 +15,9 @@ Per frame:
    motion since the last frame (at most ``max_search_radius_px``): the tracker's detector
    (SURF Fast-Hessian maxima at the feature's scale, or MSER regions), upright SURF
    descriptors; matched to the grid feature by descriptor (SSD, ratio test, same sign) and,
-   by the window, by distance to the prediction.
+   by the window, by distance to the prediction. When fewer than ``refind_share`` of the
+   features searched for are found (the prediction was off), the pass is repeated once
+   around its own estimate.
 3. **estimate** (``skin.rigid_motion.estimate_motion``): MSAC then the covariance-weighted
    refinement over all cameras, and the trust checks.
 4. **loss and re-acquisition**: when the window pass is not trusted (or there is no
@@ -75,6 +77,8 @@ class TrackingOptions:
     search_radius_px:     window radius around a predicted feature.
     radius_per_motion_px: added per pixel of the feature's predicted image motion.
     max_search_radius_px: cap of the window radius.
+    refind_share:         a window pass that found fewer than this share of the features
+                          it searched for is repeated once around its estimate.
     reacquire:            search the whole frame when the window pass is not trusted.
     """
 
@@ -83,6 +87,7 @@ class TrackingOptions:
     search_radius_px: float = 8.0
     radius_per_motion_px: float = 0.5
     max_search_radius_px: float = 40.0
+    refind_share: float = 0.9
     reacquire: bool = True
 
     def __post_init__(self):
@@ -100,6 +105,9 @@ class TrackingOptions:
         if self.max_search_radius_px < self.search_radius_px:
             raise ValueError("TrackingOptions.max_search_radius_px: must be >= "
                              "search_radius_px")
+        if not (_num(self.refind_share) and 0 <= self.refind_share <= 1):
+            raise ValueError(f"TrackingOptions.refind_share: expected in [0, 1], got "
+                             f"{self.refind_share!r}")
         if not isinstance(self.reacquire, bool):
             raise ValueError("TrackingOptions.reacquire: expected a bool")
 
@@ -184,10 +192,15 @@ class PatientTracker:
         self._history = (self._history + [(int(frame), pose)])[-2:]
 
     # -- the frame's measurements -----------------------------------------------------------
-    def _window_pixels(self, images, pred: Rigid3, last: Rigid3 | None, timings) -> np.ndarray:
+    def _window_pixels(self, images, pred: Rigid3, last: Rigid3 | None, timings, *,
+                       radius_px: float | None = None) -> tuple[np.ndarray, int]:
+        """Per camera and grid feature, the matched pixel of the window pass around
+        ``pred`` (radius ``radius_px``, else from the feature's motion since ``last``), and
+        the number of features searched for (a window inside some image)."""
         g, o = self.grid, self.options
         N, C = len(g), len(self.cameras)
         px = np.full((C, N, 2), np.nan)
+        searched = np.zeros(N, bool)
         Xp = pred.apply(g.points_mm)
         Xl = None if last is None else last.apply(g.points_mm)
         for ci, cam in enumerate(self.cameras):
@@ -197,8 +210,9 @@ class PatientTracker:
             idx = np.flatnonzero(g.observed[ci])
             t0 = time.perf_counter()
             c = cam.project(Xp[idx])
-            rad = np.full(len(idx), o.search_radius_px)
-            if Xl is not None:
+            searched[idx[cam.in_image(np.nan_to_num(c, nan=-1e9))]] = True
+            rad = np.full(len(idx), o.search_radius_px if radius_px is None else radius_px)
+            if Xl is not None and radius_px is None:
                 step = np.linalg.norm(c - cam.project(Xl[idx]), axis=1)
                 rad = np.minimum(o.search_radius_px + o.radius_per_motion_px
                                  * np.nan_to_num(step), o.max_search_radius_px)
@@ -213,7 +227,22 @@ class PatientTracker:
             ok = best >= 0
             px[ci, idx[ok]] = cands.keypoints.xy[best[ok]]
             timings["match"] += time.perf_counter() - t1
-        return px
+        return px, int(np.count_nonzero(searched))
+
+    def _window_estimate(self, imgs, pred: Rigid3, last: Rigid3 | None, timings, *,
+                         radius_px: float | None = None) -> MotionEstimate:
+        """The window pass and its estimate; when it found fewer than ``refind_share`` of
+        the features searched for (the prediction was off: they lay outside their windows),
+        the pass is repeated once around the estimate."""
+        px, searched = self._window_pixels(imgs, pred, last, timings, radius_px=radius_px)
+        est = self._estimate(px, timings)
+        if est.candidate is not None and est.found < self.options.refind_share * searched:
+            px, _ = self._window_pixels(imgs, est.candidate, None, timings,
+                                        radius_px=self.options.search_radius_px)
+            again = self._estimate(px, timings)
+            if again or not est:
+                est = again
+        return est
 
     def _full_pixels(self, images) -> np.ndarray:
         g, o = self.grid, self.options
@@ -270,9 +299,8 @@ class PatientTracker:
         if not est:
             return PatientPose.from_estimate(frame, est, "none", timings,
                                              f"re-acquisition: {est.reason}")
-        pose = est.world_k_from_reference
-        px = self._window_pixels(imgs, pose, None, timings)
-        fin = self._estimate(px, timings)
+        fin = self._window_estimate(imgs, est.world_k_from_reference, None, timings,
+                                    radius_px=self.options.search_radius_px)
         if not fin:
             return PatientPose.from_estimate(frame, fin, "none", timings,
                                              f"re-acquisition, window pass: {fin.reason}")
@@ -287,8 +315,10 @@ class PatientTracker:
         timings["predict"] += time.perf_counter() - t0
         result = None
         if pred is not None:
-            px = self._window_pixels(imgs, pred, last, timings)
-            est = self._estimate(px, timings)
+            # no motion known yet (the first frame after the reference or a re-acquisition):
+            # the prediction is the last pose, as uncertain as a frame's motion can be
+            r = 0.5 * self.options.max_search_radius_px if len(self._history) < 2 else None
+            est = self._window_estimate(imgs, pred, last, timings, radius_px=r)
             result = PatientPose.from_estimate(frame, est, "window", timings)
         if (result is None or not result) and self.options.reacquire:
             first = result

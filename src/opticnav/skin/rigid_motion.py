@@ -9,7 +9,10 @@ which the grid's N features were found in the frame's C cameras (NaN = not found
    fits ``y ≈ R x + t`` between the reference points x and these points y, residual the
    Mahalanobis distance under ``S_ref + S_k + e^2 I`` (e = ``model_error_mm``: what no
    covariance of the pixel noise holds: the skin's non-rigid motion, detector biases
-   under a changed view).
+   under a changed view). With ``adaptive_model_error`` e is then re-estimated from the
+   MSAC pose's residuals (their median, beyond the measurement noise): a breathing
+   cylinder's skin stretches by a few tenths of a mm across the patch, and a fixed
+   e = 0.05 mm would reject its edges and fit the centre only.
 2. **Refinement, all cameras at once, in 2-D**: the maximum-likelihood pose
    (``geometry.pose.refine_pose_weighted``) of the reference points, each with its
    covariance ``S_ref + e^2 I``, from every inlier observation, features seen in one
@@ -60,7 +63,12 @@ def _num(v) -> bool:
 class MotionOptions:
     """Estimation and trust bounds (validated; see the module docstring).
 
-    model_error_mm:           isotropic 3-D error added to every point's covariance.
+    model_error_mm:           isotropic 3-D error added to every point's covariance (the
+                              smallest, with ``adaptive_model_error``).
+    adaptive_model_error:     estimate the frame's model error from the MSAC pose's 3-D
+                              residuals (robustly: their median), at most
+                              ``max_model_error_mm``; a breathing skin that stretches
+                              (a cylinder's) then keeps its whole patch as inliers.
     msac_threshold:           MSAC inlier bound, Mahalanobis distance (3 dof).
     msac_max_iterations:      cap on MSAC samples.
     max_triangulation_rms_px: a frame's multi-view feature with a larger reprojection
@@ -76,6 +84,8 @@ class MotionOptions:
     """
 
     model_error_mm: float = 0.05
+    adaptive_model_error: bool = True
+    max_model_error_mm: float = 0.5
     msac_threshold: float = 3.5
     msac_max_iterations: int = 300
     max_triangulation_rms_px: float = 1.5
@@ -92,6 +102,12 @@ class MotionOptions:
             if not (_num(getattr(self, f)) and getattr(self, f) >= 0):
                 raise ValueError(f"MotionOptions.{f}: expected a number >= 0, got "
                                  f"{getattr(self, f)!r}")
+        if not isinstance(self.adaptive_model_error, bool):
+            raise ValueError("MotionOptions.adaptive_model_error: expected a bool")
+        if not (_num(self.max_model_error_mm)
+                and self.max_model_error_mm >= self.model_error_mm):
+            raise ValueError(f"MotionOptions.max_model_error_mm: expected >= model_error_mm, "
+                             f"got {self.max_model_error_mm!r}")
         for f in ("msac_threshold", "max_triangulation_rms_px", "min_spread_mm",
                   "max_residual_mm", "max_chi2_per_dof", "max_uncertainty_mm"):
             if not (_num(getattr(self, f)) and getattr(self, f) > 0):
@@ -133,6 +149,7 @@ class MotionEstimate:
     candidate: Rigid3 | None
     reason: str = ""
     used: np.ndarray | None = None
+    model_error_mm: float = math.nan
 
     def __bool__(self) -> bool:
         return self.status == STATUS_OK
@@ -149,8 +166,9 @@ def _lost(n: int, found: int, reason: str, candidate=None, **kw) -> MotionEstima
     inl = vals.pop("inlier", np.zeros(n, bool))
     cov = vals.pop("covariance", np.full((6, 6), np.nan))
     used = vals.pop("used", None)
+    e = vals.pop("model_error_mm", math.nan)
     return MotionEstimate(STATUS_LOST, None, inl, found, candidate=candidate, covariance=cov,
-                          reason=reason, used=used, **vals)
+                          reason=reason, used=used, model_error_mm=e, **vals)
 
 
 def _spread(points: np.ndarray) -> float:
@@ -176,6 +194,22 @@ def _view_chi2(cams, X, px, obs, S_ref, sigma: float, pose: Rigid3) -> np.ndarra
         m = np.einsum("na,nab,nb->n", r, np.linalg.inv(C), r)
         out[ci, o] = np.where(np.isfinite(m), m, np.inf)
     return out
+
+
+#: the median length of a 3-D standard normal vector
+_MEDIAN_NORM_3D = 1.5382
+
+
+def _model_error(d: np.ndarray, cov: np.ndarray, options: MotionOptions) -> float:
+    """The model error (mm) the residuals ``d`` (M, 3) show beyond their measurement
+    covariances ``cov`` (M, 3, 3): robust (the median residual length, so up to half of
+    them may be wrong matches), within [model_error_mm, max_model_error_mm]."""
+    if len(d) == 0:
+        return options.model_error_mm
+    s2 = (np.median(np.linalg.norm(d, axis=1)) / _MEDIAN_NORM_3D) ** 2
+    noise = np.median(np.trace(cov, axis1=1, axis2=2) / 3.0)
+    e = math.sqrt(max(s2 - noise, 0.0))
+    return float(min(max(e, options.model_error_mm), options.max_model_error_mm))
 
 
 def estimate_motion(grid, cameras: Sequence[Camera], pixels, *, options: MotionOptions,
@@ -211,6 +245,10 @@ def estimate_motion(grid, cameras: Sequence[Camera], pixels, *, options: MotionO
     if ms.params is None:
         return _lost(N, found, f"MSAC: {ms.reason}")
     pose = ms.params
+    e_eff = options.model_error_mm
+    if options.adaptive_model_error:
+        e_eff = _model_error(Y - pose.apply(X[multi]), grid.cov_mm2[multi] + S_k, options)
+        S_ref = grid.cov_mm2 + e_eff ** 2 * np.eye(3)
     # every observation is judged on its own (a hand hides a feature in one camera, the
     # window there finds something else): kept if its residual is within the chi^2(2)
     # bound under the pose; the pose is refined on the kept ones, until they are stable
@@ -253,7 +291,7 @@ def estimate_motion(grid, cameras: Sequence[Camera], pixels, *, options: MotionO
     unc = float(math.sqrt(max(np.trace(cov_t), 0.0)))
     stats = dict(residual_mm=residual_mm, residual_px=residual_px, chi2_per_dof=chi2_per_dof,
                  spread_mm=spread, uncertainty_mm=unc, inlier=use, covariance=res.covariance,
-                 used=used)
+                 used=used, model_error_mm=e_eff)
     checks = [
         (n_inl >= options.min_inliers, f"{n_inl} inliers < {options.min_inliers}"),
         (n_inl >= options.min_inlier_ratio * found,
@@ -271,4 +309,4 @@ def estimate_motion(grid, cameras: Sequence[Camera], pixels, *, options: MotionO
     if failed:
         return _lost(N, found, "; ".join(failed), candidate=pose, **stats)
     return MotionEstimate(STATUS_OK, pose, use, found, residual_mm, residual_px, chi2_per_dof,
-                          spread, unc, res.covariance, pose, used=used)
+                          spread, unc, res.covariance, pose, used=used, model_error_mm=e_eff)
