@@ -164,3 +164,51 @@ def test_cloud_figure_renders(tmp_path):
     p, _ = _results(tmp_path / "r1")
     png = figure_png(fig_cloud(load_results(p)))
     assert png[:8] == b"\x89PNG\r\n\x1a\n" and len(png) > 10_000
+
+
+# -- patient motion ------------------------------------------------------------------------
+
+def _motion_folder(tmp_path):
+    """A patient-tracking folder (3 frames, frame 2 LOST, with its grid) and a gt folder."""
+    from _patient import four_camera_rig, synthetic_grid
+    from opticnav.skin.motion_io import MotionRow, write_motion
+    from opticnav.skin.reference_grid import save_grid
+
+    grid, _ = synthetic_grid(four_camera_rig(), np.random.default_rng(0), n=30)
+    out, gt = tmp_path / "track", tmp_path / "gt"
+    truth = [Rigid3.from_rodrigues([0, 0.001 * k, 0], [k, -k, 0.2 * k]) for k in range(4)]
+    save_grid(grid, out / "reference_grid.npz")
+    est = [truth[0], Rigid3(np.eye(3), [0.05, 0, 0]) @ truth[1], None, truth[3]]
+    write_motion(out / "patient_motion.csv",
+                 [MotionRow(k, "OK" if p else "LOST", p, 28 - k, 0.05)
+                  for k, p in enumerate(est)])
+    write_csv(gt / "patient_motion.csv", ("frame", "x_mm", "y_mm", "z_mm", "rx", "ry", "rz",
+                                          "breathing_mm"),
+              [(k, *p.t, *p.rvec, 0.1 * k) for k, p in enumerate(truth)])
+    return out, gt
+
+
+def test_report_of_a_patient_motion(tmp_path, capsys):
+    out, gt = _motion_folder(tmp_path)
+    assert main(["report", str(out), "--gt", str(gt)]) == 0
+    printed = capsys.readouterr().out
+    assert "patient motion, 3/4 frames OK" in printed and "TRE rms" in printed
+    html = (out / "report.html").read_text()
+    assert "Patient motion: track" in html and "TRE against the ground truth" in html
+    imgs = re.findall(r"src='data:image/png;base64,([^']+)'", html)
+    assert len(imgs) == 1 and base64.b64decode(imgs[0])[:4] == b"\x89PNG"
+    m = json.loads((out / "report_tables.json").read_text())["motion"][0]
+    ev = m["evaluation"]
+    assert ev["lost_frames"] == [2] and ev["targets_from"] == "reference_grid"
+    # frame 1 is 0.05 mm off, frame 3 exact: the TRE is known
+    assert ev["truths"]["body"]["tre_mm"]["0"]["max"] == pytest.approx(0.05)
+    assert ev["truths"]["body"]["tre_mm"]["0"]["min"] == pytest.approx(0.0, abs=1e-9)
+
+
+def test_report_of_skin_features_and_a_motion(tmp_path):
+    out, _ = _motion_folder(tmp_path)
+    p, _ = _results(tmp_path / "r1")
+    assert main(["report", str(p), str(out), "--quiet"]) == 0
+    html = (p / "report.html").read_text()
+    assert "Welch" in html and "Patient motion: track" in html
+    assert len(re.findall("data:image/png", html)) == 5  # 4 skin figures + motion

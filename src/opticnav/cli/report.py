@@ -2,8 +2,9 @@
 
   opticnav report OUT [OUT2 ...] [--gt GT_DIR ...] [--capture CAPTURE] [--pair camA|camB]
 
-Each OUT is a results folder of ``opticnav skin`` (features.csv + summary.json); several
-give a per-capture table and a total. Printed and written to the FIRST OUT:
+Each OUT is a results folder of ``opticnav skin`` (features.csv + summary.json) or of
+``opticnav track-patient`` (patient_motion.csv); several give a per-capture table and a
+total. Printed and written to the FIRST OUT:
 
   OUT/report.html         one self-contained page (figures embedded as PNG): tables per
                           region, capture and detector (n, mean, std, rms, min, q1, median,
@@ -11,11 +12,15 @@ give a per-capture table and a total. Printed and written to the FIRST OUT:
                           discarded ratio), MSER vs SURF Welch t-test and F-test, time per
                           stage; figures: detections and matches on the images of one pair,
                           error histogram per detector, box plots per capture, 3-D inlier
-                          (blue) / outlier (red) cloud, time per stage
+                          (blue) / outlier (red) cloud, time per stage; for a patient
+                          motion: translation (of the patch centre) and rotation against
+                          frame, estimated and true, inliers and status per frame, and
+                          with --gt the TRE table
   OUT/report_tables.json  the same tables as JSON
 
-``--gt``: a phantom's gt folder (gt/skin_features.csv), one for every OUT or one for all:
-adds the distance of the inliers to the ground truth. The capture for the image figure is
+``--gt``: a phantom's gt folder (gt/skin_features.csv, gt/patient_motion.csv), one for
+every OUT or one for all: adds the distance of the inliers to the ground truth, and the
+true motion and the TRE. The capture for the image figure is
 the one recorded in summary.json (``capture``), else ``--capture``.
 """
 
@@ -57,6 +62,17 @@ def _print_tables(tables: dict) -> None:
     quantities = [("triangulation_error_mm", "triangulation error of the inliers (mm)")]
     if tables["has_gt"]:
         quantities.append(("distance_to_gt_mm", "distance of the inliers to the GT (mm)"))
+    for m in tables.get("motion", []):
+        ev = m.get("evaluation")
+        line = f"{m['name']}: patient motion, {m['n_ok']}/{m['n_frames']} frames OK"
+        if ev is not None:
+            skin = ev["truths"].get("skin", ev["truths"]["body"])
+            line += "; TRE rms " + ", ".join(
+                f"{d} mm: {_fmt(v['rms'])}" for d, v in skin["tre_mm"].items())
+            line += f"; rotation rms {_fmt(skin['rotation_error_deg']['rms'])} deg"
+        console.print(line)
+    if not tables["rows"]:
+        return
     for q, title in quantities:
         t = Table(title=title)
         for c in ("capture", "region", "detector"):

@@ -36,6 +36,7 @@ from __future__ import annotations
 import json
 import math
 from collections.abc import Sequence
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -49,7 +50,8 @@ from opticnav.io.tables import read_table
 from opticnav.skin.motion_io import read_motion
 from opticnav.skin.reference_grid import load_grid
 
-__all__ = ["DEPTHS_MM", "evaluate_motion", "evaluate_motion_files", "reference_frame_of"]
+__all__ = ["DEPTHS_MM", "GroundTruth", "evaluate_motion", "evaluate_motion_files",
+           "read_ground_truth", "reference_frame_of", "truth_motions"]
 
 DEPTHS_MM = (0.0, 40.0, 60.0, 80.0)
 TRUTHS = ("skin", "body")
@@ -108,6 +110,32 @@ def _relative(g: dict[int, Rigid3], ref: int) -> dict[int, Rigid3]:
     return {f: p @ inv for f, p in g.items()}
 
 
+def truth_motions(gt_rows, *, reference_frame: int,
+                  skin: dict[int, dict[int, np.ndarray]] | None = None
+                  ) -> tuple[dict[str, dict[int, Rigid3]], dict[int, float]]:
+    """The true motions relative to ``reference_frame``: {"skin": ..., "body": ...} (the
+    skin truth only with ``skin``, the true skin features by frame and id), each
+    {frame: world_k_from_reference}; and per frame the skin truth's non-rigidity (RMS
+    residual of its Kabsch fit, mm)."""
+    gt = {r.frame: r.world_k_from_reference for r in gt_rows if r}
+    if reference_frame not in gt:
+        raise InputError(f"the ground truth has no frame {reference_frame} (the reference)",
+                         field="frame")
+    body = _relative(gt, reference_frame)
+    nonrigid: dict[int, float] = {}
+    if skin is None or reference_frame not in skin:
+        return {"body": body}, nonrigid
+    ref = skin[reference_frame]
+    st = {}
+    for f, pts in skin.items():
+        ids = sorted(set(ref) & set(pts))
+        a = align(np.array([ref[i] for i in ids]), np.array([pts[i] for i in ids]))
+        if a:
+            st[f] = a.dst_from_src
+            nonrigid[f] = a.rms_mm
+    return {"skin": st, "body": body}, nonrigid
+
+
 def evaluate_motion(est_rows, gt_rows, *, reference_frame: int, targets: np.ndarray,
                     normals: np.ndarray, skin: dict[int, dict[int, np.ndarray]] | None = None,
                     depths_mm: Sequence[float] = DEPTHS_MM) -> dict:
@@ -117,23 +145,8 @@ def evaluate_motion(est_rows, gt_rows, *, reference_frame: int, targets: np.ndar
     patient; ``skin``: true skin features {frame: {id: point}} for the skin truth (else
     only the body truth). Returns a JSON-able dict (module docstring).
     """
-    gt = {r.frame: r.world_k_from_reference for r in gt_rows if r}
-    if reference_frame not in gt:
-        raise InputError(f"the ground truth has no frame {reference_frame} (the reference)",
-                         field="frame")
-    body = _relative(gt, reference_frame)
-    truths: dict[str, dict[int, Rigid3]] = {"body": body}
-    nonrigid: dict[int, float] = {}
-    if skin is not None and reference_frame in skin:
-        ref = skin[reference_frame]
-        st = {}
-        for f, pts in skin.items():
-            ids = sorted(set(ref) & set(pts))
-            a = align(np.array([ref[i] for i in ids]), np.array([pts[i] for i in ids]))
-            if a:
-                st[f] = a.dst_from_src
-                nonrigid[f] = a.rms_mm
-        truths = {"skin": st, "body": body}
+    truths, nonrigid = truth_motions(gt_rows, reference_frame=reference_frame, skin=skin)
+    body = truths["body"]
     # the tracker's own reference row (the identity by definition) is not a measurement;
     # a frame tracked by a grid from elsewhere (even of the reference moment) is
     own = reference_frame_of(est_rows) == reference_frame
@@ -182,31 +195,30 @@ def evaluate_motion(est_rows, gt_rows, *, reference_frame: int, targets: np.ndar
     return out
 
 
-def evaluate_motion_files(est_path: str | Path, gt_path: str | Path, *,
-                          reference_frame: int | None = None,
-                          depths_mm: Sequence[float] = DEPTHS_MM) -> dict:
-    """``evaluate_motion`` of two patient_motion.csv files (the tracker's and a phantom's
-    ``gt/patient_motion.csv``), with the targets and skin truth from the gt folder's
-    ``skin_features.csv`` and ``surface.json`` where present (module docstring)."""
-    est_path, gt_path = Path(est_path), Path(gt_path)
-    est = read_motion(est_path)
-    gt = read_motion(gt_path)
-    if not est:
-        raise InputError("no rows", path=est_path)
-    ref = reference_frame if reference_frame is not None else reference_frame_of(est)
-    if ref is None:
-        summary = est_path.parent / "summary.json"
-        if summary.is_file():
-            try:
-                ref = int(json.loads(summary.read_text(encoding="utf-8"))["reference_frame"])
-            except (ValueError, KeyError, TypeError):
-                ref = None
-    if ref is None:
-        raise InputError("no identity row (the reference frame) and no summary.json beside "
-                         "it: give --reference-frame", path=est_path, field="frame")
+@dataclass(frozen=True, eq=False)
+class GroundTruth:
+    """A ground-truth patient_motion.csv with what lies beside it: ``rows``; ``skin``, the
+    true skin features {frame: {id: point}} (None without gt/skin_features.csv); the
+    targets (M, 3) on the skin at the reference frame and their inward normals (M, 3);
+    ``targets_from``: "gt" or "reference_grid"."""
+
+    rows: list
+    skin: dict[int, dict[int, np.ndarray]] | None
+    targets: np.ndarray
+    normals: np.ndarray
+    targets_from: str
+
+
+def read_ground_truth(gt_path: str | Path, *, reference_frame: int,
+                      estimate: str | Path | None = None) -> GroundTruth:
+    """The ground truth and its targets (module docstring): from the gt folder's
+    skin_features.csv and surface.json, else from the reference_grid.npz beside
+    ``estimate`` (InputError when neither exists)."""
+    gt_path = Path(gt_path)
+    rows = read_motion(gt_path)
+    ref = int(reference_frame)
     gt_dir = gt_path.parent
     sf, surf = gt_dir / "skin_features.csv", gt_dir / "surface.json"
-    skin = None
     if sf.is_file() and surf.is_file():
         skin = _skin_features(sf)
         if ref not in skin:
@@ -219,18 +231,43 @@ def evaluate_motion_files(est_path: str | Path, gt_path: str | Path, *,
         if rig_file.is_file():
             rig = load_rig(rig_file)
             centre = np.mean([c.center_world for c in rig.cameras], axis=0)
-        normals = _inward(normals, targets, centre)
-        source = "gt"
-    else:
-        grid_file = est_path.parent / "reference_grid.npz"
-        if not grid_file.is_file():
-            raise InputError("no skin_features.csv and surface.json beside the ground truth, "
-                             "and no reference_grid.npz beside the estimate: no targets",
-                             path=gt_path)
-        g = load_grid(grid_file)
-        targets = g.points_mm
-        normals = np.broadcast_to(g.beneath, targets.shape).copy()
-        source = "reference_grid"
+        return GroundTruth(rows, skin, targets, _inward(normals, targets, centre), "gt")
+    grid_file = None if estimate is None else Path(estimate).parent / "reference_grid.npz"
+    if grid_file is None or not grid_file.is_file():
+        raise InputError("no skin_features.csv and surface.json beside the ground truth, "
+                         "and no reference_grid.npz beside the estimate: no targets",
+                         path=gt_path)
+    g = load_grid(grid_file)
+    return GroundTruth(rows, None, g.points_mm, np.broadcast_to(g.beneath, g.points_mm.shape
+                                                                ).copy(), "reference_grid")
+
+
+def evaluate_motion_files(est_path: str | Path, gt_path: str | Path, *,
+                          reference_frame: int | None = None,
+                          depths_mm: Sequence[float] = DEPTHS_MM) -> dict:
+    """``evaluate_motion`` of two patient_motion.csv files (the tracker's and a phantom's
+    ``gt/patient_motion.csv``), with the targets and skin truth from the gt folder's
+    ``skin_features.csv`` and ``surface.json`` where present (module docstring)."""
+    est_path, gt_path = Path(est_path), Path(gt_path)
+    est = read_motion(est_path)
+    if not est:
+        raise InputError("no rows", path=est_path)
+    if not gt_path.is_file():
+        raise InputError("ground truth not found", path=gt_path)
+    ref = reference_frame if reference_frame is not None else reference_frame_of(est)
+    if ref is None:
+        summary = est_path.parent / "summary.json"
+        if summary.is_file():
+            try:
+                ref = int(json.loads(summary.read_text(encoding="utf-8"))["reference_frame"])
+            except (ValueError, KeyError, TypeError):
+                ref = None
+    if ref is None:
+        raise InputError("no identity row (the reference frame) and no summary.json beside "
+                         "it: give --reference-frame", path=est_path, field="frame")
+    truth = read_ground_truth(gt_path, reference_frame=ref, estimate=est_path)
+    gt, skin, targets, normals, source = (truth.rows, truth.skin, truth.targets, truth.normals,
+                                          truth.targets_from)
     res = evaluate_motion(est, gt, reference_frame=ref, targets=targets, normals=normals,
                           skin=skin, depths_mm=depths_mm)
     res["targets_from"] = source

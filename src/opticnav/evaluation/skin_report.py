@@ -10,9 +10,15 @@ embedded as base64 PNG (no external files, no scripts):
 * box plots of the inliers' triangulation errors per capture and detector (and of the
   distances to the ground truth when given);
 * the 3-D point cloud of the first capture, inliers blue and outliers red;
-* the time per stage (bar chart, mean seconds per frame).
+* the time per stage (bar chart, mean seconds per frame);
+* for a patient-tracking folder (``opticnav track-patient``: patient_motion.csv), the
+  motion figure: the displacement of the skin patch's centre (the reference grid's centroid)
+  and the rotation vector against frame, estimated and true (the rigid motion of the true
+  skin, ``evaluation.motion``), the inliers and the status per frame (and the breathing,
+  from the ground truth); with a ground truth also the TRE table.
 
-``write_report(path, html)`` writes it atomically.
+A folder may hold skin features, a patient motion or both; a report of motion folders only
+has no statistics tables. ``write_report(path, html)`` writes it atomically.
 """
 
 from __future__ import annotations
@@ -33,6 +39,11 @@ import numpy as np  # noqa: E402
 
 from opticnav.capture.reader import open_capture  # noqa: E402
 from opticnav.errors import InputError  # noqa: E402
+from opticnav.evaluation.motion import (  # noqa: E402
+    evaluate_motion_files,
+    read_ground_truth,
+    truth_motions,
+)
 from opticnav.evaluation.skin_tables import (  # noqa: E402
     STAT_KEYS,
     ResultsFolder,
@@ -43,10 +54,13 @@ from opticnav.evaluation.skin_tables import (  # noqa: E402
     read_gt_features,
 )
 from opticnav.io.atomic import write_json, write_text  # noqa: E402
+from opticnav.skin.motion_io import read_motion  # noqa: E402
+from opticnav.skin.reference_grid import load_grid  # noqa: E402
 
 __all__ = ["build_report", "write_report", "write_skin_report", "figure_png", "FIGURES"]
 
-FIGURES = ("matches", "histogram", "boxplots", "cloud", "timings")
+FIGURES = ("matches", "histogram", "boxplots", "cloud", "timings", "motion")
+MOTION_FILE = "patient_motion.csv"
 DET_COLOURS = {"mser": "#1f77b4", "surf": "#ff7f0e"}
 INLIER_COLOUR = "#1f4fd8"
 OUTLIER_COLOUR = "#d62728"
@@ -174,6 +188,60 @@ def fig_timings(timings: Sequence[dict]):
     ax.set_title("Time per stage")
     ax.legend()
     ax.grid(alpha=0.3, axis="y")
+    return fig
+
+
+def fig_motion(rows, *, centre_mm, truth=None, breathing=None, title: str = ""):
+    """Patient motion against frame: the displacement (mm) of ``centre_mm`` and the rotation
+    vector (deg) of the estimate (solid) and of ``truth`` ({frame: Rigid3}, dashed); the
+    inliers per frame (blue OK, red LOST) and ``breathing`` ({frame: mm}, grey)."""
+    fig, axes = plt.subplots(3, 1, figsize=(9, 8.5), sharex=True)
+    frames = np.array([r.frame for r in rows])
+    c = np.asarray(centre_mm, np.float64)[None]
+    axis_colours = ("#d62728", "#2ca02c", "#1f77b4")
+
+    def curves(poses):
+        d = np.full((len(frames), 3), np.nan)
+        rv = np.full((len(frames), 3), np.nan)
+        for i, p in enumerate(poses):
+            if p is not None:
+                d[i] = p.apply(c)[0] - c[0]
+                rv[i] = np.degrees(p.rvec)
+        return d, rv
+
+    est_d, est_r = curves([r.world_k_from_reference for r in rows])
+    tru = None if truth is None else curves([truth.get(int(f)) for f in frames])
+    for ax, est, k, label in ((axes[0], est_d, 0, "displacement of the patch centre (mm)"),
+                              (axes[1], est_r, 1, "rotation vector (deg)")):
+        for j, name in enumerate("xyz"):
+            ax.plot(frames, est[:, j], "-o", ms=3, color=axis_colours[j], label=f"{name} estimated")
+            if tru is not None:
+                ax.plot(frames, tru[k][:, j], "--", color=axis_colours[j], alpha=0.7,
+                        label=f"{name} true")
+        ax.set_ylabel(label)
+        ax.grid(alpha=0.3)
+        ax.legend(ncol=3 if tru is None else 6, fontsize=7, loc="best")
+    ok = np.array([bool(r) for r in rows])
+    inl = np.array([max(r.inliers, 0) for r in rows])
+    ax = axes[2]
+    ax.bar(frames[ok], inl[ok], color="#1f4fd8", label="OK: inliers")
+    if (~ok).any():
+        ax.bar(frames[~ok], np.maximum(inl[~ok], 0.02 * max(inl.max(), 1)),
+               color=OUTLIER_COLOUR, label="LOST (inliers of the rejected pose)")
+    ax.set_ylabel("inliers (features)")
+    ax.set_xlabel("frame")
+    ax.grid(alpha=0.3, axis="y")
+    h, lab = ax.get_legend_handles_labels()
+    if breathing:
+        tw = ax.twinx()
+        bf = sorted(breathing)
+        tw.plot(bf, [breathing[f] for f in bf], color="#777777", lw=1.2, label="breathing (true)")
+        tw.set_ylabel("breathing (mm)")
+        h2, l2 = tw.get_legend_handles_labels()
+        h, lab = h + h2, lab + l2
+    ax.legend(h, lab, fontsize=7, loc="lower right")
+    axes[0].set_title(title or "patient motion")
+    fig.tight_layout()
     return fig
 
 
@@ -344,6 +412,61 @@ def write_report(path: str | Path, text: str) -> None:
     write_text(path, text)
 
 
+# -- patient motion ------------------------------------------------------------
+
+def motion_section(folder: Path, *, gt_dir: Path | None = None, name: str | None = None
+                   ) -> tuple[str, dict]:
+    """(HTML, JSON-able summary) of one patient-tracking folder: a summary line, the TRE
+    table against the ground truth (``gt_dir``/patient_motion.csv) and the motion figure."""
+    folder = Path(folder)
+    name = name or folder.resolve().name
+    rows = read_motion(folder / MOTION_FILE)
+    if not rows:
+        raise InputError("no rows", path=folder / MOTION_FILE)
+    grid_file = folder / "reference_grid.npz"
+    centre = (load_grid(grid_file).points_mm.mean(axis=0) if grid_file.is_file()
+              else np.zeros(3))
+    ok = sum(bool(r) for r in rows)
+    out = {"name": name, "path": str(folder), "n_frames": len(rows), "n_ok": ok}
+    parts = [f"<h2>Patient motion: {html.escape(name)}</h2>",
+             f"<p>{ok}/{len(rows)} frames OK; inliers per OK frame: median "
+             f"{_f(float(np.median([r.inliers for r in rows if r])) if ok else math.nan, 0)}"
+             "</p>"]
+    truth = breathing = None
+    gt_file = None if gt_dir is None else Path(gt_dir) / MOTION_FILE
+    if gt_file is not None and gt_file.is_file():
+        res = evaluate_motion_files(folder / MOTION_FILE, gt_file)
+        ref = res["reference_frame"]
+        out["evaluation"] = res
+        g = read_ground_truth(gt_file, reference_frame=ref, estimate=folder / MOTION_FILE)
+        truths, _ = truth_motions(g.rows, reference_frame=ref, skin=g.skin)
+        truth = truths.get("skin", truths["body"])
+        breathing = {r.frame: r.extra["breathing_mm"] for r in g.rows
+                     if "breathing_mm" in r.extra}
+        parts.append(_tre_table(res))
+    parts.append(_img(figure_png(fig_motion(
+        rows, centre_mm=centre, truth=truth, breathing=breathing,
+        title=f"{name}: patient motion (estimated solid, true skin motion dashed)")),
+        "patient motion"))
+    return "".join(parts), out
+
+
+def _tre_table(res: dict) -> str:
+    out = [f"<p>TRE against the ground truth ({res['n_ok']}/{res['n_frames']} frames tracked; "
+           "skin: the rigid motion of the true skin, body: the patient's rigid motion, "
+           "which adds the breathing)</p><table><tr><th class='l'>truth</th><th>depth mm</th>"
+           "<th>n</th><th>rms mm</th><th>max mm</th><th>rotation rms deg</th>"
+           "<th>rotation max deg</th></tr>"]
+    for tname, t in res["truths"].items():
+        rot = t["rotation_error_deg"]
+        for d, v in t["tre_mm"].items():
+            out.append(f"<tr><td class='l'>{tname}</td><td>{d}</td><td>{v['n']}</td>"
+                       f"<td>{_f(v['rms'])}</td><td>{_f(v['max'])}</td>"
+                       f"<td>{_f(rot['rms'], 5)}</td><td>{_f(rot['max'], 5)}</td></tr>")
+    out.append("</table>")
+    return "".join(out)
+
+
 # -- the whole report ------------------------------------------------------------
 
 def find_capture(folder, given: str | None) -> Path | None:
@@ -400,18 +523,42 @@ def write_skin_report(results: Sequence[str | Path], *, gt: Sequence[str | Path]
     names = [Path(p).resolve().name for p in results]
     # distinct names for the tables, even for folders with the same basename
     names = [n if names.count(n) == 1 else f"{n}#{i + 1}" for i, n in enumerate(names)]
-    folders = [load_results(p, name=n) for p, n in zip(results, names)]
+    if gt and len(gt) not in (1, len(results)):
+        raise InputError(f"expected 1 or {len(results)} ground-truth folders, got "
+                         f"{len(gt)}", field="--gt")
+    gt_of = (list(gt) * len(results) if gt and len(gt) == 1 else list(gt)) if gt else \
+        [None] * len(results)
+    for p in results:
+        if not Path(p).is_dir():
+            raise InputError("results folder not found", path=p)
+    is_motion = [(Path(p) / MOTION_FILE).is_file() for p in results]
+    is_skin = [(Path(p) / "features.csv").is_file() or not m
+               for p, m in zip(results, is_motion)]
+    motion_html, motion = [], []
+    for p, n, g, m in zip(results, names, gt_of, is_motion):
+        if m:
+            h, summary = motion_section(Path(p), gt_dir=None if g is None else Path(g), name=n)
+            motion_html.append(h)
+            motion.append(summary)
+    sel = [i for i, k in enumerate(is_skin) if k]
+    out = Path(results[0])
+    if not sel:
+        tables = {"rows": [], "totals": [], "tests": [], "timings": [], "has_gt": False,
+                  "motion": motion}
+        text = (f"<!DOCTYPE html><html><head><meta charset='utf-8'><title>opticnav patient "
+                f"motion report</title><style>{_CSS}</style></head><body><h1>opticnav "
+                f"patient motion report</h1>{''.join(motion_html)}</body></html>\n")
+        write_report(out / "report.html", text)
+        write_json(out / "report_tables.json", tables)
+        return tables, out / "report.html"
+    folders = [load_results(results[i], name=names[i]) for i in sel]
     gts = None
     if gt:
-        if len(gt) not in (1, len(folders)):
-            raise InputError(f"expected 1 or {len(folders)} ground-truth folders, got "
-                             f"{len(gt)}", field="--gt")
-        gts = [read_gt_features(g) for g in gt]
+        gts = [read_gt_features(gt_of[i]) for i in sel]
     tables = build_tables(folders, gt=gts, options=options)
     dist = None
     if gts is not None:
-        g = gts * len(folders) if len(gts) == 1 else gts
-        dist = [gt_distances(f.features, gg, options.max_gate_mm) for f, gg in zip(folders, g)]
+        dist = [gt_distances(f.features, gg, options.max_gate_mm) for f, gg in zip(folders, gts)]
     cap_dir = find_capture(folders[0], None if capture is None else str(capture))
     imgs = None
     notes = []
@@ -422,7 +569,9 @@ def write_skin_report(results: Sequence[str | Path], *, gt: Sequence[str | Path]
         pair = frame = None
     text = build_report(folders, tables, images=imgs, pair=pair, frame=frame, distances=dist,
                         notes=notes)
-    out = folders[0].path
+    if motion_html:
+        text = text.replace("</body></html>\n", "".join(motion_html) + "</body></html>\n")
+        tables["motion"] = motion
     write_report(out / "report.html", text)
     write_json(out / "report_tables.json", tables)
     return tables, out / "report.html"
