@@ -167,17 +167,19 @@ def evaluate_motion(est_rows, gt_rows, *, reference_frame: int, targets: np.ndar
         tab = {}
         for d in depths_mm:
             p = targets + float(d) * normals
-            errs, frame_rms = [], []
+            errs, frame_rms, frame_max = [], [], []
             for r in ok:
                 e = np.linalg.norm(r.world_k_from_reference.apply(p) - truth[r.frame].apply(p),
                                    axis=1)
                 errs.append(e)
                 frame_rms.append(float(np.sqrt(np.mean(e ** 2))))
+                frame_max.append(float(e.max()))
             allv = np.concatenate(errs) if errs else np.zeros(0)
             s = describe(allv)
             tab[f"{d:g}"] = {**s, "rms": float(np.sqrt(np.mean(allv ** 2))) if allv.size
                              else math.nan}
             per_frame[f"{name}_tre_rms_{d:g}mm"] = frame_rms
+            per_frame[f"{name}_tre_max_{d:g}mm"] = frame_max
         rot = [math.degrees(rotation_angle(r.world_k_from_reference.R @ truth[r.frame].R.T))
                for r in ok]
         rv = np.asarray(rot)

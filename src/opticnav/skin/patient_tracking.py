@@ -177,6 +177,18 @@ class PatientTracker:
         """Forget the motion; with ``pose``, continue from it as trusted at ``frame``."""
         self._history = [] if pose is None else [(int(frame), pose)]
 
+    @property
+    def history(self) -> tuple[tuple[int, Rigid3], ...]:
+        """The last (up to two) trusted (frame, pose): what the next prediction uses."""
+        return tuple(self._history)
+
+    def restore(self, history) -> None:
+        """Continue from a ``history`` (as returned by ``history``)."""
+        h = [(int(f), p) for f, p in history]
+        if len(h) > 2 or not all(isinstance(p, Rigid3) for _, p in h):
+            raise ValueError("history: expected up to two (frame, Rigid3) pairs")
+        self._history = h
+
     def predict(self, frame: int) -> tuple[Rigid3 | None, Rigid3 | None]:
         """(predicted pose, last trusted pose) for ``frame``; (None, None) without one."""
         if not self._history:
