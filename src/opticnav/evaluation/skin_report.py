@@ -453,7 +453,7 @@ def motion_section(folder: Path, *, gt_dir: Path | None = None, name: str | None
         breathing = {r.frame: r.extra["breathing_mm"] for r in g.rows
                      if "breathing_mm" in r.extra}
         parts.append(_tre_table(res))
-    parts.append(_img(figure_png(fig_motion(
+    parts.append(img_tag(figure_png(fig_motion(
         rows, centre_mm=centre, truth=truth, breathing=breathing,
         title=f"{name}: patient motion (estimated solid, true skin motion dashed)")),
         "patient motion"))
@@ -555,7 +555,7 @@ def write_skin_report(results: Sequence[str | Path], *, gt: Sequence[str | Path]
         tables = {"rows": [], "totals": [], "tests": [], "timings": [], "has_gt": False,
                   "motion": motion}
         text = (f"<!DOCTYPE html><html><head><meta charset='utf-8'><title>opticnav patient "
-                f"motion report</title><style>{_CSS}</style></head><body><h1>opticnav "
+                f"motion report</title><style>{CSS}</style></head><body><h1>opticnav "
                 f"patient motion report</h1>{''.join(motion_html)}</body></html>\n")
         write_report(out / "report.html", text)
         write_json(out / "report_tables.json", tables)
