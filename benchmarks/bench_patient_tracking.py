@@ -1,7 +1,7 @@
 """Benchmark: markerless patient tracking on full-size 4 x 2592 x 1920 skin phantoms.
 
 ``python -m benchmarks.bench_patient_tracking [--seed N] [--frames N] [--repeat N]
-[--phantom DIR[=TWIN] ...]``
+[--phantom DIR[=TWIN] ...] [--no-speed]``
 
 Speed, measured side by side in the same process, alternating: tracking one frame (the
 window pass from the constant-velocity prediction, the estimate and the trust checks, on
@@ -32,6 +32,8 @@ from __future__ import annotations
 
 import argparse
 import math
+import os
+import sys
 import tempfile
 import time
 from pathlib import Path
@@ -103,6 +105,10 @@ def speed(capture: Path, repeat: int) -> int:
             dt = time.perf_counter() - t0
             if dt < best[det]:
                 best[det], results[det] = dt, p
+    load = os.getloadavg()
+    print(f"load average during the timing (1/5/15 min): {load[0]:.1f} {load[1]:.1f} "
+          f"{load[2]:.1f} on {os.cpu_count()} cores (a shared machine: the ratio holds, the "
+          f"absolute times do not)")
     print(f"one frame of 4 x {cap.rig.cameras[0].width} x {cap.rig.cameras[0].height}: "
           f"OpenCV SIFT detectAndCompute {best['sift']:.3f} s "
           f"({sum(len(k[0]) for k in kp)} keypoints)")
@@ -197,6 +203,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--frames", type=int, default=4)
     ap.add_argument("--repeat", type=int, default=3)
     ap.add_argument("--phantom", action="append", default=[], metavar="DIR[=TWIN]")
+    ap.add_argument("--no-speed", action="store_true",
+                    help="accuracy only (e.g. on reduced-size phantoms)")
     a = ap.parse_args([] if argv is None else argv)
     with tempfile.TemporaryDirectory() as tmp:
         phantoms = []
@@ -211,7 +219,7 @@ def main(argv: list[str] | None = None) -> int:
             print(f"rendered a full-size 4-camera phantom (seed {a.seed}, {a.frames} frames) "
                   f"in {time.perf_counter() - t0:.1f} s")
             phantoms = [(out, None)]
-        failed = speed(phantoms[0][0] / "capture", a.repeat)
+        failed = 0 if a.no_speed else speed(phantoms[0][0] / "capture", a.repeat)
         for ph, twin in phantoms:
             for det in ("surf", "mser"):
                 failed += accuracy(ph, twin, det, Path(tmp) / f"{ph.name}_{det}")
@@ -219,4 +227,4 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    raise SystemExit(main(sys.argv[1:]))

@@ -46,6 +46,31 @@ def test_recovers_the_motion_with_outliers(seed):
     assert est.residual_mm < 0.1 and est.spread_mm > 40
 
 
+def test_a_wrong_view_along_the_epipolar_line_does_not_spoil_the_residual():
+    """Features seen in two cameras only, one of the views wrong ALONG the epipolar line
+    (what the other camera sees of a point 20 mm deeper): the pair triangulates with no
+    reprojection error, 20 mm off. The wrong views are rejected, the features keep
+    their good view, and the 3-D residual is of the inlier views only: the pose is
+    trusted and exact (it was LOST, the residual ~4 mm, when the residual triangulated
+    every view found)."""
+    rng = np.random.default_rng(7)
+    grid, X = synthetic_grid(RIG, rng)
+    px = frame_pixels(RIG, X, MOTION, rng)
+    bad = np.arange(12)
+    moved = MOTION.apply(X[bad])
+    c0 = RIG.cameras[0]
+    centre = c0.cam_from_world.inverse().t
+    ray = (moved - centre) / np.linalg.norm(moved - centre, axis=1)[:, None]
+    px[1, bad] = RIG.cameras[1].project(moved + 20.0 * ray)
+    px[2:, bad] = np.nan
+    est = estimate_motion(grid, RIG.cameras, px, options=MotionOptions(),
+                          rng=np.random.default_rng(7))
+    assert est, est.reason
+    assert not est.used[1, bad].any() and est.used[0, bad].all()
+    assert est.residual_mm < 0.1
+    assert _target_error(est, grid) < 0.05
+
+
 def test_too_few_features_is_lost():
     rng = np.random.default_rng(3)
     grid, X = synthetic_grid(RIG, rng, n=40)

@@ -21,8 +21,9 @@ which the grid's N features were found in the frame's C cameras (NaN = not found
    degrees of freedom (so a feature hidden in one camera, where its window found something
    else, keeps its other views); refinement and inliers are iterated until the set is
    stable (at most 5 times). A feature is an inlier if any of its observations is.
-3. **Quality**: inliers (features), residual (RMS 3-D distance of the multi-view
-   inliers to the moved reference points, mm; RMS reprojection error of all inlier
+3. **Quality**: inliers (features), residual (RMS 3-D distance of the features with
+   two or more inlier observations, triangulated from those only, to the moved
+   reference points, mm; RMS reprojection error of all inlier
    observations, px), chi^2 per degree of freedom, spread (RMS extent of the inliers'
    reference points along their second principal axis, mm) and the predicted uncertainty
    (RMS 3-D standard error, mm, of the grid's target point under the pose covariance).
@@ -275,8 +276,15 @@ def estimate_motion(grid, cameras: Sequence[Camera], pixels, *, options: MotionO
     n_inl = int(np.count_nonzero(use))
     # residuals
     moved = pose.apply(X)
-    m_in = np.isin(multi, np.flatnonzero(use))
-    d3 = np.linalg.norm(Y[m_in] - moved[multi[m_in]], axis=1)
+    # the 3-D residual of the features with two or more inlier views, triangulated from
+    # those views only (an outlier view along the epipolar line would move the point in
+    # depth with no reprojection error to show it)
+    m_in = np.flatnonzero(used.sum(axis=0) >= 2)
+    d3 = np.zeros(0)
+    if len(m_in):
+        Yi = triangulate_points(cams, np.where(used[:, m_in, None], px[:, m_in],
+                                               np.nan)).points
+        d3 = np.linalg.norm(Yi - moved[m_in], axis=1)
     residual_mm = float(np.sqrt(np.mean(d3 ** 2))) if len(d3) else math.nan
     r2, n_obs = 0.0, 0
     for ci, cam in enumerate(cams):
