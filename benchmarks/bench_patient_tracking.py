@@ -25,7 +25,10 @@ patient's 10 mm / 3 deg motion, seed 51: not a seed the tracker was tuned on). W
 on the first); ``DIR=TWIN``: the reference grid is built on frame 0 of TWIN, the same
 phantom without the shaft (same seed and options, one frame), and DIR is tracked by it
 from its first frame (found by the full-frame search), as when the surgeon's hands are
-away from the patch at the CBCT acquisition.
+away from the patch at the CBCT acquisition (ideal conditions only: under
+``--conditions realistic`` the twin's frame 0 is not the same image). ``--no-speed``: the
+accuracy part only (e.g. on half-size phantoms). The measured figures, with the commands,
+are in docs/patient_tracking.md.
 """
 
 from __future__ import annotations
