@@ -29,6 +29,8 @@ COMMANDS = {
     "calibrate": "calibrate",
     "markers": "markers",
     "evaluate": "evaluate",
+    "track-patient": "track_patient",
+    "evaluate-motion": "evaluate_motion",
     "experiment": "experiment",
     "batch": "batch",
     "stream": "stream",
