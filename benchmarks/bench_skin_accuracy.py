@@ -7,9 +7,11 @@ a tilted plane; odd: the back-like cylinder), texture and surgery condition, a f
 already rendered there) is run as ``opticnav skin`` runs it (``analyze_capture``: SURF and
 MSER, default options) and as ``opticnav fiducials`` + ``opticnav compare``
 (``locate_to_files``, ``compare_files``). Its features.csv is scored against the ground
-truth (``opticnav.evaluation.skin_truth``): per-mole RMS, precision, recall, inliers on
-off every true feature ("off") and, of those, on highlights / hair / blood ("distr."),
-and summary.json's features/cm^2.
+truth (``opticnav.evaluation.skin_truth``): the RMS over every true feature (moles and
+pigment spots), precision, recall over moles and spots and over moles only ("rec.mol": the
+targets' "moles >= 1.5 mm", the one checked), the RMS over moles only ("rms.mol"), inliers
+off every true feature ("off") and, of those, on highlights / hair / blood ("distr."), and
+summary.json's features/cm^2.
 
 Targets (issue 10, ideal): RMS <= 0.10 mm MSER, <= 0.15 mm SURF; precision >= 0.99; recall
 (moles >= 1.5 mm) >= 0.95. (Issue 12, realistic): RMS <= 0.15 mm, precision >= 0.99, recall
@@ -65,10 +67,10 @@ def evaluate(ph: Path, work: Path, conditions: str) -> tuple[list[str], bool]:
         s = score_skin(ph, inliers_of_table(table, det))
         dens = summary["detectors"][det]["features_per_cm2"]
         good = (s.rms_mm <= RMS_MAX[conditions][det] and s.precision >= PRECISION_MIN
-                and s.recall >= RECALL_MIN[conditions])
+                and s.recall_moles >= RECALL_MIN[conditions])
         ok &= good
         lines.append(f"  {ph.name:<28}{det:<6}{s.rms_mm:8.3f}{s.n:7d}{s.precision:9.4f}"
-                     f"{s.recall:8.3f}{s.n_inliers:8d}{s.n_off_features:7d}{s.n_on_distractors:7d}"
+                     f"{s.recall:8.3f}{s.recall_moles:8.3f}{s.rms_moles_mm:8.3f}{s.n_inliers:8d}{s.n_off_features:7d}{s.n_on_distractors:7d}"
                      f"{dens:9.2f} "
                      f"({dens / STUDY_PER_CM2[det]:.1f}x study)  "
                      f"{'PASS' if good else 'MISSED'}")
@@ -85,6 +87,7 @@ def evaluate(ph: Path, work: Path, conditions: str) -> tuple[list[str], bool]:
 
 def run(root: Path, seeds, textures, conditions) -> int:
     print(f"  {'phantom':<28}{'det':<6}{'rms_mm':>8}{'n':>7}{'precis.':>9}{'recall':>8}"
+          f"{'rec.mol':>8}{'rms.mol':>8}"
           f"{'inliers':>8}{'off':>7}{'distr.':>7}{'feat/cm2':>9}")
     failed = 0
     with tempfile.TemporaryDirectory(prefix="bench_skin_acc_") as work:

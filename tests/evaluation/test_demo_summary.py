@@ -53,7 +53,7 @@ def test_figures_and_comparison(tmp_path):
     assert row["calibration RMS (px)"][1:3] == ["0.011", "0.25"]
     # the realistic mole is 0.5 mm off the plane: not precise, and beyond no gate (1 mm)
     assert row["skin MSER precision"][1:3] == ["1", "0"]
-    assert row["skin MSER per-mole RMS (mm)"][1:3] == ["0.05", "0.5"]
+    assert row["skin MSER per-feature RMS (mm)"][1:3] == ["0.05", "0.5"]
     back = json.loads((tmp_path / "comparison.json").read_text())
     assert back["figures"]["realistic"]["marker_rmse_mm"] == 0.4
     md = (tmp_path / "comparison.md").read_text()

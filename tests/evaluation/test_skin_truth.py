@@ -51,3 +51,29 @@ def test_missed_mole_lowers_recall(root):
     far = np.array([[5.0, 5.0, 650.0]])
     s = score_skin(root, [InlierSet("cam1", "cam2", far, np.zeros((1, 2)), np.zeros((1, 2)))])
     assert s.recall == 0.0 and s.n == 0 and np.isnan(s.rms_mm) and s.precision == 1.0
+
+
+def test_mole_only_figures_leave_out_the_spots(tmp_path):
+    """With a ``kind`` column: a found mole and a missed 2 mm spot give recall 1/2 over all
+    features and 1 over moles; the RMS over moles leaves the spot's 0.5 mm error out."""
+    gt = tmp_path / "gt"
+    gt.mkdir()
+    rows = [(0, 0, 0.0, 0.0, 650.0, 2.0, "mole", "cam1|cam2"),
+            (0, 1, 10.0, 0.0, 650.0, 2.0, "spot", "cam1|cam2"),
+            (0, 2, 20.0, 0.0, 650.0, 2.0, "spot", "cam1|cam2")]
+    write_csv(gt / "skin_features.csv",
+              ("frame", "id", "x_mm", "y_mm", "z_mm", "diameter_mm", "kind", "visible"), rows)
+    (gt / "surface.json").write_text(json.dumps({"frames": [
+        {"type": "plane", "normal": [0, 0, 1], "point_mm": [0, 0, 650.0]}]}))
+    pts = np.array([[0.1, 0.0, 650.0], [10.5, 0.0, 650.0]])  # spot 2 missed
+    s = score_skin(tmp_path, [InlierSet("cam1", "cam2", pts, np.zeros((2, 2)),
+                                        np.zeros((2, 2)))])
+    assert s.recall == pytest.approx(2 / 3) and s.recall_moles == 1.0
+    assert s.rms_mm == pytest.approx(np.sqrt((0.1 ** 2 + 0.5 ** 2) / 2))
+    assert s.rms_moles_mm == pytest.approx(0.1) and s.n_moles == 1
+
+
+def test_without_kind_the_mole_only_figures_are_nan(root):
+    pts = np.array([[0.06, 0.0, 650.0]])
+    s = score_skin(root, [InlierSet("cam1", "cam2", pts, np.zeros((1, 2)), np.zeros((1, 2)))])
+    assert np.isnan(s.recall_moles) and np.isnan(s.rms_moles_mm) and s.n_moles == 0

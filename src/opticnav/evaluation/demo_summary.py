@@ -26,12 +26,16 @@ QUANTITIES = (
     ("marker_rmse_aligned_mm", "marker RMSE after SVD alignment (mm)", None),
     ("marker_rotation_median_deg", "marker rotation error median (deg)", "<= 0.2"),
     ("marker_detection_pct", "marker detection (%)", None),
-    ("skin_mser_per_mole_rms_mm", "skin MSER per-mole RMS (mm)", "<= 0.15"),
+    ("skin_mser_per_mole_rms_mm", "skin MSER per-feature RMS (mm)", "<= 0.15"),
     ("skin_mser_precision", "skin MSER precision", ">= 0.99"),
-    ("skin_mser_recall", "skin MSER recall (moles >= 1.5 mm)", ">= 0.9"),
-    ("skin_surf_per_mole_rms_mm", "skin SURF per-mole RMS (mm)", "<= 0.15"),
+    ("skin_mser_recall_moles", "skin MSER recall (moles >= 1.5 mm)", ">= 0.9"),
+    ("skin_mser_recall", "skin MSER recall (moles and spots >= 1.5 mm)", None),
+    ("skin_mser_mole_rms_mm", "skin MSER RMS, moles only (mm)", None),
+    ("skin_surf_per_mole_rms_mm", "skin SURF per-feature RMS (mm)", "<= 0.15"),
     ("skin_surf_precision", "skin SURF precision", ">= 0.99"),
-    ("skin_surf_recall", "skin SURF recall (moles >= 1.5 mm)", ">= 0.9"),
+    ("skin_surf_recall_moles", "skin SURF recall (moles >= 1.5 mm)", ">= 0.9"),
+    ("skin_surf_recall", "skin SURF recall (moles and spots >= 1.5 mm)", None),
+    ("skin_surf_mole_rms_mm", "skin SURF RMS, moles only (mm)", None),
     ("fiducials_mean_mm", "fiducials mean distance to truth (mm)", "<= 0.08"),
     ("fiducials_found", "fiducials found", None),
 )
@@ -71,6 +75,8 @@ def demo_figures(root: str | Path) -> dict:
         out[f"skin_{det}_per_mole_rms_mm"] = s.rms_mm
         out[f"skin_{det}_precision"] = s.precision
         out[f"skin_{det}_recall"] = s.recall
+        out[f"skin_{det}_recall_moles"] = s.recall_moles
+        out[f"skin_{det}_mole_rms_mm"] = s.rms_moles_mm
     cmp = _json(skin / "compare.json")
     total = cmp["groups"][0]["total"] if cmp["groups"] else None
     out["fiducials_mean_mm"] = (_float(total["distance_to_gt_mm"]["mean"]) if total

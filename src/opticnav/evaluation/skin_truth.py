@@ -9,7 +9,11 @@ their RAW pixels in both cameras, as in ``features.csv`` or ``PairResult``):
 * **precision**: the share of inliers within ``surface_mm`` (0.25 mm) of the true surface
   (``gt/surface.json``);
 * **recall**: the share of features of ``min_diameter_mm`` (1.5 mm) or more, seen by >= 2
-  cameras, with an inlier within ``match_mm`` in some pair that sees them;
+  cameras, with an inlier within ``match_mm`` in some pair that sees them; moles and pigment
+  spots alike (the faint spots are the hardest);
+* **mole-only figures** (``rms_moles_mm``, ``recall_moles``): the same restricted to the rows
+  of ``kind`` ``mole`` (the issues' acceptance counts "moles >= 1.5 mm"); NaN when the
+  ground truth has no ``kind`` column;
 * **off features**: inliers farther than ``match_mm`` from every true feature (skin
   texture, pores, freckles, iodine brush streaks, ... that became features);
 * **on distractors**: those of them whose pixel in either camera is flagged in
@@ -60,6 +64,9 @@ class SkinScore:
     n_inliers: int
     n_off_features: int
     n_on_distractors: int
+    rms_moles_mm: float = float("nan")
+    n_moles: int = 0
+    recall_moles: float = float("nan")
 
     def as_dict(self) -> dict:
         return dict(self.__dict__)
@@ -95,6 +102,15 @@ def load_truth(root: str | Path, frame: int = 0):
     vis = [set(v.split("|")) if v else set() for v in t["visible"][k]]
     surf = json.loads((root / "gt" / "surface.json").read_text())["frames"][frame]
     return xyz.reshape(-1, 3), diam, vis, surf
+
+
+def truth_kinds(root: str | Path, frame: int = 0) -> np.ndarray | None:
+    """The ``kind`` (mole, spot) of each row of ``load_truth``, or None without the column."""
+    t = read_table(Path(root) / "gt" / "skin_features.csv", required=("frame",),
+                   numeric=("frame",))
+    if "kind" not in t:
+        return None
+    return np.asarray(t["kind"])[t["frame"] == frame].astype(str)
 
 
 def surface_distance_mm(surf: dict, p: np.ndarray) -> np.ndarray:
@@ -137,7 +153,9 @@ def score_skin(root: str | Path, inliers: Iterable[InlierSet], *, frame: int = 0
             masks[cam] = cv2.imread(str(p), cv2.IMREAD_UNCHANGED) if p.exists() else None
         return masks[cam]
 
-    dists, pts, found, n_off, n_dis = [], [], np.zeros(len(xyz), bool), 0, 0
+    kinds = truth_kinds(root, frame)
+    mole = (kinds == "mole") if kinds is not None else np.zeros(len(xyz), bool)
+    dists, mole_d, pts, found, n_off, n_dis = [], [], [], np.zeros(len(xyz), bool), 0, 0
     for s in inliers:
         p = np.asarray(s.points, float).reshape(-1, 3)
         if len(p) == 0 or tree is None:
@@ -147,6 +165,7 @@ def score_skin(root: str | Path, inliers: Iterable[InlierSet], *, frame: int = 0
         d, _ = cKDTree(p).query(xyz)
         ok = np.array([s.cam_a in v and s.cam_b in v for v in vis]) & (d <= match_mm)
         dists.append(d[ok])
+        mole_d.append(d[ok & mole])
         found |= ok
         far = tree.query(p)[0] > match_mm
         n_off += int(far.sum())
@@ -155,9 +174,14 @@ def score_skin(root: str | Path, inliers: Iterable[InlierSet], *, frame: int = 0
     d = np.concatenate(dists) if dists else np.zeros(0)
     p = np.concatenate(pts) if pts else np.zeros((0, 3))
     big = (diam >= min_diameter_mm) & np.array([len(v) >= 2 for v in vis], bool)
+    dm = np.concatenate(mole_d) if mole_d else np.zeros(0)
+    big_moles = big & mole
     return SkinScore(
         rms_mm=float(np.sqrt(np.mean(d ** 2))) if len(d) else float("nan"), n=len(d),
         precision=float(np.mean(surface_distance_mm(surf, p) <= surface_mm))
         if len(p) else float("nan"),
         recall=float(found[big].mean()) if big.any() else float("nan"),
-        n_inliers=len(p), n_off_features=n_off, n_on_distractors=n_dis)
+        n_inliers=len(p), n_off_features=n_off, n_on_distractors=n_dis,
+        rms_moles_mm=float(np.sqrt(np.mean(dm ** 2))) if len(dm) else float("nan"),
+        n_moles=len(dm),
+        recall_moles=float(found[big_moles].mean()) if big_moles.any() else float("nan"))
