@@ -1,6 +1,7 @@
 import numpy as np
 import pytest
 
+from _patient import four_camera_rig
 from opticnav.geometry.camera import Camera
 from opticnav.geometry.pose import (
     point_covariance_under_pose,
@@ -59,18 +60,7 @@ def test_refine_pose_bad_input():
 
 def _four_cameras():
     """A C-arm's 2x2 cameras 650 mm from the skin (f 3450 px, slight distortion)."""
-    K = np.array([[3450.0, 0, 1296], [0, 3450, 960], [0, 0, 1]])
-    cams = []
-    for sx, sy in [(-150, -115), (150, -115), (-150, 115), (150, 115)]:
-        c = np.array([sx, sy, 0.0])
-        z = np.array([0, 0, 650.0]) - c
-        z /= np.linalg.norm(z)
-        x = np.cross([0, 1, 0], z)
-        x /= np.linalg.norm(x)
-        R = np.stack([x, np.cross(z, x), z])
-        cams.append(Camera(f"cam{len(cams) + 1}", 2592, 1920, K,
-                           np.array([0.02, -0.01, 0.0, 0.0, 0.0]), Rigid3(R, -R @ c)))
-    return cams
+    return list(four_camera_rig().cameras)
 
 
 def _skin_points(rng, n=150):

@@ -35,7 +35,7 @@ from opticnav.features.surf import (
     integral_image,
 )
 from opticnav.geometry.camera import Camera
-from opticnav.skin.mser import MserOptions, detect_mser
+from opticnav.skin.mser import MserOptions, detect_mser, mole_mser_options
 
 __all__ = ["GRID_DETECTORS", "FeatureOptions", "Candidates", "detect_in_windows",
            "detect_full", "match_windows", "match_descriptors"]
@@ -109,12 +109,7 @@ class FeatureOptions:
             raise ValueError(f"FeatureOptions.ratio: expected in (0, 1], got {self.ratio!r}")
 
     def mser_options(self, camera: Camera) -> MserOptions:
-        if self.mser is not None:
-            return self.mser
-        return MserOptions.for_moles(focal_px=camera.focal_px, min_depth_mm=self.min_depth_mm,
-                                     max_depth_mm=self.max_depth_mm,
-                                     min_diameter_mm=self.mole_diameter_mm[0],
-                                     max_diameter_mm=self.mole_diameter_mm[1])
+        return mole_mser_options(self, camera)
 
     @property
     def window_surf(self) -> SurfOptions:

@@ -361,3 +361,16 @@ def detect_mser(image, *, options: MserOptions = MserOptions(), mask=None) -> Ke
                      np.concatenate([p.angle for p in parts]),
                      np.concatenate([p.response for p in parts]),
                      np.concatenate([p.sign for p in parts]))
+
+
+def mole_mser_options(options, camera) -> MserOptions:
+    """The MSER options of a skin run at ``camera``: ``options.mser`` when it is set, else
+    ``MserOptions.for_moles`` from ``options.mole_diameter_mm`` (min, max) and the depth
+    range ``options.min_depth_mm .. max_depth_mm`` at the camera's focal length (used by
+    ``SkinOptions`` and the tracker's ``FeatureOptions``)."""
+    if options.mser is not None:
+        return options.mser
+    return MserOptions.for_moles(focal_px=camera.focal_px, min_depth_mm=options.min_depth_mm,
+                                 max_depth_mm=options.max_depth_mm,
+                                 min_diameter_mm=options.mole_diameter_mm[0],
+                                 max_diameter_mm=options.mole_diameter_mm[1])

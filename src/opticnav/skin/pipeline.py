@@ -65,7 +65,7 @@ from opticnav.skin.consistency import (
     third_view_costs,
 )
 from opticnav.skin.matching import Matches, MatchOptions, match_rectified, pair_rectification
-from opticnav.skin.mser import MserOptions, detect_mser
+from opticnav.skin.mser import MserOptions, detect_mser, mole_mser_options
 from opticnav.skin.preprocess import (
     AutoRoiOptions,
     PreprocessOptions,
@@ -228,12 +228,7 @@ class SkinOptions:
                 raise ValueError(f"SkinOptions.{f}: expected an integer >= {lo}, got {v!r}")
 
     def mser_options(self, camera: Camera) -> MserOptions:
-        if self.mser is not None:
-            return self.mser
-        return MserOptions.for_moles(focal_px=camera.focal_px, min_depth_mm=self.min_depth_mm,
-                                     max_depth_mm=self.max_depth_mm,
-                                     min_diameter_mm=self.mole_diameter_mm[0],
-                                     max_diameter_mm=self.mole_diameter_mm[1])
+        return mole_mser_options(self, camera)
 
     def surf_options(self, camera: Camera, working_distance_mm: float) -> SurfOptions:
         """``surf`` with its pixel sizes from the physical ones (class docstring)."""
