@@ -83,7 +83,9 @@ def test_calibrated_rig_triangulates_within_target(run):
     _assert_rig_triangulates(load_rig(res / "rig.yaml"), load_rig(ph / "gt" / "rig_true.yaml"))
 
 
-@pytest.mark.parametrize("seed", [4242, 9001])
+# One more seed here (each is a 20-view 1080p render and calibration, ~90 s on 2 cores); the
+# calibration on further unseen seeds is benchmarks/bench_calibration.py's (make bench).
+@pytest.mark.parametrize("seed", [4242])
 def test_calibration_on_more_seeds(tmp_path, seed):
     ph, out = tmp_path / "ph", tmp_path / "rig.yaml"
     assert main(["phantom", "markers", str(ph), "--seed", str(seed), "--frames", "1",
