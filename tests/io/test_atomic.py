@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from opticnav.io.atomic import write_csv, write_csv_columns
+from opticnav.io.atomic import csv_text, write_csv, write_csv_columns, write_csv_text
 
 
 def _both(tmp_path, header, columns):
@@ -35,6 +35,20 @@ def test_text_that_needs_quoting_is_quoted_as_the_csv_module_does(tmp_path):
     cols = [np.arange(3), ["a,b", 'say "x"', "plain"], np.array([1.5, 2.5, 3.5])]
     k, rows, columns = _both(tmp_path, ["i", "name", "v"], cols)
     assert k == 3 and rows == columns and b'"a,b"' in columns
+
+
+@pytest.mark.parametrize("names", [["a", "b", "c", "d", "e"], ["a,b", 'say "x"', "c", "d", "e"]])
+def test_texts_of_consecutive_parts_joined_give_the_bytes_of_rows(tmp_path, names):
+    # a batch formats each frame's rows on a worker and the client joins them
+    rng = np.random.default_rng(2)
+    cols = [np.arange(5), names, rng.normal(size=5)]
+    header = ["i", "name", "v"]
+    _, rows, _ = _both(tmp_path, header, cols)
+    cuts = [(0, 2), (2, 2), (2, 5)]  # an empty part too
+    texts = [csv_text(header, [c[a:b] for c in cols]) for a, b in cuts]
+    assert [n for n, _ in texts] == [2, 0, 3]
+    write_csv_text(tmp_path / "parts.csv", header, [t for _, t in texts])
+    assert (tmp_path / "parts.csv").read_bytes() == rows
 
 
 def test_empty_columns_write_the_header_only(tmp_path):

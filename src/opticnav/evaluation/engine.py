@@ -4,7 +4,9 @@
 ``concurrent.futures.Future`` of a ``TaskDone`` (the value and where and how long it ran).
 
 * **local** (the default): a ``dask.distributed.LocalCluster`` of ``workers`` worker
-  processes (default: the CPUs this process may use), one thread each, under nannies.
+  processes (default: the CPUs this process may use), one thread each, under nannies; a
+  worker gets its next task when it is free, and the workers run no profiler
+  (``_LOCAL_CONFIG``).
 * **scheduler** ``tcp://HOST:PORT``: an existing cluster. Its workers must have the same
   opticnav installed (checked: ``InputError`` otherwise) and see the input files at the same
   paths (shared storage, as usual with Dask); functions and arguments travel pickled.
@@ -85,7 +87,9 @@ class EngineOptions:
 @dataclass(frozen=True)
 class TaskInfo:
     """Where and when a task ran: the worker's address and name ('inline' in this process),
-    host, process id, start (Unix time, s) and compute time (s, inside the worker)."""
+    host, process id, start (Unix time, s), compute time (s, wall time inside the worker)
+    and the CPU time of the thread that ran it (s: unlike the wall time, not stretched by
+    other processes sharing the cores)."""
 
     worker: str
     name: str
@@ -93,11 +97,12 @@ class TaskInfo:
     pid: int
     start_unix_s: float
     compute_s: float
+    cpu_s: float = 0.0
 
     def to_json(self) -> dict:
         return {"worker": self.worker, "worker_name": self.name, "host": self.host,
                 "pid": self.pid, "start_unix_s": self.start_unix_s,
-                "compute_s": self.compute_s}
+                "compute_s": self.compute_s, "cpu_s": self.cpu_s}
 
 
 @dataclass(frozen=True)
@@ -105,6 +110,13 @@ class TaskDone:
     value: object
     info: TaskInfo
 
+
+#: the local cluster's Dask settings: a worker is handed its next task when it finishes one
+#: (no task queued ahead on a worker: the study's last tasks go to whichever worker is free
+#: first, and a task's inputs are a few paths, nothing to prefetch), and no statistical
+#: profiler sampling the task's stack every 10 ms. An external cluster keeps its own.
+_LOCAL_CONFIG = {"distributed.scheduler.worker-saturation": 1.0,
+                 "distributed.worker.profile.enabled": False}
 
 _LOCK = threading.Lock()  # one task at a time per worker process (numba's workqueue layer)
 _CV2_ONE_THREAD: list[bool] = []
@@ -134,17 +146,18 @@ def run_task(fn, *args) -> TaskDone:
     """Run ``fn(*args)`` as a task of the engine (module docstring): ``TaskDone``."""
     worker = _dask_worker()
     if worker is None:
-        start, t0 = time.time(), time.perf_counter()
+        start, t0, c0 = time.time(), time.perf_counter(), time.thread_time()
         value = fn(*args)
         return TaskDone(value, TaskInfo("inline", "inline", socket.gethostname(), os.getpid(),
-                                        start, time.perf_counter() - t0))
+                                        start, time.perf_counter() - t0,
+                                        time.thread_time() - c0))
     with _LOCK:
         _one_thread()
-        start, t0 = time.time(), time.perf_counter()
+        start, t0, c0 = time.time(), time.perf_counter(), time.thread_time()
         value = fn(*args)
-        compute = time.perf_counter() - t0
+        compute, cpu = time.perf_counter() - t0, time.thread_time() - c0
     return TaskDone(value, TaskInfo(str(worker.address), str(worker.name),
-                                    socket.gethostname(), os.getpid(), start, compute))
+                                    socket.gethostname(), os.getpid(), start, compute, cpu))
 
 
 def _worker_version() -> str:
@@ -177,9 +190,13 @@ class Engine:
         from distributed import Client, LocalCluster
 
         if self.options.scheduler is None:
+            import dask
+
             n = self.options.workers or machine_workers()
-            self._cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True,
-                                         dashboard_address=":0", silence_logs=logging.ERROR)
+            with dask.config.set(_LOCAL_CONFIG):  # read by the scheduler and the nannies
+                self._cluster = LocalCluster(n_workers=n, threads_per_worker=1,
+                                             processes=True, dashboard_address=":0",
+                                             silence_logs=logging.ERROR)
             self._client = Client(self._cluster)
         else:
             addr = self.options.scheduler

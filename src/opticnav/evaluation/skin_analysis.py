@@ -35,10 +35,13 @@ def check_out_dir(out: Path, capture_dir: Path) -> None:
 
 
 def write_results(out: str | Path, results: Sequence, *, options: SkinOptions,
-                  capture: str | Path) -> tuple[int, dict]:
-    """OUT/features.csv and OUT/summary.json from per-frame results; (rows, summary)."""
+                  capture: str | Path,
+                  feature_texts: Sequence[tuple[int, str]] | None = None) -> tuple[int, dict]:
+    """OUT/features.csv and OUT/summary.json from per-frame results; (rows, summary).
+    ``feature_texts``: the results' rows already formatted (``results_io.feature_text``
+    per frame, as a batch's workers make them)."""
     out = Path(out)
-    n_rows = write_features(out / FEATURES_FILE, results)
+    n_rows = write_features(out / FEATURES_FILE, results, texts=feature_texts)
     summary = summarize(results, options=options)
     summary["capture"] = str(capture)
     write_json(out / SUMMARY_FILE, summary)

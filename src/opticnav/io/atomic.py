@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import contextlib
 import csv
+import io
 import json
 import os
 import shutil
@@ -92,11 +93,13 @@ def write_csv(path: str | Path, header: Sequence[str], rows: Iterable[Sequence])
 _CSV_SPECIAL = frozenset(',"\r\n')
 
 
-def write_csv_columns(path: str | Path, header: Sequence[str], columns: Sequence) -> int:
-    """Write a CSV from whole columns (equal lengths), as ``write_csv`` writes the same rows
-    (floats with repr precision) but without a Python loop per row: a float array column
-    becomes ``repr`` strings in one pass. Columns: 1-D numpy arrays (float, integer, or
-    bool written 0/1) or sequences of text. Returns the row count."""
+def csv_text(header: Sequence[str], columns: Sequence) -> tuple[int, str]:
+    """(rows, text) of a CSV's rows, without its header, from whole columns (equal lengths),
+    as ``write_csv`` writes the same rows (floats with repr precision) but without a Python
+    loop per row: a float array column becomes ``repr`` strings in one pass. Columns: 1-D
+    numpy arrays (float, integer, or bool written 0/1) or sequences of text. Rows are
+    written independently of each other, so the texts of consecutive parts of the columns,
+    joined, are the text of the whole (``write_csv_text``)."""
     import numpy as np
 
     if len(columns) != len(header):
@@ -122,14 +125,29 @@ def write_csv_columns(path: str | Path, header: Sequence[str], columns: Sequence
             cols.append(list(map(str, a.astype(np.int64).tolist())))
         else:
             raise ValueError(f"write_csv_columns: column {name!r} has dtype {a.dtype}")
+    if not n:
+        return 0, ""
+    if any(set(v) & _CSV_SPECIAL for c in text for v in set(c)):
+        buf = io.StringIO(newline="")
+        csv.writer(buf).writerows(zip(*cols))  # some text needs the csv module's quoting
+        return n, buf.getvalue()
+    return n, "\r\n".join(map(",".join, zip(*cols))) + "\r\n"  # csv's line ends
+
+
+def write_csv_text(path: str | Path, header: Sequence[str], parts: Iterable[str]) -> None:
+    """Write a CSV atomically: the header, then the rows' texts (``csv_text``) in order."""
     with atomic_path(path) as tmp, open(tmp, "w", newline="", encoding="utf-8") as f:
-        w = csv.writer(f)
-        w.writerow(header)
-        if any(set(v) & _CSV_SPECIAL for c in text for v in set(c)):
-            w.writerows(zip(*cols))  # some text needs the csv module's quoting
-        elif n:
-            f.write("\r\n".join(map(",".join, zip(*cols))) + "\r\n")  # csv's line ends
-    return n or 0
+        csv.writer(f).writerow(header)
+        for part in parts:
+            f.write(part)
+
+
+def write_csv_columns(path: str | Path, header: Sequence[str], columns: Sequence) -> int:
+    """Write a CSV from whole columns (``csv_text``), the same bytes as ``write_csv`` of the
+    same rows. Returns the row count."""
+    n, text = csv_text(header, columns)
+    write_csv_text(path, header, [text])
+    return n
 
 
 def write_image(path: str | Path, image) -> None:

@@ -11,17 +11,17 @@ from __future__ import annotations
 
 import csv
 import math
-from collections.abc import Iterable
+from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
 from opticnav.errors import InputError
-from opticnav.io.atomic import write_csv_columns
+from opticnav.io.atomic import csv_text, write_csv_text
 
-__all__ = ["FEATURES_COLUMNS", "FeatureTable", "feature_rows", "write_features",
-           "read_features"]
+__all__ = ["FEATURES_COLUMNS", "FeatureTable", "feature_rows", "feature_text",
+           "write_features", "read_features"]
 
 FEATURES_COLUMNS = ("frame", "pair", "detector", "x_mm", "y_mm", "z_mm",
                     "triangulation_error_mm", "inlier", "u_a", "v_a", "u_b", "v_b")
@@ -64,9 +64,10 @@ def feature_rows(results: Iterable) -> Iterable[list]:
                            float(pr.px_a[k, 1]), float(pr.px_b[k, 0]), float(pr.px_b[k, 1])]
 
 
-def write_features(path: str | Path, results: Iterable) -> int:
-    """Write features.csv atomically from ``FrameResult`` objects; returns the row count.
-    The rows of ``feature_rows``, written column by column (a study frame has ~10^4-10^5)."""
+def feature_text(results: Iterable) -> tuple[int, str]:
+    """(rows, text) of features.csv's rows of ``FrameResult`` objects, without the header
+    (``io.atomic.csv_text``): the texts of consecutive frames, joined, are the text of all
+    of them (a batch task formats its frame's rows on the worker)."""
     parts: list[list] = [[] for _ in FEATURES_COLUMNS]
     for fr in results:
         for det, dr in fr.detectors.items():
@@ -84,7 +85,18 @@ def write_features(path: str | Path, results: Iterable) -> int:
                     parts[k].append(col)
     columns = [[v for c in p for v in c] if k in (1, 2)
                else np.concatenate(p) if p else np.zeros(0) for k, p in enumerate(parts)]
-    return write_csv_columns(path, FEATURES_COLUMNS, columns)
+    return csv_text(FEATURES_COLUMNS, columns)
+
+
+def write_features(path: str | Path, results: Iterable, *,
+                   texts: Sequence[tuple[int, str]] | None = None) -> int:
+    """Write features.csv atomically from ``FrameResult`` objects; returns the row count.
+    The rows of ``feature_rows``, written column by column (a study frame has ~10^4-10^5);
+    ``texts``: the results' ``feature_text``, already made (per frame, in their order)."""
+    if texts is None:
+        texts = [feature_text(results)]
+    write_csv_text(path, FEATURES_COLUMNS, [t for _, t in texts])
+    return sum(n for n, _ in texts)
 
 
 def _float(s: str, path, line: int, col: str) -> float:

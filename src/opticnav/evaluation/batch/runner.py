@@ -111,9 +111,9 @@ class CaptureError:
 class BatchResult:
     """What a run did. ``done``/``skipped``: (patient, capture) computed now / up to date;
     ``tasks_run``: tasks that ran (0: the run did no work); ``task_s``: their compute times
-    summed; ``workers``: the engine's {address: name}; ``tables``: the study tables if they
-    were (re)written, else None; ``seconds``: wall times (plan, engine start, tasks,
-    tables, total)."""
+    summed (wall time in the workers), ``task_cpu_s``: their CPU times summed; ``workers``:
+    the engine's {address: name}; ``tables``: the study tables if they were (re)written,
+    else None; ``seconds``: wall times (plan, engine start, tasks, tables, total)."""
 
     out_dir: Path
     study: Study
@@ -125,6 +125,7 @@ class BatchResult:
     workers: dict
     tables: dict | None
     seconds: dict
+    task_cpu_s: float = 0.0
 
     @property
     def ok(self) -> bool:
@@ -138,7 +139,7 @@ class _Job:
     key: str
     frames: tuple[int, ...]
     fiducials: bool
-    skin: dict = field(default_factory=dict)  # frame -> FrameResult
+    skin: dict = field(default_factory=dict)  # frame -> tasks.SkinFrame
     fid: dict = field(default_factory=dict)  # frame -> FrameFiducials
     tasks: list = field(default_factory=list)  # task records for batch.json
     pending: set = field(default_factory=set)
@@ -179,10 +180,11 @@ def _plan(row: StudyRow, out: Path, options: BatchOptions) -> _Job | None:
 
 def _write(job: _Job, options: BatchOptions, engine: Engine) -> None:
     frames = job.frames
-    skin = [job.skin[f] for f in frames]
+    skin = [job.skin[f].result for f in frames]
     files = [FEATURES_FILE, SUMMARY_FILE]
     with atomic_dir(job.out, replace=True) as tmp:
-        write_skin_results(tmp, skin, options=options.skin, capture=job.row.capture)
+        write_skin_results(tmp, skin, options=options.skin, capture=job.row.capture,
+                           feature_texts=[job.skin[f].features for f in frames])
         if job.fiducials:
             fid_s = sum(t["compute_s"] for t in job.tasks if t["kind"] == "fiducials")
             write_fiducial_files(tmp, [job.fid[f] for f in frames], options=options.fiducials,
@@ -240,7 +242,7 @@ def run_batch(study_file: str | Path, out_dir: str | Path, *,
             jobs.append(job)
     seconds = {"plan_s": time.perf_counter() - t_start, "engine_start_s": 0.0, "tasks_s": 0.0}
     done: list[tuple[str, str]] = []
-    tasks_run, task_s, workers = 0, 0.0, {}
+    tasks_run, task_s, task_cpu_s, workers = 0, 0.0, 0.0, {}
     if jobs:
         own = not isinstance(engine, Engine)
         eng = Engine(engine or EngineOptions()) if own else engine
@@ -250,7 +252,8 @@ def run_batch(study_file: str | Path, out_dir: str | Path, *,
                 seconds["engine_start_s"] = eng.start_s
             workers = eng.workers()
             t0 = time.perf_counter()
-            tasks_run, task_s = _run_jobs(eng, jobs, options, progress, fail, done)
+            tasks_run, task_s, task_cpu_s = _run_jobs(eng, jobs, options, progress, fail,
+                                                      done)
             seconds["tasks_s"] = time.perf_counter() - t0
         finally:
             if own:
@@ -267,15 +270,19 @@ def run_batch(study_file: str | Path, out_dir: str | Path, *,
     seconds["tables_s"] = time.perf_counter() - t0
     seconds["total_s"] = time.perf_counter() - t_start
     return BatchResult(out, study, tuple(done), tuple(skipped), tuple(errors), tasks_run,
-                       task_s, workers, tables, seconds)
+                       task_s, workers, tables, seconds, task_cpu_s)
 
 
 def _run_jobs(engine: Engine, jobs: list[_Job], options: BatchOptions, progress, fail,
-              done: list) -> tuple[int, float]:
+              done: list) -> tuple[int, float, float]:
     """Submit every task, gather results per capture, write each capture when complete."""
     owner: dict[cf.Future, tuple[_Job, str, int]] = {}
     total = sum(j.n_tasks for j in jobs)
     n_done = 0
+    # capture by capture (each capture's write overlaps the next ones' tasks), and in a
+    # capture its skin frames before its (smaller) fiducial frames: the scheduler hands
+    # tasks out in this order, so the study ends on small tasks and the workers finish
+    # together
     for job in jobs:
         root = str(job.row.capture)
         for f in job.frames:
@@ -283,13 +290,13 @@ def _run_jobs(engine: Engine, jobs: list[_Job], options: BatchOptions, progress,
                                 options.seed)
             owner[fut] = (job, "skin", f)
             job.pending.add(fut)
-            if job.fiducials:
-                fut = engine.submit(fiducial_frame, root, job.key, f, options.fiducials)
-                owner[fut] = (job, "fiducials", f)
-                job.pending.add(fut)
+        for f in job.frames if job.fiducials else ():
+            fut = engine.submit(fiducial_frame, root, job.key, f, options.fiducials)
+            owner[fut] = (job, "fiducials", f)
+            job.pending.add(fut)
     pending = set(owner)
     failed: set[int] = set()
-    tasks_run, task_s = 0, 0.0
+    tasks_run, task_s, task_cpu_s = 0, 0.0, 0.0
     if progress is not None:
         progress(0, total)
     while pending:
@@ -317,6 +324,7 @@ def _run_jobs(engine: Engine, jobs: list[_Job], options: BatchOptions, progress,
                 continue
             tasks_run += 1
             task_s += res.info.compute_s
+            task_cpu_s += res.info.cpu_s
             (job.skin if kind == "skin" else job.fid)[frame] = res.value
             job.tasks.append({"frame": frame, "kind": kind, **res.info.to_json()})
             if not job.pending:
@@ -330,5 +338,5 @@ def _run_jobs(engine: Engine, jobs: list[_Job], options: BatchOptions, progress,
                 job.fid.clear()
         if progress is not None:
             progress(n_done, total)
-    return tasks_run, task_s
+    return tasks_run, task_s, task_cpu_s
 
