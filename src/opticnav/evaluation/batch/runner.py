@@ -279,10 +279,8 @@ def _run_jobs(engine: Engine, jobs: list[_Job], options: BatchOptions, progress,
     owner: dict[cf.Future, tuple[_Job, str, int]] = {}
     total = sum(j.n_tasks for j in jobs)
     n_done = 0
-    # capture by capture (each capture's write overlaps the next ones' tasks), and in a
-    # capture its skin frames before its (smaller) fiducial frames: the scheduler hands
-    # tasks out in this order, so the study ends on small tasks and the workers finish
-    # together
+    # capture by capture, in the order the scheduler hands them out (a worker gets its next
+    # task when it is free): each capture's write overlaps the next captures' tasks
     for job in jobs:
         root = str(job.row.capture)
         for f in job.frames:
@@ -290,10 +288,10 @@ def _run_jobs(engine: Engine, jobs: list[_Job], options: BatchOptions, progress,
                                 options.seed)
             owner[fut] = (job, "skin", f)
             job.pending.add(fut)
-        for f in job.frames if job.fiducials else ():
-            fut = engine.submit(fiducial_frame, root, job.key, f, options.fiducials)
-            owner[fut] = (job, "fiducials", f)
-            job.pending.add(fut)
+            if job.fiducials:
+                fut = engine.submit(fiducial_frame, root, job.key, f, options.fiducials)
+                owner[fut] = (job, "fiducials", f)
+                job.pending.add(fut)
     pending = set(owner)
     failed: set[int] = set()
     tasks_run, task_s, task_cpu_s = 0, 0.0, 0.0
