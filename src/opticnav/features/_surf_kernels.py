@@ -411,6 +411,80 @@ def detect_octave(ii, sizes, step, fine, thresholds, n_bands, cap, max_iter):
     return counts, xs, ys, ls, resp, sign, key
 
 
+@njit(cache=True, parallel=True)
+def blob_shape(ii, xs, ys, ls, resp, sign, sizes, edge_limit, nested_share, min_offset,
+               max_offset, min_shrink, max_shrink):
+    """Per keypoint (x, y, interpolated filter size L, response, Laplacian sign): is it an
+    edge, and does it hold a nested blob?
+
+    edge: at the filter size of ``sizes`` nearest to L (log scale) and the nearest pixel,
+    ``(Dxx + Dyy)**2 > edge_limit * det`` or ``det <= 0`` (``edge_limit`` <= 0: no test).
+    nested: some filter size s of ``sizes`` with ``L / max_shrink <= s <= L / min_shrink``
+    has a strict 3 x 3 maximum of det(H) of the keypoint's Laplacian sign and at least
+    ``nested_share`` x its response at a pixel whose distance from the keypoint lies in
+    [``min_offset``, ``max_offset``] x its Gaussian-equivalent sigma (L / 5.5)
+    (``nested_share`` <= 0: no test). Pixels whose filter leaves the image count as 0.
+    """
+    n = xs.shape[0]
+    edge = np.zeros(n, np.bool_)
+    nested = np.zeros(n, np.bool_)
+    h_img = ii.shape[0] - 1
+    w_img = ii.shape[1] - 1
+    for i in prange(n):
+        L = ls[i]
+        y0 = int(math.floor(ys[i] + 0.5))
+        x0 = int(math.floor(xs[i] + 0.5))
+        if edge_limit > 0:
+            best = 0
+            for j in range(1, sizes.shape[0]):
+                if abs(math.log(sizes[j] / L)) < abs(math.log(sizes[best] / L)):
+                    best = j
+            s = sizes[best]
+            half = s // 2
+            if half <= y0 <= h_img - 1 - half and half <= x0 <= w_img - 1 - half:
+                dxx, dyy, dxy = hessian_at(ii, y0, x0, s)
+                det = dxx * dyy - (0.9 * dxy) ** 2
+                tr = dxx + dyy
+                edge[i] = det <= 0.0 or tr * tr > edge_limit * det
+        if nested_share <= 0:
+            continue
+        sigma = L / 5.5
+        r_hi = max_offset * sigma
+        r_lo = min_offset * sigma
+        rr = int(math.ceil(r_hi))
+        floor_v = nested_share * resp[i]
+        for j in range(sizes.shape[0]):
+            s = sizes[j]
+            if s * max_shrink < L or s * min_shrink > L:
+                continue
+            for dy in range(-rr, rr + 1):
+                for dx in range(-rr, rr + 1):
+                    d2 = dx * dx + dy * dy
+                    if d2 > r_hi * r_hi or d2 < r_lo * r_lo:
+                        continue
+                    y = y0 + dy
+                    x = x0 + dx
+                    v = _det_px(ii, y, x, s)
+                    if v < floor_v or v <= 0.0:
+                        continue
+                    dxx, dyy, dxy = hessian_at(ii, y, x, s)
+                    if (dxx + dyy > 0) != (sign[i] > 0):
+                        continue
+                    peak = True
+                    for ey in range(-1, 2):
+                        for ex in range(-1, 2):
+                            if (ey != 0 or ex != 0) and _det_px(ii, y + ey, x + ex, s) >= v:
+                                peak = False
+                    if peak:
+                        nested[i] = True
+                        break
+                if nested[i]:
+                    break
+            if nested[i]:
+                break
+    return edge, nested
+
+
 # ---------------------------------------------------------------------------------------------
 # Haar wavelets at continuous positions (bilinear interpolation of the integral image)
 # ---------------------------------------------------------------------------------------------

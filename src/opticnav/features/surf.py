@@ -45,6 +45,19 @@ threshold 4), which cut SURF's rotation repeatability to ~0.6-0.7. A maximum is 
 opposite-sign maximum at least ``sidelobe_ratio`` times stronger lies within 1.2 x its
 filter half-size L/2 (Chebyshev distance, the box's own shape).
 
+Blob shape (``edge_ratio``, ``nested_share``; both off by default). Edge: as SIFT's edge
+rejection (Lowe 2004), a maximum whose Hessian (box filters at the filter size nearest to
+its interpolated one) has ``tr**2 > (r + 1)**2 / r * det`` lies on a ridge or an edge, not a
+blob, and is dropped. Nested: a small blob sitting on a larger, darker structure (a faint
+pigment spot on a stroke of iodine paint) has no scale-space maximum of its own: det(H)
+at its centre keeps growing with the filter size because the structure adds to it, and the
+maximum that is found is the structure's and the spot's together, at 2-4 x the spot's
+scale and 3-4 px off it, towards the structure. Its position depends on the relative
+weights of its parts (so on the paint and the lighting), not on one feature. A maximum is
+dropped when a finer filter (1.8-4.5 x smaller) has a strict 3 x 3 maximum of the same sign
+with at least ``nested_share`` of its response 0.35-1 sigma off its centre (a single blob's
+finer maxima lie at its centre). Both run before the density bound, so the cells refill.
+
 All positions and sizes of the orientation / descriptor wavelets are continuous (bilinear
 interpolation of the integral image): nothing is rounded to whole pixels.
 
@@ -161,6 +174,12 @@ class SurfOptions:
                          unbounded.
     cell_px, max_per_cell: density bound: at most ``max_per_cell`` keypoints (the strongest)
                          per ``cell_px`` square cell; None = unbounded (both or neither).
+    edge_ratio:          drop edge-like maxima (module docstring, "Blob shape"): a keypoint
+                         whose Hessian's principal curvatures differ by more than this ratio
+                         (Lowe's r; SIFT uses 10); None = keep all.
+    nested_share:        drop composite maxima (module docstring, "Blob shape"): a keypoint
+                         holding an off-centre finer blob of the same sign with at least
+                         this share of its response; None = keep all.
     """
 
     hessian_threshold: float = 20.0
@@ -179,8 +198,20 @@ class SurfOptions:
     max_sigma_px: float | None = None
     cell_px: float | None = None
     max_per_cell: int | None = None
+    edge_ratio: float | None = None
+    nested_share: float | None = None
 
     def __post_init__(self):
+        if self.edge_ratio is not None and (
+                isinstance(self.edge_ratio, bool) or not isinstance(self.edge_ratio, (int, float))
+                or not math.isfinite(self.edge_ratio) or self.edge_ratio < 1):
+            raise ValueError(f"SurfOptions.edge_ratio: expected None or a finite number >= 1, "
+                             f"got {self.edge_ratio!r}")
+        v = self.nested_share
+        if v is not None and (isinstance(v, bool) or not isinstance(v, (int, float))
+                              or not math.isfinite(v) or not 0 < v <= 1):
+            raise ValueError(f"SurfOptions.nested_share: expected None or a number in (0, 1], "
+                             f"got {v!r}")
         for name in ("contrast_fraction", "noise_factor", "min_sigma_px", "max_sigma_px",
                      "cell_px"):
             v = getattr(self, name)
@@ -361,6 +392,33 @@ def _threshold(a: np.ndarray, options: SurfOptions, m) -> float:
     return max(thr, DET_PER_CONTRAST2 * c_min ** 2)
 
 
+#: the nested-blob test (``SurfOptions.nested_share``) looks for finer blobs at filter
+#: sizes 1.8-4.5 x smaller than the keypoint's (a spot of sigma 1.6-2.7 px under a merged
+#: maximum of sigma 5-7.5 px: 2-4.6 x), off its centre by 0.35-1 x its sigma (measured
+#: 0.5-0.7; a single blob's finer maxima lie at its centre; its rim, for a disc as large
+#: as the keypoint, at ~2 sigma)
+_NESTED_SHRINK = (1.8, 4.5)
+_NESTED_OFFSET = (0.35, 1.0)
+
+
+def _blob_shape(ii, xs, ys, ls, resp, sign, options: SurfOptions):
+    """(edge, nested) bool masks of ``SurfOptions.edge_ratio`` / ``nested_share``."""
+    r = options.edge_ratio
+    limit = -1.0 if r is None else (r + 1.0) ** 2 / r
+    share = -1.0 if options.nested_share is None else float(options.nested_share)
+    sizes = np.unique(np.concatenate([filter_sizes(o, options.n_scales_per_octave)
+                                      for o in range(options.n_octaves)]))
+    if len(xs) == 0:
+        return np.zeros(0, bool), np.zeros(0, bool)
+    return _k.blob_shape(ii, np.ascontiguousarray(xs, np.float64),
+                         np.ascontiguousarray(ys, np.float64),
+                         np.ascontiguousarray(ls, np.float64),
+                         np.ascontiguousarray(resp, np.float64),
+                         np.ascontiguousarray(sign, np.int8), sizes.astype(np.int64),
+                         float(limit), share, _NESTED_OFFSET[0], _NESTED_OFFSET[1],
+                         _NESTED_SHRINK[0], _NESTED_SHRINK[1])
+
+
 def _cells(xs, ys, cell_px: float) -> np.ndarray:
     cx = np.floor(xs / cell_px).astype(np.int64)
     cy = np.floor(ys / cell_px).astype(np.int64)
@@ -433,6 +491,11 @@ def _detect(ii, shape, options: SurfOptions, mask, threshold: float) -> Keypoint
         yi = np.clip(np.rint(ys), 0, h - 1).astype(np.intp)
         ok &= mask[yi, xi]
     ok &= (ls >= lo_l) & (ls <= hi_l)
+    if options.edge_ratio is not None or options.nested_share is not None:
+        idx = np.flatnonzero(ok)
+        edge, nested = _blob_shape(ii, xs[idx], ys[idx], ls[idx], resp[idx], sign[idx],
+                                   options)
+        ok[idx[edge | nested]] = False
     idx = np.flatnonzero(ok)
     if options.max_per_cell is not None and len(idx):
         idx = idx[_densest(xs[idx], ys[idx], resp[idx], options.cell_px, options.max_per_cell)]

@@ -88,6 +88,12 @@ __all__ = [
 SURF_MIN_RESPONSE = 1.0
 SURF_CONTRAST_FRACTION = 0.1
 SURF_NOISE_FACTOR = 8.0
+#: SURF's blob-shape tests (``SurfOptions.edge_ratio``, ``nested_share``): Lowe's edge
+#: ratio, and composite maxima holding an off-centre finer blob of half their response
+#: (a faint pigment spot on a darker stroke of iodine paint: measured on the realistic
+#: phantoms 201 and 202, they made 59 % and 35 % of SURF's squared per-spot error)
+SURF_EDGE_RATIO = 10.0
+SURF_NESTED_SHARE = 0.5
 
 DETECTORS = ("surf", "mser")
 SURFACES = ("plane", "quadric", "auto")
@@ -146,7 +152,8 @@ class SkinOptions:
     auto_roi_options: AutoRoiOptions = field(default_factory=AutoRoiOptions)
     surf: SurfOptions = field(default_factory=lambda: SurfOptions(
         hessian_threshold=SURF_MIN_RESPONSE, contrast_fraction=SURF_CONTRAST_FRACTION,
-        noise_factor=SURF_NOISE_FACTOR, search_step_factor=2))
+        noise_factor=SURF_NOISE_FACTOR, search_step_factor=2, edge_ratio=SURF_EDGE_RATIO,
+        nested_share=SURF_NESTED_SHARE))
     surf_upright: bool = True
     surf_dark_only: bool = False
     surf_max_per_cm2: int | None = 8
