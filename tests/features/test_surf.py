@@ -117,7 +117,8 @@ def match_rate(img, angle_deg, ref=None, options=DEFAULT):
     ("n_octaves", 0), ("n_octaves", 2.5), ("n_scales_per_octave", 2),
     ("initial_step_px", 0), ("upright", "yes"), ("extended", 1),
     ("max_keypoints", -3), ("extra_fine_layer", None), ("sidelobe_ratio", -1.0),
-    ("sidelobe_ratio", float("inf")),
+    ("sidelobe_ratio", float("inf")), ("edge_ratio", 0.5), ("edge_ratio", True),
+    ("nested_share", 0.0), ("nested_share", 1.5),
 ])
 def test_options_validation(field, value):
     with pytest.raises(ValueError, match=f"SurfOptions.{field}"):
@@ -315,6 +316,48 @@ def test_sidelobes_of_a_strong_blob_are_dropped():
     assert np.all(kp.sign == 1) and len(kp) == (~ghosts).sum()
     i = np.argmax(kp.response)
     assert np.hypot(*(kp.xy[i] - c)) < 0.3
+
+
+def _gauss(n, cx, cy, sigma, depth):
+    y, x = np.mgrid[:n, :n].astype(float)
+    return depth * np.exp(-((x - cx) ** 2 + (y - cy) ** 2) / (2 * sigma * sigma))
+
+
+def test_a_spot_on_a_darker_structure_is_not_a_merged_maximum():
+    """A small spot (sigma 1.8 px) 4 px off the centre of a broader dark structure (sigma 7)
+    has no scale maximum of its own: the maximum found lies between the two at 3.4 x the
+    spot's scale. ``nested_share`` drops that merged maximum; an isolated blob stays."""
+    n = 160
+    img = 170 - _gauss(n, 80, 80, 7.0, 30) - _gauss(n, 84, 80, 1.8, 25) \
+        - _gauss(n, 30, 30, 4.0, 40)
+    img = np.clip(img, 0, 255).astype(np.uint8)
+    raw = detect_surf(img, options=SurfOptions(hessian_threshold=2.0))
+    kp = detect_surf(img, options=SurfOptions(hessian_threshold=2.0, nested_share=0.5))
+    near = np.hypot(*(raw.xy - (84, 80)).T) < 6
+    assert near.any() and np.all(raw.scale[near] > 5.0)  # the merged maximum, not the spot
+    assert np.all(np.hypot(*(raw.xy[near] - (84, 80)).T) > 2.5)
+    assert not np.any(np.hypot(*(kp.xy - (84, 80)).T) < 6)
+    blob = np.hypot(*(kp.xy - (30, 30)).T) < 0.5
+    assert blob.any() and np.all(np.abs(kp.scale[blob] / 4.0 - 1) < 0.1)
+    assert len(kp) == len(raw) - near.sum()
+
+
+def test_edge_ratio_drops_ridge_maxima_and_keeps_blobs():
+    """Maxima along a dark ridge (a line whose depth varies slowly) are edge-like: dropped
+    with ``edge_ratio`` 10 (Lowe's), while a round and a 1.4:1 elliptical blob stay."""
+    n = 160
+    y, x = np.mgrid[:n, :n].astype(float)
+    ridge = (20 + 10 * np.cos(x / 9.0)) * np.exp(-((y - 40) ** 2) / 8.0)
+    ell = 40 * np.exp(-((x - 110) ** 2 / (2 * 4.7 ** 2) + (y - 110) ** 2 / (2 * 3.4 ** 2)))
+    img = 170 - ridge - _gauss(n, 40, 110, 4.0, 40) - ell
+    img = np.clip(img, 0, 255).astype(np.uint8)
+    raw = detect_surf(img, options=SurfOptions(hessian_threshold=2.0))
+    kp = detect_surf(img, options=SurfOptions(hessian_threshold=2.0, edge_ratio=10.0))
+    on_ridge = np.abs(raw.xy[:, 1] - 40) < 8
+    assert on_ridge.sum() >= 3
+    assert not np.any(np.abs(kp.xy[:, 1] - 40) < 8)
+    for c in ((40, 110), (110, 110)):
+        assert np.any(np.hypot(*(kp.xy - c).T) < 0.5), c
 
 
 # --------------------------------------------------------- 4. descriptor matching, rotation
