@@ -121,6 +121,7 @@ __all__ = [
     "surf_layers",
     "detect_surf_windows",
     "describe_surf_integral",
+    "nested_blobs",
 ]
 
 _MAX_FIT_ITER = 5
@@ -417,6 +418,34 @@ def _blob_shape(ii, xs, ys, ls, resp, sign, options: SurfOptions):
                          np.ascontiguousarray(sign, np.int8), sizes.astype(np.int64),
                          float(limit), share, _NESTED_OFFSET[0], _NESTED_OFFSET[1],
                          _NESTED_SHRINK[0], _NESTED_SHRINK[1])
+
+
+def nested_blobs(integral, keypoints: Keypoints, *, nested_share: float,
+                 options: SurfOptions = SurfOptions()) -> np.ndarray:
+    """(N,) bool: keypoints of any detector (MSER's, ...) that are composite by SURF's
+    nested-blob test (module docstring, "Blob shape"): a finer box filter has a maximum of
+    their sign with at least ``nested_share`` of the det(H) at their own scale (filter
+    size 5.5 x sigma, rounded to one of ``options``' sizes), off their centre.
+    ``integral``: ``integral_image`` of the image the keypoints were found in."""
+    if not isinstance(keypoints, Keypoints):
+        raise ValueError(f"keypoints: expected Keypoints, got {type(keypoints).__name__}")
+    if not (isinstance(nested_share, (int, float)) and 0 < nested_share <= 1):
+        raise ValueError(f"nested_share: expected a number in (0, 1], got {nested_share!r}")
+    ii = np.ascontiguousarray(integral, np.float64)
+    if len(keypoints) == 0:
+        return np.zeros(0, bool)
+    ls = keypoints.scale / SIGMA_PER_FILTER_SIZE
+    o = replace(options, edge_ratio=None, nested_share=float(nested_share))
+    sizes = np.unique(np.concatenate([filter_sizes(k, o.n_scales_per_octave)
+                                      for k in range(o.n_octaves)]))
+    near = sizes[np.argmin(np.abs(np.log(ls[:, None] / sizes[None, :])), axis=1)]
+    h, w = ii.shape[0] - 1, ii.shape[1] - 1
+    xi = np.clip(np.rint(keypoints.xy[:, 0]), 0, w - 1).astype(np.int64)
+    yi = np.clip(np.rint(keypoints.xy[:, 1]), 0, h - 1).astype(np.int64)
+    resp = np.array([_k._det_px(ii, int(y), int(x), int(s)) for x, y, s in zip(xi, yi, near)])
+    _, nested = _blob_shape(ii, keypoints.xy[:, 0], keypoints.xy[:, 1], ls, resp,
+                            keypoints.sign, o)
+    return nested & (resp > 0)
 
 
 def _cells(xs, ys, cell_px: float) -> np.ndarray:

@@ -55,10 +55,17 @@ from opticnav.features.surf import (
     detect_and_describe_surf,
     integral_image,
     load_kernels,
+    nested_blobs,
 )
 from opticnav.geometry.camera import Camera
 from opticnav.geometry.rig import Rig
-from opticnav.geometry.robust import Plane, fit_plane, fit_plane_msac, fit_quadric_msac
+from opticnav.geometry.robust import (
+    Plane,
+    fit_plane,
+    fit_plane_msac,
+    fit_quadric,
+    fit_quadric_msac,
+)
 from opticnav.geometry.triangulation import refine_points, triangulate_dlt, triangulate_midpoint
 from opticnav.skin.consistency import (
     View,
@@ -130,6 +137,9 @@ class SkinOptions:
                       rig), or the middle of the working depths if they do not cross.
     mser:             MSER options; None = derived from the mole diameters
                       (``mole_diameter_mm``) over the working depths (``MserOptions.for_moles``).
+    mser_nested_share: drop MSER regions that SURF's nested-blob test finds composite
+                      (``features.surf.nested_blobs``: a region merged with a darker
+                      structure around it); None = keep all.
     match:            matching tolerances (``MatchOptions``).
     min_depth_mm, max_depth_mm: the working-depth range (camera to skin along the
                       rectified axis), sets the disparity range.
@@ -160,6 +170,7 @@ class SkinOptions:
     surf_size_slack: float = 1.5
     working_distance_mm: float | None = None
     mser: MserOptions | None = None
+    mser_nested_share: float | None = SURF_NESTED_SHARE
     mole_diameter_mm: tuple[float, float] = (0.8, 4.0)
     match: MatchOptions = field(default_factory=MatchOptions)
     min_depth_mm: float = 400.0
@@ -185,6 +196,10 @@ class SkinOptions:
                      ("surf", SurfOptions), ("match", MatchOptions)):
             if not isinstance(getattr(self, f), t):
                 raise ValueError(f"SkinOptions.{f}: expected {t.__name__}")
+        v = self.mser_nested_share
+        if v is not None and not (_num(v) and 0 < v <= 1):
+            raise ValueError(f"SkinOptions.mser_nested_share: expected None or a number in "
+                             f"(0, 1], got {v!r}")
         if self.mser is not None and not isinstance(self.mser, MserOptions):
             raise ValueError("SkinOptions.mser: expected MserOptions or None")
         for f in ("auto_roi", "surf_upright", "surf_dark_only", "multiview"):
@@ -482,13 +497,44 @@ def _fit_surface(points: np.ndarray, options: SkinOptions, rng: np.random.Genera
     if options.surface == "auto" and plane and quad:
         gain = quad.n_inliers - plane.n_inliers
         if gain >= 10 and gain >= options.auto_min_gain * plane.n_inliers:
-            return "quadric", quad.params, quad.inliers
-        return "plane", plane.params, plane.inliers
+            return _core_refit("quadric", quad.params, quad.inliers, points, options)
+        return _core_refit("plane", plane.params, plane.inliers, points, options)
     if plane:
-        return "plane", plane.params, plane.inliers
+        return _core_refit("plane", plane.params, plane.inliers, points, options)
     if quad:
-        return "quadric", quad.params, quad.inliers
+        return _core_refit("quadric", quad.params, quad.inliers, points, options)
     return none
+
+
+#: the surface's final fit (``_core_refit``): on the inliers within this share of
+#: ``max_distance_mm``, this many times
+_CORE_SHARE = 0.5
+_CORE_ITERATIONS = 4
+
+
+def _core_refit(kind: str, params, inliers: np.ndarray, points: np.ndarray,
+                options: SkinOptions):
+    """(kind, params, inliers) with the surface refitted on its core: MSAC's least-squares
+    refit on every inlier of the +-``max_distance_mm`` band is pulled by the wrong matches
+    inside the band (on a curved back the quadric bends towards them at the patch's
+    sides: 0.14 mm off the true cylinder there, measured on the realistic phantom 202), so
+    it is refitted on the inliers within half the band (a trimmed least-squares fit), a
+    few times, and the inliers are those within ``max_distance_mm`` of that fit."""
+    def dist(m):
+        return (np.abs(m.signed_distance(points)) if kind == "plane"
+                else m.distance(points, iterations=1))
+
+    least = 3 if kind == "plane" else 12
+    for _ in range(_CORE_ITERATIONS):
+        core = inliers & (dist(params) <= _CORE_SHARE * options.max_distance_mm)
+        if core.sum() < max(least, options.min_points):
+            break
+        new = fit_plane(points[core]) if kind == "plane" else fit_quadric(points[core])
+        if new is None or (kind == "quadric" and quadric_is_degenerate(new)):
+            break
+        params = new
+    d = dist(params)
+    return kind, params, np.isfinite(d) & (d <= options.max_distance_mm)
 
 
 # -- per camera ---------------------------------------------------------------------
@@ -557,6 +603,10 @@ def _detect_describe(det: str, cam: Camera, img: np.ndarray, mask, options: Skin
         return kp, desc
     t0 = time.perf_counter()
     kp = detect_mser(img, options=options.mser_options(cam), mask=mask)
+    if options.mser_nested_share is not None and len(kp):
+        kp = kp.subset(np.flatnonzero(~nested_blobs(
+            integral if integral is not None else integral_image(img), kp,
+            nested_share=options.mser_nested_share)))
     t1 = time.perf_counter()
     timings["detect"] += t1 - t0
     if len(kp) == 0:
