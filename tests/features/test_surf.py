@@ -20,6 +20,7 @@ from opticnav.features.surf import (
     detect_surf_windows,
     filter_sizes,
     integral_image,
+    nested_blobs,
     surf_layers,
 )
 
@@ -340,6 +341,22 @@ def test_a_spot_on_a_darker_structure_is_not_a_merged_maximum():
     blob = np.hypot(*(kp.xy - (30, 30)).T) < 0.5
     assert blob.any() and np.all(np.abs(kp.scale[blob] / 4.0 - 1) < 0.1)
     assert len(kp) == len(raw) - near.sum()
+
+
+def test_nested_blobs_flags_other_detectors_merged_keypoints():
+    """``nested_blobs`` applies the same test to keypoints of another detector (MSER's): a
+    region centred between the spot and the structure, at the structure's scale, is
+    composite; one on the isolated blob, or on the spot at its own scale, is not."""
+    n = 160
+    img = 170 - _gauss(n, 80, 80, 7.0, 30) - _gauss(n, 84, 80, 1.8, 25) \
+        - _gauss(n, 30, 30, 4.0, 40)
+    img = np.clip(img, 0, 255).astype(np.uint8)
+    kp = Keypoints(np.array([[80.7, 80.0], [30.0, 30.0], [84.0, 80.0]]),
+                   np.array([6.2, 4.0, 1.8]), np.zeros(3), np.ones(3), np.ones(3, np.int8))
+    got = nested_blobs(integral_image(img), kp, nested_share=0.5)
+    assert got.tolist() == [True, False, False]
+    with pytest.raises(ValueError, match="nested_share"):
+        nested_blobs(integral_image(img), kp, nested_share=0.0)
 
 
 def test_edge_ratio_drops_ridge_maxima_and_keeps_blobs():
