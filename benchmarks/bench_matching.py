@@ -61,7 +61,13 @@ def before_options(rig) -> SkinOptions:
 
 
 def variants(rig) -> dict[str, SkinOptions]:
-    obj = SkinOptions(mole_diameter_mm=(0.8, 30.0), surf_max_per_cm2=None)
+    # the object's features are not skin spots: no blob-shape tests (they drop composite
+    # and edge-like maxima, which on this matte textured object match correctly: 41 % of
+    # object_fine's correct matches on views 2-4, 5-7 and 12-14)
+    skin = SkinOptions()
+    obj = SkinOptions(mole_diameter_mm=(0.8, 30.0), surf_max_per_cm2=None,
+                      surf=replace(skin.surf, edge_ratio=None, nested_share=None),
+                      mser_nested_share=None)
     return {"before": before_options(rig), "default": SkinOptions(), "object": obj,
             "object_fine": obj.with_(surf=replace(obj.surf, search_step_factor=1))}
 
