@@ -16,7 +16,9 @@ with the plaster object's feature sizes, 0.8-30 mm, and no density bound), and
 ``object_fine`` (``object`` with SURF's maxima searched on the full sampling grid,
 ``search_step_factor=1``: ``object`` searches a 2x coarser grid, which on these small
 textured features finds a third fewer keypoints; ``default`` does so only where its density
-bound fills the cells, not on these views: ``features.surf``'s docstring). ``--variants``
+bound fills the cells, not on these views: ``features.surf``'s docstring). ``object`` and
+``object_fine`` leave out the skin's blob-shape tests (``SurfOptions.edge_ratio``,
+``nested_share``, ``SkinOptions.mser_nested_share``), which ``default`` has. ``--variants``
 picks some. Target: >= 97 % of all matches inside the box, with at least as many correct
 matches as before.
 
