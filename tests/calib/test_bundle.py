@@ -110,6 +110,40 @@ def test_exact_projections_of_a_cockled_board_recover_the_rig_and_the_heights():
     assert _focal_err(bowl_only, true) > 5 * _focal_err(rig, true)
 
 
+def test_exact_projections_of_a_misprinted_board_recover_the_rig_and_the_print():
+    """The printer's placement error (x errors along x, y along y, 0.065 mm RMS): a fixed
+    pattern that no pose or bowl absorbs; the per-corner in-plane model recovers it."""
+    from opticnav.phantom.checkerboard import Chessboard
+
+    true = make_rig()
+    board = Chessboard(warp_mm=0.5, waviness_mm=0.12, waviness_seed=3, print_jitter_mm=0.065)
+    pts = board.object_points()
+    views = synthetic_views(true, n_views=12, board_points=pts, seed=11, symmetric=False)
+    rig, rep = calibrate_rig(views, options=FAST)
+    # measured: RMS 1.6e-3 px, focal 1.5e-5, principal point 0.069 px (the priors' pull)
+    assert rep.rms_px < 3e-3
+    assert _focal_err(rig, true) < 3e-5 and _pp_err(rig, true) < 0.1
+    w = rep.board_warp
+    # the truth's in-plane error in the model's terms: its part beyond shifts, rotation
+    # and scale (the printed grid less the nominal one, projected on the model's basis)
+    model = BoardWarp.flat_for([SPEC.object_points()]).with_cockle(
+        w["cockle_corners_xy_mm"], np.zeros(54))
+    B = model.print_basis()
+    order = model.corner_index(SPEC.object_points())
+    truth = np.zeros((54, 2))
+    truth[order] = pts[:, :2] - SPEC.object_points()[:, :2]
+    expected = (B @ (B.T @ truth.ravel())).reshape(-1, 2)
+    assert np.sqrt(np.mean(expected ** 2)) > 0.05
+    np.testing.assert_allclose(w["print_dxy_mm"], expected, atol=3e-3)  # measured 1.5e-3
+    # without the print model the same views leave its bias (measured: RMS 0.135 px,
+    # principal point 1.67 px, focal 4.5e-4)
+    off, orep = calibrate_rig(views, options=CalibrationOptions(holdout_folds=0,
+                                                                estimate_print=False))
+    assert "print_dxy_mm" not in orep.board_warp and orep.rms_px > 0.05
+    assert _pp_err(off, true) > 5 * _pp_err(rig, true)
+    assert _focal_err(off, true) > 5 * _focal_err(rig, true)
+
+
 def test_cockle_on_a_bowl_and_on_noise_costs_nothing():
     """A bowl without cockle: the cockle's model finds none and the rig is as good as with
     the bowl alone (noisy corners: the prior and the extra heights add no error)."""

@@ -5,8 +5,9 @@ Parameters: camera k >= 1's ``cam_from_world`` (camera 0's stays fixed: it defin
 world frame), each frame's ``world_from_board``, each camera's intrinsics (fx fy cx cy k1 k2
 p1 p2 [k3]) when ``refine_intrinsics``, and the two curvatures of the board's warp
 (``opticnav.calib.warp``) when ``estimate_warp``, and the board's cockle (one height
-per corner, in the warp's ``cockle_basis``) when ``estimate_cockle``; one camera is a
-mono calibration.
+per corner, in the warp's ``cockle_basis``) when ``estimate_cockle``, and the print's
+in-plane displacement of every corner (in the warp's ``print_basis``) when
+``estimate_print``; one camera is a mono calibration.
 The residual of a corner is ``projectPoints(world_from_board . warp(object point)) -
 image point`` in raw pixels. Levenberg-Marquardt (``scipy.optimize.least_squares``)
 with the analytic Jacobian: ``cv2.projectPoints``' derivatives chained through
@@ -18,7 +19,8 @@ The cockle's coefficients ``q`` (heights ``Q q``, ``Q`` orthonormal) have a Gaus
 prior of zero mean: one more residual ``cockle_prior_px_per_mm * q_k`` per coefficient,
 i.e. heights of standard deviation ``sigma_px / cockle_prior_px_per_mm`` for corners of
 noise ``sigma_px``. It matters only for corners seen in few views; the RMS values leave
-these prior residuals out.
+these prior residuals out. The print's coefficients have a prior of the same kind
+(``print_prior_px_per_mm``).
 
 The standard deviations come from the Gauss-Newton covariance ``s^2 (J^T J)^-1`` at
 the optimum, ``s^2`` the residual variance (sum of squares over the degrees of
@@ -39,6 +41,10 @@ from opticnav.calib.warp import BoardWarp
 from opticnav.geometry.camera import Camera
 from opticnav.geometry.rigid import Rigid3
 
+#: the parameters of the bundle's cameras (``BundleResult.camera_parameters``)
+EXTRINSIC_NAMES = ("rx", "ry", "rz", "tx", "ty", "tz")
+INTRINSIC_NAMES = ("fx", "fy", "cx", "cy", "k1", "k2", "p1", "p2", "k3")
+
 
 @dataclass(frozen=True)
 class BundleResult:
@@ -55,6 +61,11 @@ class BundleResult:
     depth_std_mm: float                      # of warp.depth_mm = kx + ky
     n_iterations: int
     cockle_std_mm: float = float("nan")      # RMS over the corners of the heights' sigmas
+    # covariance (mm, rad, px) of the cameras' parameters, board poses and warp
+    # marginalized; rows named by ``camera_parameters``; None if singular
+    camera_covariance: np.ndarray | None = None
+    camera_parameters: tuple[tuple[str, str], ...] = ()  # (camera name, parameter) per row
+    print_std_mm: float = float("nan")      # RMS over corners and axes of the print's sigmas
 
 
 def _rms(res: np.ndarray) -> float:
@@ -87,12 +98,14 @@ def bundle_adjust(cameras: Sequence[Camera], views: Sequence[Sequence[Detection 
                   fix_k3: bool = False, max_iterations: int = 100,
                   world_from_board: dict[int, Rigid3] | None = None,
                   estimate_cockle: bool = False,
-                  cockle_prior_px_per_mm: float = 0.2) -> BundleResult:
+                  cockle_prior_px_per_mm: float = 0.2, estimate_print: bool = False,
+                  print_prior_px_per_mm: float = 1.0) -> BundleResult:
     """Refine the rig ``cameras`` (camera 0 = world) on ``views[camera][frame]``.
 
     ``warp`` is the start (and, without ``estimate_warp``/``estimate_cockle``, the fixed)
     board warp; with ``estimate_cockle`` it must carry the cockle's corners
-    (``BoardWarp.with_cockle``); ``world_from_board`` optional start poses per frame
+    (``BoardWarp.with_cockle``), and with ``estimate_print`` the print's displacements
+    too (``BoardWarp.with_print``); ``world_from_board`` optional start poses per frame
     (else ``solvePnP``).
     """
     if estimate_cockle and not warp.has_cockle:
@@ -100,6 +113,11 @@ def bundle_adjust(cameras: Sequence[Camera], views: Sequence[Sequence[Detection 
                          "corners (BoardWarp.with_cockle)")
     if not (np.isfinite(cockle_prior_px_per_mm) and cockle_prior_px_per_mm >= 0):
         raise ValueError("bundle_adjust: cockle_prior_px_per_mm must be >= 0")
+    if estimate_print and not warp.has_print:
+        raise ValueError("bundle_adjust: estimate_print needs a warp with the print's "
+                         "displacements (BoardWarp.with_print)")
+    if not (np.isfinite(print_prior_px_per_mm) and print_prior_px_per_mm >= 0):
+        raise ValueError("bundle_adjust: print_prior_px_per_mm must be >= 0")
     cams = list(cameras)
     n = len(cams)
     n_frames = len(views[0])
@@ -112,6 +130,10 @@ def bundle_adjust(cameras: Sequence[Camera], views: Sequence[Sequence[Detection 
     n_w = 2 if estimate_warp else 0
     Q = warp.cockle_basis() if estimate_cockle else np.zeros((0, 0))
     n_q = Q.shape[1]
+    # the print's in-plane displacements: (C, 2, n_p) basis, rows dx and dy of each corner
+    Pb = warp.print_basis() if estimate_print else np.zeros((0, 0))
+    n_p = Pb.shape[1]
+    Pb = Pb.reshape(-1, 2, n_p) if n_p else np.zeros((0, 2, 0))
     obs = []
     for fi, f in enumerate(frames):
         for ci in range(n):
@@ -119,20 +141,27 @@ def bundle_adjust(cameras: Sequence[Camera], views: Sequence[Sequence[Detection 
             if d is None:
                 continue
             basis = warp.basis(d.object_points)
+            idx = warp.corner_index(d.object_points)
             if n_q:
-                idx = warp.corner_index(d.object_points)
                 qb = np.where(idx[:, None] >= 0, Q[np.maximum(idx, 0)], 0.0)
                 fixed = np.zeros(len(d))
             else:
                 qb = np.zeros((len(d), 0))
                 fixed = warp.cockle_z(d.object_points)
-            obs.append((ci, fi, d, np.column_stack([basis, qb]), fixed))
+            if n_p:
+                pb = np.where(idx[:, None, None] >= 0, Pb[np.maximum(idx, 0)], 0.0)
+                fixed_xy = np.zeros((len(d), 2))
+            else:
+                pb = np.zeros((len(d), 2, 0))
+                fixed_xy = warp.print_dxy(d.object_points)
+            obs.append((ci, fi, d, np.column_stack([basis, qb]), fixed, pb, fixed_xy))
     n_ext = 6 * (n - 1)
     n_pose = 6 * len(frames)
     o_in = n_ext + n_pose
     o_w = o_in + n_in * n
     o_q = o_w + n_w
-    n_par = o_q + n_q
+    o_p = o_q + n_q
+    n_par = o_p + n_p
     n_data = 2 * sum(len(o[2]) for o in obs)
 
     x0 = [np.concatenate([c.cam_from_world.rvec, c.cam_from_world.t]) for c in cams[1:]]
@@ -144,6 +173,8 @@ def bundle_adjust(cameras: Sequence[Camera], views: Sequence[Sequence[Detection 
         x0.append(np.array([warp.kx_mm, warp.ky_mm]))
     if n_q:
         x0.append(Q.T @ np.asarray(warp.cockle_z_mm))
+    if n_p:
+        x0.append(Pb.reshape(-1, n_p).T @ np.asarray(warp.print_dxy_mm).ravel())
     x0 = np.concatenate(x0)
 
     ext0 = np.concatenate([cams[0].cam_from_world.rvec, cams[0].cam_from_world.t])
@@ -163,35 +194,39 @@ def bundle_adjust(cameras: Sequence[Camera], views: Sequence[Sequence[Detection 
                 Ks.append(c.K)
                 ds.append(c.dist)
         k = x[o_w:o_w + 2] if n_w else np.array([warp.kx_mm, warp.ky_mm])
-        return ext, ps, Ks, ds, np.concatenate([k, x[o_q:o_q + n_q]])
+        return ext, ps, Ks, ds, np.concatenate([k, x[o_q:o_q + n_q]]), x[o_p:o_p + n_p]
 
-    def obj_points(d, basis, fixed, k):
+    def obj_points(d, basis, fixed, pb, fixed_xy, k, v):
         p = d.object_points.copy()
         p[:, 2] += basis @ k + fixed
+        p[:, :2] += pb @ v + fixed_xy
         return p
 
     w_prior = float(cockle_prior_px_per_mm)
+    w_print = float(print_prior_px_per_mm)
 
     def residuals(x):
-        ext, ps, Ks, ds, k = unpack(x)
+        ext, ps, Ks, ds, k, v = unpack(x)
         out = []
-        for ci, fi, d, basis, fixed in obs:
+        for ci, fi, d, basis, fixed, pb, fixed_xy in obs:
             rv, tv = cv2.composeRT(ps[fi][:3], ps[fi][3:], ext[ci][:3], ext[ci][3:])[:2]
-            uv, _ = cv2.projectPoints(_f(obj_points(d, basis, fixed, k), 3), rv, tv, Ks[ci],
-                                      ds[ci])
+            uv, _ = cv2.projectPoints(_f(obj_points(d, basis, fixed, pb, fixed_xy, k, v), 3),
+                                      rv, tv, Ks[ci], ds[ci])
             out.append((uv.reshape(-1, 2) - d.image_points).ravel())
         if n_q:
             out.append(w_prior * x[o_q:o_q + n_q])
+        if n_p:
+            out.append(w_print * v)
         return np.concatenate(out)
 
     def jacobian(x):
-        ext, ps, Ks, ds, k = unpack(x)
+        ext, ps, Ks, ds, k, v = unpack(x)
         rows = []
-        for ci, fi, d, basis, fixed in obs:
+        for ci, fi, d, basis, fixed, pb, fixed_xy in obs:
             c = cv2.composeRT(ps[fi][:3], ps[fi][3:], ext[ci][:3], ext[ci][3:])
             rv, tv, dr3dr1, dr3dt1, dr3dr2, dr3dt2, dt3dr1, dt3dt1, dt3dr2, dt3dt2 = c
-            _, J = cv2.projectPoints(_f(obj_points(d, basis, fixed, k), 3), rv, tv, Ks[ci],
-                                     ds[ci])
+            _, J = cv2.projectPoints(_f(obj_points(d, basis, fixed, pb, fixed_xy, k, v), 3),
+                                     rv, tv, Ks[ci], ds[ci])
             Jr, Jt = J[:, 0:3], J[:, 3:6]
             block = np.zeros((J.shape[0], n_par))
             o = n_ext + 6 * fi
@@ -206,25 +241,33 @@ def bundle_adjust(cameras: Sequence[Camera], views: Sequence[Sequence[Detection 
                 block[:, o:o + 2] = J[:, 6:8]       # fx, fy
                 block[:, o + 2:o + 4] = J[:, 8:10]  # cx, cy
                 block[:, o + 4:o + n_in] = J[:, 10:10 + n_in - 4]
-            if n_w or n_q:
-                # d uv / d z_board = d uv / d t_cam . (board normal in the camera)
-                normal = cv2.Rodrigues(rv)[0][:, 2]
-                dz = (Jt @ normal)[:, None]                   # (2N, 1)
+            if n_w or n_q or n_p:
+                # d uv / d (board axis) = d uv / d t_cam . (that axis in the camera)
+                R = cv2.Rodrigues(rv)[0]
+                dz = (Jt @ R[:, 2])[:, None]                  # (2N, 1)
                 if n_w:
                     block[:, o_w:o_w + 2] = dz * np.repeat(basis[:, :2], 2, axis=0)
                 if n_q:
                     block[:, o_q:o_q + n_q] = dz * np.repeat(basis[:, 2:], 2, axis=0)
+                if n_p:
+                    dx, dy = (Jt @ R[:, 0])[:, None], (Jt @ R[:, 1])[:, None]
+                    block[:, o_p:o_p + n_p] = (dx * np.repeat(pb[:, 0], 2, axis=0)
+                                               + dy * np.repeat(pb[:, 1], 2, axis=0))
             rows.append(block)
         if n_q:
             prior = np.zeros((n_q, n_par))
             prior[:, o_q:o_q + n_q] = w_prior * np.eye(n_q)
+            rows.append(prior)
+        if n_p:
+            prior = np.zeros((n_p, n_par))
+            prior[:, o_p:o_p + n_p] = w_print * np.eye(n_p)
             rows.append(prior)
         return np.concatenate(rows)
 
     sol = least_squares(residuals, x0, jac=jacobian, method="lm", x_scale="jac",
                         max_nfev=max(int(max_iterations), 2 * n_par), xtol=1e-10,
                         ftol=1e-12)
-    ext, ps, Ks, ds, k = unpack(sol.x)
+    ext, ps, Ks, ds, k, v_print = unpack(sol.x)
     out_cams = []
     for ci, c in enumerate(cams):
         pose = c.cam_from_world if ci == 0 else Rigid3.from_rodrigues(ext[ci][:3], ext[ci][3:])
@@ -234,7 +277,7 @@ def bundle_adjust(cameras: Sequence[Camera], views: Sequence[Sequence[Detection 
     per_cam: list[list[np.ndarray]] = [[] for _ in range(n)]
     per_view: list[dict[int, float]] = [{} for _ in range(n)]
     i0 = 0
-    for ci, fi, d, _b, _z in obs:
+    for ci, fi, d, *_ in obs:
         r = res[i0:i0 + len(d)]
         i0 += len(d)
         per_cam[ci].append(r)
@@ -269,9 +312,21 @@ def bundle_adjust(cameras: Sequence[Camera], views: Sequence[Sequence[Detection 
     if n_q:
         out_warp = out_warp.with_cockle(out_warp.cockle_xy_mm, Q @ k[2:])
         if cov is not None:
-            cz = Q @ cov[o_q:, o_q:] @ Q.T
+            cz = Q @ cov[o_q:o_p, o_q:o_p] @ Q.T
             cockle_std = float(np.sqrt(max(np.mean(np.diag(cz)), 0.0)))
+    print_std = float("nan")
+    if n_p:
+        B = Pb.reshape(-1, n_p)
+        out_warp = out_warp.with_print((B @ v_print).reshape(-1, 2))
+        if cov is not None:
+            print_std = float(np.sqrt(max(np.mean(np.diag(B @ cov[o_p:, o_p:] @ B.T)), 0.0)))
+    # the cameras' parameters: extrinsics of cameras 1.. (cam_from_world's rvec, t), then
+    # each camera's intrinsics, in the order of ``x``
+    labels = [(c.name, p) for c in cams[1:] for p in EXTRINSIC_NAMES]
+    labels += [(c.name, p) for c in cams for p in INTRINSIC_NAMES[:n_in]]
+    sel = np.r_[0:n_ext, o_in:o_in + n_in * n]
+    cam_cov = None if cov is None else cov[np.ix_(sel, sel)]
     return BundleResult(tuple(out_cams), out_warp, board_poses, _rms(res),
                         tuple(_rms(np.concatenate(r)) if r else float("nan") for r in per_cam),
                         tuple(per_view), tuple(in_std), w_std, depth_std, int(sol.nfev),
-                        cockle_std)
+                        cockle_std, cam_cov, tuple(labels), print_std)

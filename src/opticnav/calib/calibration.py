@@ -58,6 +58,14 @@ Steps, and the measures they use:
 6. **Epipolar error** per pair with the final rig: corners seen by both cameras
    are undistorted to ideal pixels and the symmetric distance (px) of each point
    to the epipolar line of its partner is reported (RMS, median, max).
+7. **Triangulation uncertainty** per pair with the reference camera
+   (``calib.uncertainty``): the final bundle adjustment's covariance of the two
+   cameras' parameters, propagated to the points the pair triangulates in a working
+   volume at the board's median distance or ``uncertainty_distance_mm``
+   (``PairReport.triangulation_uncertainty``:
+   RMS of the 3-D standard deviation, its depth and lateral parts, mm): the bias that
+   the calibration's own noise leaves in every tracked point. Board scale and
+   non-random errors come on top.
 
 RMS values are the root mean square of the Euclidean corner residual (px), as
 OpenCV's calibration functions return them. The report also gives the board's warp
@@ -80,16 +88,16 @@ import numpy as np
 from scipy.optimize import least_squares
 
 from opticnav.calib.blur import BlurDecision, decide_blur
-from opticnav.calib.bundle import bundle_adjust
+from opticnav.calib.bundle import INTRINSIC_NAMES, bundle_adjust
 from opticnav.calib.detection import Detection
 from opticnav.calib.report import CalibrationReport, CameraReport, PairReport, plain_json
+from opticnav.calib.uncertainty import triangulation_uncertainty
 from opticnav.calib.warp import BoardWarp
 from opticnav.errors import InputError
 from opticnav.geometry.camera import Camera
 from opticnav.geometry.rig import Rig
 from opticnav.geometry.rigid import Rigid3
 
-INTRINSIC_NAMES = ("fx", "fy", "cx", "cy", "k1", "k2", "p1", "p2", "k3")
 
 
 @dataclass(frozen=True)
@@ -119,9 +127,18 @@ class CalibrationOptions:
     cockle_prior_mm: float = 0.5
     corner_noise_px: float = 0.1
     warn_cockle_mm: float = 0.25    # warn when the cockle's RMS exceeds this
+    # the print's in-plane placement error (calib.warp: a displacement per corner), with
+    # the cockle (the same corners), with a Gaussian prior of print_prior_mm per axis
+    estimate_print: bool = True
+    print_prior_mm: float = 0.1
+    warn_print_mm: float = 0.1      # warn when its RMS per axis exceeds this
     # relative uncertainty of the board's scale (printed square / the size given); only
     # reported: a scale error s scales every length the rig measures (depth error s x z)
     board_scale_uncertainty: float = 0.001
+    # the distance (mm, along the reference camera's axis) of the working volume where the
+    # triangulation uncertainty is reported (calib.uncertainty); None: the board's median
+    # distance
+    uncertainty_distance_mm: float | None = None
 
     def __post_init__(self):
         if self.blur_relative_factor is not None and not self.blur_relative_factor >= 1:
@@ -153,7 +170,16 @@ class CalibrationOptions:
             raise ValueError("CalibrationOptions.estimate_cockle: must be a bool")
         if int(self.cockle_min_views) != self.cockle_min_views or self.cockle_min_views < 3:
             raise ValueError("CalibrationOptions.cockle_min_views: an integer >= 3")
-        for name in ("cockle_prior_mm", "corner_noise_px", "warn_cockle_mm"):
+        if not isinstance(self.estimate_print, bool):
+            raise ValueError("CalibrationOptions.estimate_print: must be a bool")
+        if not 0 <= self.board_scale_uncertainty < 0.1:
+            raise ValueError("CalibrationOptions.board_scale_uncertainty: in [0, 0.1)")
+        u = self.uncertainty_distance_mm
+        if u is not None and not (np.isfinite(u) and u > 0):
+            raise ValueError("CalibrationOptions.uncertainty_distance_mm: > 0 or None, got "
+                             f"{u!r}")
+        for name in ("cockle_prior_mm", "corner_noise_px", "warn_cockle_mm", "print_prior_mm",
+                     "warn_print_mm"):
             v = getattr(self, name)
             if not (np.isfinite(v) and v > 0):
                 raise ValueError(f"CalibrationOptions.{name}: must be > 0, got {v!r}")
@@ -162,8 +188,11 @@ class CalibrationOptions:
     def cockle_prior_px_per_mm(self) -> float:
         """Weight of the cockle's prior in the bundle adjustment (``calib.bundle``)."""
         return self.corner_noise_px / self.cockle_prior_mm
-        if not 0 <= self.board_scale_uncertainty < 0.1:
-            raise ValueError("CalibrationOptions.board_scale_uncertainty: in [0, 0.1)")
+
+    @property
+    def print_prior_px_per_mm(self) -> float:
+        """Weight of the print error's prior in the bundle adjustment (``calib.bundle``)."""
+        return self.corner_noise_px / self.print_prior_mm
 
 
 # -- small helpers ------------------------------------------------------------
@@ -249,7 +278,9 @@ def calibrate_intrinsics(dets: Sequence[Detection], size: tuple[int, int],
                       estimate_warp=True, fix_k3=options.fix_k3,
                       max_iterations=options.max_iterations, world_from_board=starts,
                       estimate_cockle=warp.has_cockle,
-                      cockle_prior_px_per_mm=options.cockle_prior_px_per_mm)
+                      cockle_prior_px_per_mm=options.cockle_prior_px_per_mm,
+                      estimate_print=warp.has_print,
+                      print_prior_px_per_mm=options.print_prior_px_per_mm)
     c = b.cameras[0]
     return _Mono(c.K, c.dist, b.rms_px, b.intrinsics_std[0],
                  np.array([b.per_view_rms_px[0][i] for i in range(len(dets))]), b.warp)
@@ -258,7 +289,8 @@ def calibrate_intrinsics(dets: Sequence[Detection], size: tuple[int, int],
 def cockle_warp(warp: BoardWarp, dets: Sequence[Detection], n_views: int,
                 options: CalibrationOptions) -> tuple[BoardWarp, str | None]:
     """``warp`` with a (zero) cockle over every corner of ``dets`` when it can be
-    estimated, else ``warp`` and the reason why not."""
+    estimated (and, with ``estimate_print``, the print's zero in-plane displacements),
+    else ``warp`` and the reason why not."""
     if not options.estimate_cockle:
         return warp, "not estimated (estimate_cockle off)"
     if any(d.symmetric for d in dets):
@@ -273,6 +305,8 @@ def cockle_warp(warp: BoardWarp, dets: Sequence[Detection], n_views: int,
     w = warp.with_cockle(xy, np.zeros(len(xy)))
     if w.cockle_basis().shape[1] == 0:
         return warp, "not estimated: too few corners"
+    if options.estimate_print:
+        w = w.with_print(np.zeros((len(xy), 2)))
     return w, None
 
 
@@ -556,7 +590,7 @@ def calibrate_rig(views: Mapping[str, Sequence[Detection | None]], *,
     method = "calibrateCameraExtended"
     warp = None  # the final board warp (None: flat, not estimated)
     warp_std = ((float("nan"), float("nan")), float("nan"))
-    cockle_std = float("nan")
+    cockle_std = print_std = float("nan")
     if warp0 is not None:
         ks = np.array([[m.warp.kx_mm, m.warp.ky_mm] for m in monos])
         warp = warp0.with_curvatures(*ks.mean(axis=0))
@@ -565,8 +599,12 @@ def calibrate_rig(views: Mapping[str, Sequence[Detection | None]], *,
                                     np.mean([m.warp.cockle_z(np.column_stack(
                                         [warp0.cockle_xy_mm, np.zeros(len(warp0.cockle_xy_mm))]))
                                         for m in monos], axis=0))
+        if warp0.has_print:
+            corners = np.column_stack([warp0.cockle_xy_mm, np.zeros(len(warp0.cockle_xy_mm))])
+            warp = warp.with_print(np.mean([m.warp.print_dxy(corners) for m in monos], axis=0))
         method += " + bundle adjustment of intrinsics, board poses and board warp"
     rms_rig = creports[0].rms_px if N == 1 else None
+    bundle = None  # the rig's final bundle adjustment (its parameters' covariance)
     if N >= 2:
         for i in range(N):
             for j in range(i + 1, N):
@@ -621,11 +659,13 @@ def calibrate_rig(views: Mapping[str, Sequence[Detection | None]], *,
                 estimate_warp=options.estimate_warp, fix_k3=options.fix_k3,
                 max_iterations=options.max_iterations,
                 estimate_cockle=warp is not None and warp.has_cockle,
-                cockle_prior_px_per_mm=options.cockle_prior_px_per_mm)
-            cams, rms_rig = list(b.cameras), b.rms_px
+                cockle_prior_px_per_mm=options.cockle_prior_px_per_mm,
+                estimate_print=warp is not None and warp.has_print,
+                print_prior_px_per_mm=options.print_prior_px_per_mm)
+            cams, rms_rig, bundle = list(b.cameras), b.rms_px, b
             if options.estimate_warp:
                 warp, warp_std = b.warp, (b.warp_std_mm, b.depth_std_mm)
-                cockle_std = b.cockle_std_mm
+                cockle_std, print_std = b.cockle_std_mm, b.print_std_mm
             if options.joint_refinement:
                 for k in range(N):
                     creports[k].std_final = dict(zip(INTRINSIC_NAMES,
@@ -663,6 +703,8 @@ def calibrate_rig(views: Mapping[str, Sequence[Detection | None]], *,
                       "ky_std_mm": warp_std[0][1], "depth_std_mm": warp_std[1]}
         if warp.has_cockle:
             board_warp["cockle_std_mm"] = cockle_std
+        if warp.has_print:
+            board_warp["print_std_mm"] = print_std
         else:
             board_warp["cockle"] = cockle_note
         if abs(warp.depth_mm) > options.warn_warp_mm:
@@ -674,7 +716,17 @@ def calibrate_rig(views: Mapping[str, Sequence[Detection | None]], *,
                             f"(max {warp.cockle_max_mm:.2f} mm) beyond its bowl (the cockle, "
                             f"modelled and estimated; above {options.warn_cockle_mm} mm): "
                             "mount the print on a flat rigid plate (glass, aluminium)")
+        if warp.print_rms_mm > options.warn_print_mm:
+            warnings.append(f"the board's corners are {warp.print_rms_mm:.3f} mm RMS per axis "
+                            f"(max {warp.print_max_mm:.3f} mm) off a regular grid in its plane "
+                            "(the print's placement error, modelled and estimated; above "
+                            f"{options.warn_print_mm} mm): print on a better printer or use a "
+                            "professionally made board")
     z = _board_distance_mm(cams[0], [d for d in kept[0] if d is not None], warp)
+    for p in preports:
+        p.triangulation_uncertainty = _pair_uncertainty(
+            bundle, rig, p.a, p.b, z if options.uncertainty_distance_mm is None
+            else options.uncertainty_distance_mm)
     report = CalibrationReport(
         board=board or {}, options=plain_json(asdict(options)), n_frames=F, n_frames_used=used,
         reference_camera=names[0], method=method, rms_px=rms_rig, cameras=creports,
@@ -697,6 +749,22 @@ def board_scale_effect(relative_uncertainty: float, board_distance_mm: float) ->
             "median_board_distance_mm": board_distance_mm,
             "depth_error_mm_at_board_distance": u * board_distance_mm,
             "note": SCALE_NOTE}
+
+
+def _pair_uncertainty(bundle, rig: Rig, a: str, b: str, distance_mm: float) -> dict | None:
+    """``calib.uncertainty.triangulation_uncertainty`` of the pair (a, b) at the board's
+    median distance, from the final bundle adjustment's covariance; None without one, for
+    a pair without the reference camera, or with a singular covariance."""
+    if (bundle is None or bundle.camera_covariance is None or a != rig.names[0]
+            or not np.isfinite(distance_mm)):
+        return None
+    rows = [k for k, (c, _) in enumerate(bundle.camera_parameters) if c in (a, b)]
+    cov = bundle.camera_covariance[np.ix_(rows, rows)]
+    if not np.all(np.isfinite(cov)):
+        return None
+    return triangulation_uncertainty(
+        [rig[a], rig[b]], cov, [bundle.camera_parameters[k] for k in rows],
+        distance_mm=distance_mm)
 
 
 def _board_distance_mm(cam: Camera, dets: Sequence[Detection], warp: BoardWarp | None) -> float:

@@ -60,6 +60,9 @@ class PairReport:
     epipolar_median_px: float | None
     epipolar_max_px: float | None
     n_epipolar_points: int
+    # the calibration's uncertainty at the working volume (calib.uncertainty), None if
+    # not computed
+    triangulation_uncertainty: dict | None = None
 
 
 @dataclass
@@ -146,11 +149,23 @@ def print_report(report: CalibrationReport, file=None) -> None:
                       _fmt(p.baseline_mm, 2), _fmt(p.rotation_deg, 2), _fmt(p.epipolar_rms_px),
                       _fmt(p.epipolar_max_px))
         con.print(t)
+    for p in report.pairs:
+        u = p.triangulation_uncertainty
+        if u is not None:
+            con.print(f"{p.a}-{p.b}: the calibration's own uncertainty moves a triangulated point "
+                      f"by {_fmt(u['rms_mm'])} mm RMS (1 σ; depth {_fmt(u['depth_rms_mm'])}, "
+                      f"lateral {_fmt(u['lateral_rms_mm'])} mm) at {_fmt(u['distance_mm'], 0)} mm "
+                      "(the board's median distance), the same bias for every pose; "
+                      "the board scale's error comes on top")
     con.print(f"method: {report.method}")
     w = report.board_warp
     if w is not None:
         con.print(f"board warp: {w['depth_mm']:+.3f} ± {_fmt(w['depth_std_mm'])} mm at the outer "
                   f"corners (kx {w['kx_mm']:+.3f}, ky {w['ky_mm']:+.3f} mm; {w['model']})")
+        if "print_rms_mm" in w:
+            con.print(f"board print: corners {w['print_rms_mm']:.3f} mm RMS per axis (max "
+                      f"{w['print_max_mm']:.3f} mm) off a regular grid in the board's plane "
+                      "(estimated)")
     sc = report.board_scale
     if sc is not None:
         con.print(f"board scale: an error of {100 * sc['relative_uncertainty']:.2f} % gives a "

@@ -26,6 +26,19 @@ bowl can produce: the cockle is orthogonal, over the board's corners, to
 is the same corner in every view (a chessboard whose 180-degree turn changes its colours,
 oriented by ``calib.detection``; a ChArUco board), and is estimated with a Gaussian prior
 (``opticnav.calib.bundle``).
+
+**The print's placement error.** A printer does not put the pattern where the file says:
+its dot grid, its scan's nonlinearity and the paper feed's speed variations (banding)
+move corners in the board's plane by some hundredths of a millimetre, a fixed pattern that
+every view repeats. Unlike per-view noise it does not average out over views: it biases
+the focal length and the principal point by as much with 60 views as with 20
+(``benchmarks/bench_calibration.py``). As the "released object" calibration of Strobl and
+Hirzinger (2011, OpenCV's ``calibrateCameraRO``) does, the model then carries an in-plane
+displacement per corner (``print_dxy_mm``, the same corners as the cockle's), restricted
+to the fields a change of pose or of the scale cannot produce: orthogonal, over the
+corners, to the two shifts, the rotation about the board's normal and the uniform scale
+(``print_basis``; the scale is the measured print's, which the user gives). A non-uniform
+scale or a shear of the print is kept in it (observable with tilted views).
 """
 
 from __future__ import annotations
@@ -35,6 +48,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+PRINT_MODEL = ("(x, y) += print_dxy_mm[corner] (an in-plane displacement per corner, orthogonal "
+               "over the corners to the shifts, the rotation and the uniform scale)")
 MODEL = "z = kx * xn^2 + ky * yn^2, xn = (x - xc) / hx, yn = (y - yc) / hy (board frame, mm)"
 COCKLE_MODEL = ("z += cockle_z_mm[corner] (one height per corner, orthogonal over the corners "
                 "to 1, x, y, xn^2, yn^2)")
@@ -60,6 +75,9 @@ class BoardWarp:
     # when the cockle is not modelled
     cockle_xy_mm: tuple[tuple[float, float], ...] = ()
     cockle_z_mm: tuple[float, ...] = ()
+    # the print's in-plane placement error at the cockle's corners (dx, dy), mm; empty when
+    # it is not modelled
+    print_dxy_mm: tuple[tuple[float, float], ...] = ()
 
     def __post_init__(self):
         c = tuple(float(v) for v in self.centre_xy_mm)
@@ -83,6 +101,12 @@ class BoardWarp:
             raise ValueError("BoardWarp.cockle_xy_mm: corners must be distinct")
         object.__setattr__(self, "cockle_xy_mm", xy)
         object.__setattr__(self, "cockle_z_mm", z)
+        d = np.asarray(self.print_dxy_mm, np.float64).reshape(-1, 2) if len(
+            self.print_dxy_mm) else np.zeros((0, 2))
+        if len(d) and (len(d) != len(xy) or not np.all(np.isfinite(d))):
+            raise ValueError("BoardWarp.print_dxy_mm: one finite (dx, dy) per corner of "
+                             f"cockle_xy_mm ({len(xy)}), got {len(d)}")
+        object.__setattr__(self, "print_dxy_mm", tuple(map(tuple, d.tolist())))
 
     @staticmethod
     def flat_for(object_points: Sequence[np.ndarray]) -> BoardWarp:
@@ -118,6 +142,54 @@ class BoardWarp:
         z = np.asarray(self.cockle_z_mm)
         return float(np.abs(z).max()) if len(z) else 0.0
 
+    @property
+    def has_print(self) -> bool:
+        """Whether the print's in-plane placement error is modelled."""
+        return bool(self.print_dxy_mm)
+
+    @property
+    def print_rms_mm(self) -> float:
+        """RMS per axis of the in-plane placement error over the corners (0: not modelled)."""
+        d = np.asarray(self.print_dxy_mm)
+        return float(np.sqrt(np.mean(d * d))) if len(d) else 0.0
+
+    @property
+    def print_max_mm(self) -> float:
+        """Largest displacement (length) of a corner (0: not modelled)."""
+        d = np.asarray(self.print_dxy_mm)
+        return float(np.linalg.norm(d, axis=1).max()) if len(d) else 0.0
+
+    def print_basis(self) -> np.ndarray:
+        """(2C, 2C - 4): orthonormal columns spanning the in-plane displacements of the C
+        corners of ``cockle_xy_mm`` (rows dx_0, dy_0, dx_1, ...): every field orthogonal to
+        the shifts along x and y, the rotation about z and the uniform scale."""
+        xy = np.asarray(self.cockle_xy_mm, np.float64).reshape(-1, 2)
+        c = xy - self.centre_xy_mm
+        one, zero = np.ones(len(xy)), np.zeros(len(xy))
+        fields = [np.column_stack(f).ravel() for f in ((one, zero), (zero, one),
+                                                       (-c[:, 1], c[:, 0]), (c[:, 0], c[:, 1]))]
+        A = np.column_stack(fields)
+        if len(xy) < 3 or np.linalg.matrix_rank(A) < A.shape[1]:
+            return np.zeros((2 * len(xy), 0))
+        Q = np.linalg.qr(A, mode="complete")[0]
+        return Q[:, A.shape[1]:]
+
+    def with_print(self, dxy_mm) -> BoardWarp:
+        """This warp with an in-plane displacement (C, 2) mm at the cockle's corners."""
+        return BoardWarp(self.centre_xy_mm, self.half_extent_mm, self.kx_mm, self.ky_mm,
+                         self.cockle_xy_mm, self.cockle_z_mm,
+                         tuple(map(tuple, np.asarray(dxy_mm, np.float64).reshape(-1, 2))))
+
+    def print_dxy(self, object_points: np.ndarray) -> np.ndarray:
+        """(N, 2) the in-plane displacement (mm) of each point (0 at points that are no
+        corner, or when it is not modelled)."""
+        n = len(np.asarray(object_points).reshape(-1, 3))
+        if not self.has_print:
+            return np.zeros((n, 2))
+        idx = self.corner_index(object_points)
+        d = np.asarray(self.print_dxy_mm)
+        return np.where(idx[:, None] >= 0, d[np.maximum(idx, 0)], 0.0)
+
     def corner_index(self, object_points: np.ndarray) -> np.ndarray:
         """(N,) index of each point in ``cockle_xy_mm`` by its (x, y); -1 if absent."""
         table = {k: i for i, k in enumerate(self.cockle_xy_mm)}
@@ -136,10 +208,13 @@ class BoardWarp:
         return Q[:, A.shape[1]:]
 
     def with_cockle(self, corners_xy_mm, heights_mm) -> BoardWarp:
-        """This warp with a cockle over the given corners (heights in mm)."""
-        return BoardWarp(self.centre_xy_mm, self.half_extent_mm, self.kx_mm, self.ky_mm,
-                         tuple(map(tuple, np.asarray(corners_xy_mm, np.float64).reshape(-1, 2))),
-                         tuple(np.asarray(heights_mm, np.float64).ravel()))
+        """This warp with a cockle over the given corners (heights in mm); the print's
+        displacements are kept when the corners are the same."""
+        xy = tuple(map(tuple, np.asarray(corners_xy_mm, np.float64).reshape(-1, 2)))
+        same = tuple(_keys(xy)) == self.cockle_xy_mm if xy else False
+        return BoardWarp(self.centre_xy_mm, self.half_extent_mm, self.kx_mm, self.ky_mm, xy,
+                         tuple(np.asarray(heights_mm, np.float64).ravel()),
+                         self.print_dxy_mm if same else ())
 
     def cockle_z(self, object_points: np.ndarray) -> np.ndarray:
         """(N,) the cockle's height (mm) at each point (0 at points that are no corner)."""
@@ -159,13 +234,15 @@ class BoardWarp:
     def apply(self, object_points: np.ndarray) -> np.ndarray:
         """(N, 3) corners on the warped board: the nominal (x, y), z from the model."""
         p = np.array(object_points, np.float64).reshape(-1, 3)
+        dxy = self.print_dxy(p)
         p[:, 2] = (p[:, 2] + self.basis(p) @ np.array([self.kx_mm, self.ky_mm])
                    + self.cockle_z(p))
+        p[:, :2] += dxy
         return p
 
     def with_curvatures(self, kx_mm: float, ky_mm: float) -> BoardWarp:
         return BoardWarp(self.centre_xy_mm, self.half_extent_mm, kx_mm, ky_mm,
-                         self.cockle_xy_mm, self.cockle_z_mm)
+                         self.cockle_xy_mm, self.cockle_z_mm, self.print_dxy_mm)
 
     def to_json(self) -> dict:
         out = {"model": MODEL, "kx_mm": self.kx_mm, "ky_mm": self.ky_mm,
@@ -176,4 +253,8 @@ class BoardWarp:
                     "cockle_max_mm": self.cockle_max_mm,
                     "cockle_corners_xy_mm": [list(k) for k in self.cockle_xy_mm],
                     "cockle_z_mm": list(self.cockle_z_mm)}
+        if self.has_print:
+            out |= {"print_model": PRINT_MODEL, "print_rms_mm": self.print_rms_mm,
+                    "print_max_mm": self.print_max_mm,
+                    "print_dxy_mm": [list(d) for d in self.print_dxy_mm]}
         return out
