@@ -99,7 +99,6 @@ from opticnav.geometry.rig import Rig
 from opticnav.geometry.rigid import Rigid3
 
 
-
 @dataclass(frozen=True)
 class CalibrationOptions:
     """Options of ``calibrate_rig`` (validated)."""
