@@ -51,7 +51,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from benchmarks.bench_conditions import SHARED, real_calibrations
+from benchmarks.bench_conditions import SHARED, geometry_calibration, real_calibrations
 from opticnav.calib.boards import ChessboardSpec
 from opticnav.calib.calibration import CalibrationOptions, calibrate_rig
 from opticnav.calib.detection import Detection, detect_chessboard, detect_recording
@@ -315,9 +315,61 @@ def corners_benchmark(seeds, workers) -> bool:
     return ok
 
 
+#: the seeds the realistic board (its print error) and the print model were tuned on
+TUNING_SEEDS = (1001, 1002, 1003, 1004)
+#: capture designs of the geometry part: label -> (views, largest tilt in degrees or None
+#: for the phantom's 42)
+DESIGNS = {"20 views": (20, None), "60 views": (60, None), "20, 60 deg": (20, 60.0)}
+
+
+def geometry_benchmark(seeds, *, noise_px: float, designs) -> bool:
+    """Ideal next to realistic without rendering: exact projections (+ noise) of each seed's
+    printed board in its calibration views (``bench_conditions.geometry_calibration``: the
+    print's measured size given), calibrated by opticnav with the print model (``own``) and
+    without (``no print``), per capture design. ``tri`` is the triangulation RMS of the
+    calibrated rig at 550-650 mm (the marker's RMSE with a perfect detector, no alignment),
+    ``pred`` the report's own uncertainty there (1 sigma)."""
+    print(f"\nwithout images: corner noise {noise_px} px, the print's size measured; seeds "
+          f"{list(TUNING_SEEDS)} tuned on, the others not")
+    print(f"{'seed':>5} {'conditions':>10} {'design':>11} {'model':>9} {'RMS px':>7} "
+          f"{'focal %':>8} {'pp px':>6} {'tri mm':>7} {'pred mm':>8}")
+    worst = {}
+    for seed in seeds:
+        for cond in ("ideal", "realistic"):
+            for design in designs:
+                views, tilt = DESIGNS[design]
+                for model, ep in (("own", True), ("no print", False)):
+                    if cond == "ideal" and not ep:
+                        continue
+                    r = geometry_calibration(seed, cond, noise_px=noise_px, views=views,
+                                             board_known=False, print_measured=True,
+                                             estimate_print=ep, max_tilt_deg=tilt)
+                    tag = "" if seed not in TUNING_SEEDS else " (tuned)"
+                    print(f"{seed:>5} {cond:>10} {design:>11} {model:>9} {r['rms']['rig']:>7.3f} "
+                          f"{r['focal_err_pct']:>8.4f} {r['pp_err_px']:>6.2f} "
+                          f"{r['tri_rms_mm']:>7.3f} {r['pred_mm']:>8.3f}{tag}", flush=True)
+                    if seed not in TUNING_SEEDS:
+                        k = (cond, design, model)
+                        worst[k] = max(worst.get(k, 0.0), r["tri_rms_mm"])
+    for (cond, design, model), w in worst.items():
+        print(f"  untuned seeds, {cond}, {design}, {model}: worst tri RMS {w:.3f} mm")
+    own = [w for (c, d, m), w in worst.items() if c == "realistic" and m == "own"
+           and d == "20 views"]
+    ok = bool(own) and max(own) <= 0.15
+    print(f"  realistic, own calibration, 20 views: tri RMS <= 0.15 mm on the untuned seeds "
+          f"-> {'PASS' if ok else 'MISSED'}")
+    return ok
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--part", choices=("all", "corners", "conditions"), default="all")
+    ap.add_argument("--part", choices=("all", "corners", "conditions", "geometry"),
+                    default="all")
+    ap.add_argument("--geometry-seeds", type=int, nargs="+",
+                    default=[*TUNING_SEEDS, 1005, 1006, 1007, 1008, 3105, 1009, 1010],
+                    help="seeds of the geometry part (no rendering)")
+    ap.add_argument("--designs", nargs="+", choices=list(DESIGNS), default=list(DESIGNS))
+    ap.add_argument("--corner-noise-px", type=float, default=0.025)
     ap.add_argument("--seeds", type=int, nargs="+", default=[101, 102, 103, 104],
                     help="seeds of the corner benchmark")
     ap.add_argument("--condition-seeds", type=int, nargs="+", default=list(CONDITION_SEEDS),
@@ -334,6 +386,9 @@ def main(argv: list[str] | None = None) -> int:
     ok = True
     if args.part in ("all", "corners"):
         ok &= corners_benchmark(args.seeds, args.workers)
+    if args.part in ("all", "geometry"):
+        ok &= geometry_benchmark(args.geometry_seeds, noise_px=args.corner_noise_px,
+                                 designs=args.designs)
     if args.part in ("all", "conditions"):
         ok &= conditions_benchmark(args.condition_seeds, args.variants, frames=args.frames,
                                    workers=args.workers, keep=args.keep,

@@ -20,13 +20,14 @@ Run from the repository root: ``python -m benchmarks.bench_conditions [--seeds 3
    the X-junction corners' RMS error against the truth on rendered realistic views),
    with the nominal board (``calibrate_rig`` as ``opticnav calibrate``: the nominal
    square size, the board's warp and cockle estimated), with the print's measured size
-   given (as the README asks the user to), the same with the bowl model alone
-   (``estimate_cockle=False``), the realistic board without its cockle, and with the
+   given (as the README asks the user to), the same without the print's in-plane model
+   (``estimate_print=False``) and with the bowl model alone (``estimate_cockle=False``:
+   neither cockle nor print), the realistic board without its cockle, and with the
    bowl and the print scale known (what a calibration could reach at best); the
    worst focal and principal point errors and the triangulation RMS of the calibrated
    rig as in part 2. The true corners include the print's placement error
-   (``board_print_jitter_mm``), which no board model absorbs: with the cockle
-   estimated it sets the RMS (the image conditions move the corners by 0.025 px only).
+   (``board_print_jitter_mm``), which only the print's in-plane model absorbs: without
+   it, it sets the RMS (the image conditions move the corners by 0.025 px only).
 
 Target: the realistic rig RMS and every realistic per-camera RMS lie inside the real range.
 Each seed renders 2 x 40 images at 1080p (about 3 min per condition on 2 idle cores).
@@ -49,7 +50,7 @@ from opticnav.calib.calibration import CalibrationOptions, calibrate_rig
 from opticnav.calib.detection import Detection, detect_globs, detect_recording
 from opticnav.evaluation.poses import rig_triangulation_error
 from opticnav.geometry.rig import load_rig
-from opticnav.phantom.checkerboard import Chessboard
+from opticnav.phantom.checkerboard import Chessboard, sample_calibration_poses
 from opticnav.phantom.markers import make_markers_phantom, phantom_geometry
 from opticnav.phantom.markers_conditions import markers_options
 
@@ -104,13 +105,17 @@ def phantom_calibration(root: Path) -> dict:
 
 def geometry_calibration(seed: int, conditions: str, *, noise_px: float, views: int,
                          board_known: bool, print_measured: bool = False,
-                         cockle: bool = True, **fields) -> dict:
+                         cockle: bool = True, estimate_print: bool = True,
+                         max_tilt_deg: float | None = None, **fields) -> dict:
     """Calibration of exact projections (+ noise) of a seed's printed board (no images).
 
     With the nominal board: ``calibrate_rig`` (as ``opticnav calibrate``: the nominal
-    square size, the warp estimated, its cockle too unless ``cockle`` is False; the
-    detections numbered alike in every view, as ``detect_chessboard`` numbers a 9 x 6
-    board). With the bowl
+    square size, the warp estimated, its cockle too unless ``cockle`` is False, and the
+    print's in-plane error with it unless ``estimate_print`` is False; the detections
+    numbered alike in every view, as ``detect_chessboard`` numbers a 9 x 6 board; also
+    ``pred_mm``, the report's triangulation uncertainty at 600 mm). ``max_tilt_deg``: the
+    views drawn with that largest tilt instead of the phantom's (``views`` of them, by
+    ``sample_calibration_poses``). With the bowl
     and the print scale known (a non-planar board, which ``calibrate_rig`` does not take):
     ``cv2.calibrateCamera`` per camera from the true K; the rig RMS is then the root mean
     square of the cameras'.
@@ -118,11 +123,16 @@ def geometry_calibration(seed: int, conditions: str, *, noise_px: float, views: 
     g = phantom_geometry(seed, markers_options(conditions, n_frames=1, calib_views=views,
                                                **fields))
     b = g.board
+    poses = g.world_from_board
+    if max_tilt_deg is not None:
+        poses = sample_calibration_poses(g.rig, b, views, np.random.default_rng([seed, 11]),
+                                         max_tilt_rad=np.radians(max_tilt_deg),
+                                         max_z_mm=g.backdrop.plane.point_mm[2] - 20.0)
     true_pts = b.object_points()
     rng = np.random.default_rng([seed, 7])
     pixels = {c.name: [c.project(pose.apply(true_pts))
                        + rng.normal(0, noise_px / np.sqrt(2), (len(true_pts), 2))
-                       for pose in g.world_from_board] for c in g.rig.cameras}
+                       for pose in poses] for c in g.rig.cameras}
     if not board_known:
         # the nominal squares, or the print's measured size (``print_measured``)
         model = b.nominal_object_points() * (b.print_scale if print_measured else 1.0)
@@ -130,12 +140,16 @@ def geometry_calibration(seed: int, conditions: str, *, noise_px: float, views: 
                                                                 g.rig[c].height),
                               symmetric=False) for px in pxs] for c, pxs in pixels.items()}
         est, rep = calibrate_rig(dets, board=b.to_json(), options=dataclasses.replace(
-            OPTIONS, estimate_cockle=cockle))
+            OPTIONS, estimate_cockle=cockle, estimate_print=estimate_print,
+            uncertainty_distance_mm=600.0))
+        pred = rep.pairs[0].triangulation_uncertainty
         rms = {c.name: c.rms_px for c in rep.cameras} | {"rig": rep.pairs[0].rms_final_px}
         K = {c: est[c].K for c in g.rig.names}
         e = rig_triangulation_error(est, g.rig, _points_600(), a="left", b="right")
         tri = float(np.sqrt(np.nanmean(e ** 2)))
+        pred_mm = float("nan") if pred is None else pred["rms_mm"]
     else:
+        pred_mm = float("nan")
         model = Chessboard(print_scale=b.print_scale, warp_mm=b.warp_mm).object_points()
         rms, K = {}, {}
         for c, pxs in pixels.items():
@@ -146,6 +160,7 @@ def geometry_calibration(seed: int, conditions: str, *, noise_px: float, views: 
                 flags=cv2.CALIB_USE_INTRINSIC_GUESS)
         rms["rig"] = float(np.sqrt(np.mean([rms[c] ** 2 for c in g.rig.names])))
     return {"rms": rms, "tri_rms_mm": tri if not board_known else float("nan"),
+            "pred_mm": pred_mm,
             "focal_err_pct": max(abs(K[c][0, 0] / g.rig[c].K[0, 0] - 1) * 100
                                  for c in g.rig.names),
             "pp_err_px": max(float(np.hypot(*(K[c][:2, 2] - g.rig[c].K[:2, 2])))
@@ -201,6 +216,8 @@ def main(argv: list[str] | None = None) -> int:
                 ("realistic", False, True, True, bowl_only, "no cockle, measured print"),
                 ("realistic", False, False, True, {}, "nominal board"),
                 ("realistic", False, True, True, {}, "measured print"),
+                ("realistic", False, True, True, {"estimate_print": False},
+                 "measured, no print model"),
                 ("realistic", False, True, False, {}, "measured, bowl model alone"),
                 ("realistic", True, False, True, {}, "bowl and scale known")):
             res = [geometry_calibration(args.geometry_first_seed + k, cond,

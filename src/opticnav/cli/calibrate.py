@@ -29,7 +29,12 @@ Chessboard corners are refined by a fit of the blurred X-junction model
 The board's out-of-plane warp (a paraboloid with two parameters, opticnav.calib.warp)
 is estimated with the calibration and reported (--no-board-warp takes it as flat), and
 so is its cockle (one height per corner beyond the bowl, with a prior) when every
-corner is identified in at least 10 views (--no-board-cockle: the bowl alone).
+corner is identified in at least 10 views (--no-board-cockle: the bowl alone), and
+with the cockle the print's in-plane placement error (one displacement per corner beyond
+a shift, rotation and scale; --no-board-print: not estimated).
+The report gives, per camera pair, the calibration's own uncertainty propagated to the
+points the pair triangulates at the board's median distance (or
+--uncertainty-distance-mm): the bias every tracked pose shares, 1 sigma.
 The board's scale is not observable: an error s of the square size scales every length
 the rig measures (depth error s x z: 0.1 % is 0.6 mm at 600 mm). Measure the printed
 squares and give the measured size in --board.
@@ -92,6 +97,12 @@ def add_arguments(p) -> None:
                    help="model the board's warp by the paraboloid alone (default: also "
                         "estimate its cockle, one height per corner, when every corner is "
                         "identified in at least 10 views)")
+    p.add_argument("--no-board-print", action="store_true",
+                   help="do not estimate the print's in-plane placement error (default: one "
+                        "displacement per corner, with the cockle)")
+    p.add_argument("--uncertainty-distance-mm", type=float, metavar="MM",
+                   help="distance of the working volume of the report's triangulation "
+                        "uncertainty (default: the board's median distance)")
     p.add_argument("--board-scale-uncertainty", type=float, default=0.001, metavar="FRACTION",
                    help="relative uncertainty of the board's square size, for the report's "
                         "depth error (default 0.001: an unmeasured print; measure it)")
@@ -185,6 +196,8 @@ def run(args) -> int:
             holdout_folds=args.holdout_folds, joint_refinement=not args.no_joint_refinement,
             fix_k3=args.fix_k3, estimate_warp=not args.no_board_warp,
             estimate_cockle=not args.no_board_cockle,
+            estimate_print=not args.no_board_print,
+            uncertainty_distance_mm=args.uncertainty_distance_mm,
             board_scale_uncertainty=args.board_scale_uncertainty)
     except ValueError as e:
         raise InputError(str(e), field="options") from None
