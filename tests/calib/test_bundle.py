@@ -7,7 +7,9 @@ import pytest
 
 from _calib_views import SPEC, bowl, make_rig, synthetic_views
 from opticnav.calib.calibration import CalibrationOptions, calibrate_rig
+from opticnav.calib.uncertainty import working_volume_points
 from opticnav.calib.warp import BoardWarp
+from opticnav.evaluation.poses import rig_triangulation_error
 
 FAST = CalibrationOptions(holdout_folds=0)
 
@@ -49,6 +51,12 @@ def test_noisy_projections_meet_the_focal_target_and_the_reported_sigma():
         std = rep.camera(c.name).std_final
         for i, k in ((0, "cx"), (1, "cy")):
             assert abs(rig[c.name].K[i, 2] - c.K[i, 2]) < 3 * std[k] + 0.01
+    # the report's triangulation uncertainty predicts the rig's actual error there
+    # (measured: 0.093 mm predicted, 0.084 mm actual; seeds 6, 7: 0.090 / 0.054, 0.090 / 0.117)
+    u = rep.pairs[0].triangulation_uncertainty
+    e = rig_triangulation_error(rig, true, working_volume_points(u["distance_mm"]),
+                                a="cam0", b="cam1")
+    assert 1 / 3 < np.sqrt(np.mean(e ** 2)) / u["rms_mm"] < 3
 
 
 def test_mono_calibration_estimates_an_anisotropic_warp():

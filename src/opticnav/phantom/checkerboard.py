@@ -34,9 +34,10 @@ truth by ``truth_json``:
   (12.5-50 mm) and random phases from ``waviness_seed``, less their affine part over the corner
   grid (a whole-print scale or shear is ``print_scale``'s kind of error), of RMS
   ``print_jitter_mm`` per axis over the board. Its correlation length is below a square,
-  so neighbouring corners move nearly independently and no model of the board (scale,
-  bowl, cockle) absorbs it. The true corners are the printed ones (``p`` solved by
-  fixed-point steps to 1e-13 mm); the paper's outline is not displaced.
+  so neighbouring corners move nearly independently and no model of the board's scale,
+  bowl or cockle absorbs it (``opticnav.calib.warp``'s in-plane print model does). The
+  true corners are the printed ones (``p`` solved by fixed-point steps to 1e-13 mm); the
+  paper's outline is not displaced.
 
 ``object_points`` returns the corners as printed and rendered (the truth);
 ``nominal_object_points`` the spec's.

@@ -70,7 +70,8 @@ def conditions_preset(name: str) -> dict:
       (25.025 mm squares; board.json keeps 25 mm);
     * the printer's in-plane placement error of the pattern (``board_print_jitter_mm``
       0.065 mm RMS per axis, x errors along x, y errors along y, correlation length
-      below a square; ``Chessboard``): the corner-level error no board model absorbs.
+      below a square; ``Chessboard``): a corner-level error that only the calibration's
+      in-plane print model (``opticnav.calib.warp``) absorbs.
 
     Why the placement error. opticnav's calibration estimates the cockle
     (``opticnav.calib.warp``, one height per corner), which with the scale, bowl and
@@ -91,9 +92,13 @@ def conditions_preset(name: str) -> dict:
     below the range: the error has 9 column and 6 row values only, so it varies from
     seed to seed). 0.065 mm is at the high end of what that basis supports (a
     0.02-0.03 mm error is what the dot grid and a good feed give), and with it the
-    board's fixed pattern biases the calibration (principal point by 0.6-2.8 px,
-    triangulation RMS at 600 mm 0.3-1.5 mm; per-view corner noise of the same RMS does
-    as much), see ``benchmarks/bench_conditions.py``.
+    board's fixed pattern biases a calibration without a model of it (principal point by
+    0.6-2.8 px, triangulation RMS at 600 mm 0.3-1.5 mm, as much with 60 views or 60-degree
+    tilts; per-view corner noise of the same RMS does as much with 20 views), see
+    ``benchmarks/bench_conditions.py``. opticnav's calibration now estimates it
+    (``CalibrationOptions.estimate_print``): its RMS then falls to the image conditions'
+    ~0.025 px, below the real range again, and so does the real stereo sample's (0.155 ->
+    0.087 px, a print error of 0.069 mm RMS found there: the size chosen here).
     """
     if name == "ideal":
         return {"conditions": "ideal"}
