@@ -25,10 +25,12 @@ used for tuning) three phantoms of a 30 mm marker on the inclined circle at 600 
 (30 fps, 30 frames) and 20 board views: ``ideal``; ``warp+rs`` (ideal, but the board
 bent into a 0.5 mm bowl and a 10 ms rolling-shutter readout); ``realistic`` (the
 preset: MJPEG 80, Bayer + demosaicing + a 2.2 tone curve, auto-exposure, defocus, a
-10 ms readout, the board bent 0.5 mm and printed 0.1 % large). Each is calibrated by
-opticnav three ways: ``own`` (the default: warp estimated, the print's measured square
-size given, as a user must), ``flat`` (the board taken as flat) and ``nominal`` (the
-unmeasured print, 25 mm); the rig gets the sensor's row time, and the marker is
+10 ms readout, the board bent 0.5 mm, cockled, printed 0.1 % large with a 0.065 mm
+placement error). Each is calibrated by opticnav four ways: ``own`` (the default: warp,
+cockle and print error estimated, the print's measured square size given, as a user
+must), ``no print`` (without the print error's model), ``flat`` (the board taken as
+flat) and ``nominal`` (the unmeasured print, 25 mm); ``pred`` is the report's
+triangulation uncertainty at 600 mm; the rig gets the sensor's row time, and the marker is
 tracked offline at the frames' times and compared with the truth with no alignment
 (RMSE, max, rotation median). ``true rig`` tracks with the phantom's rig (the
 tracker's share), ``no RS`` with opticnav's rig but the rolling shutter left
@@ -177,10 +179,14 @@ def run_condition(root: Path) -> dict:
     views, _ = detect_recording(root / "calib", SPEC, "classic")
     out = {"warp_true_mm": board["warp_mm"], "print_scale": board["print_scale"]}
     rigs = {}
-    for label, scale, warp in (("own", measured, True), ("flat", measured, False),
-                               ("nominal", 1.0, True)):
+    for label, scale, warp, prt in (("own", measured, True, True),
+                                    ("no print", measured, True, False),
+                                    ("flat", measured, False, False),
+                                    ("nominal", 1.0, True, True)):
         rig, rep = calibrate_rig(_scaled(views, scale), options=CalibrationOptions(
-            estimate_warp=warp, holdout_folds=0))
+            estimate_warp=warp, estimate_print=prt, holdout_folds=0,
+            uncertainty_distance_mm=600.0))
+        unc = rep.pairs[0].triangulation_uncertainty
         tri = rig_triangulation_error(rig, true, _points_600(), a="left", b="right")
         rigs[label] = rig
         out[label] = {
@@ -192,7 +198,8 @@ def run_condition(root: Path) -> dict:
             "baseline_err_mm": rig.baseline_mm("left", "right") - true.baseline_mm("left",
                                                                                    "right"),
             "warp_mm": None if rep.board_warp is None else rep.board_warp["depth_mm"],
-            "tri_rms_mm": float(np.sqrt(np.nanmean(tri ** 2)))}
+            "tri_rms_mm": float(np.sqrt(np.nanmean(tri ** 2))),
+            "pred_mm": float("nan") if unc is None else unc["rms_mm"]}
     fps, mm = o["fps"], o["marker_mm"]
     for label, rig in rigs.items():  # the user gives the sensor's row time too
         out[label].update(_track_rmse(rig.with_line_times(line_us), root, mm, fps))
@@ -230,25 +237,26 @@ def conditions_benchmark(seeds, variants, *, frames: int, workers: int,
                 r["corners"] = run_seed(root) if corners else {}
                 rows.append((seed, v, r))
                 print(f"{v} seed {seed}: {time.perf_counter() - t0:.0f} s", flush=True)
-    print("\ncalibration (own = board warp estimated, measured print; flat = board taken "
-          "flat; nominal = the unmeasured print, 25 mm)")
+    print("\ncalibration (own = board warp and print error estimated, measured print; no "
+          "print = without the print's in-plane model; flat = board taken flat; nominal = "
+          "the unmeasured print, 25 mm; pred = the report's uncertainty at 600 mm)")
     print(f"{'seed':>5} {'variant':>10} {'calib':>8} {'RMS px':>7} {'focal %':>8} "
-          f"{'pp px':>6} {'base mm':>8} {'warp mm':>8} {'tri mm':>7} | {'RMSE mm':>8} "
-          f"{'max mm':>7} {'rot med':>8} {'found':>6}")
+          f"{'pp px':>6} {'base mm':>8} {'warp mm':>8} {'tri mm':>7} {'pred mm':>8} | "
+          f"{'RMSE mm':>8} {'max mm':>7} {'rot med':>8} {'found':>6}")
     for seed, v, r in rows:
-        for label in ("own", "flat", "nominal"):
+        for label in ("own", "no print", "flat", "nominal"):
             m = r[label]
             w = "-" if m["warp_mm"] is None else f"{m['warp_mm']:.3f}"
             print(f"{seed:>5} {v:>10} {label:>8} {m['rms_px']:>7.3f} {m['focal_err_pct']:>8.4f} "
                   f"{m['pp_err_px']:>6.2f} {m['baseline_err_mm']:>+8.3f} {w:>8} "
-                  f"{m['tri_rms_mm']:>7.3f} | {m['rmse_mm']:>8.3f} {m['max_mm']:>7.3f} "
-                  f"{m['rot_median_deg']:>8.3f} {m['detection_rate']:>6.2f}")
+                  f"{m['tri_rms_mm']:>7.3f} {m['pred_mm']:>8.3f} | {m['rmse_mm']:>8.3f} "
+                  f"{m['max_mm']:>7.3f} {m['rot_median_deg']:>8.3f} {m['detection_rate']:>6.2f}")
         t = r["true_rig"]
-        print(f"{seed:>5} {v:>10} {'true rig':>8} {'':>58} | {t['rmse_mm']:>8.3f} "
+        print(f"{seed:>5} {v:>10} {'true rig':>8} {'':>67} | {t['rmse_mm']:>8.3f} "
               f"{t['max_mm']:>7.3f} {t['rot_median_deg']:>8.3f} {t['detection_rate']:>6.2f}")
         if "own_no_rs" in r:
             t = r["own_no_rs"]
-            print(f"{seed:>5} {v:>10} {'no RS':>8} {'':>58} | {t['rmse_mm']:>8.3f} "
+            print(f"{seed:>5} {v:>10} {'no RS':>8} {'':>67} | {t['rmse_mm']:>8.3f} "
                   f"{t['max_mm']:>7.3f} {t['rot_median_deg']:>8.3f} {t['detection_rate']:>6.2f}")
     print("\ncorners against the truth (px), and the rig each detector's corners calibrate")
     print(f"{'seed':>5} {'variant':>10} {'corners':>7} {'median px':>10} {'RMS px':>8} "

@@ -723,9 +723,12 @@ def calibrate_rig(views: Mapping[str, Sequence[Detection | None]], *,
                             "professionally made board")
     z = _board_distance_mm(cams[0], [d for d in kept[0] if d is not None], warp)
     for p in preports:
-        p.triangulation_uncertainty = _pair_uncertainty(
-            bundle, rig, p.a, p.b, z if options.uncertainty_distance_mm is None
-            else options.uncertainty_distance_mm)
+        given = options.uncertainty_distance_mm
+        p.triangulation_uncertainty = _pair_uncertainty(bundle, rig, p.a, p.b,
+                                                        z if given is None else given)
+        if p.triangulation_uncertainty is not None:
+            p.triangulation_uncertainty["distance_from"] = (
+                "the board's median distance" if given is None else "uncertainty_distance_mm")
     report = CalibrationReport(
         board=board or {}, options=plain_json(asdict(options)), n_frames=F, n_frames_used=used,
         reference_camera=names[0], method=method, rms_px=rms_rig, cameras=creports,

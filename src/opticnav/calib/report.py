@@ -155,7 +155,7 @@ def print_report(report: CalibrationReport, file=None) -> None:
             con.print(f"{p.a}-{p.b}: the calibration's own uncertainty moves a triangulated point "
                       f"by {_fmt(u['rms_mm'])} mm RMS (1 σ; depth {_fmt(u['depth_rms_mm'])}, "
                       f"lateral {_fmt(u['lateral_rms_mm'])} mm) at {_fmt(u['distance_mm'], 0)} mm "
-                      "(the board's median distance), the same bias for every pose; "
+                      f"({u.get('distance_from', '')}), the same bias for every pose; "
                       "the board scale's error comes on top")
     con.print(f"method: {report.method}")
     w = report.board_warp
