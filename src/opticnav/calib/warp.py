@@ -31,7 +31,7 @@ oriented by ``calib.detection``; a ChArUco board), and is estimated with a Gauss
 its dot grid, its scan's nonlinearity and the paper feed's speed variations (banding)
 move corners in the board's plane by some hundredths of a millimetre, a fixed pattern that
 every view repeats. Unlike per-view noise it does not average out over views: it biases
-the focal length and the principal point by as much with 60 views as with 20
+the focal length and the principal point nearly as much with 60 views as with 20
 (``benchmarks/bench_calibration.py``). As the "released object" calibration of Strobl and
 Hirzinger (2011, OpenCV's ``calibrateCameraRO``) does, the model then carries an in-plane
 displacement per corner (``print_dxy_mm``, the same corners as the cockle's), restricted

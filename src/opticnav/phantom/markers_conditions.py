@@ -93,7 +93,7 @@ def conditions_preset(name: str) -> dict:
     seed to seed). 0.065 mm is at the high end of what that basis supports (a
     0.02-0.03 mm error is what the dot grid and a good feed give), and with it the
     board's fixed pattern biases a calibration without a model of it (principal point by
-    0.6-2.8 px, triangulation RMS at 600 mm 0.3-1.5 mm, as much with 60 views or 60-degree
+    0.6-2.8 px, triangulation RMS at 600 mm 0.3-1.5 mm, nearly as much with 60 views or 60-degree
     tilts; per-view corner noise of the same RMS does as much with 20 views), see
     ``benchmarks/bench_conditions.py``. opticnav's calibration now estimates it
     (``CalibrationOptions.estimate_print``): its RMS then falls to the image conditions'
