@@ -93,7 +93,6 @@ import cv2
 import numpy as np
 
 from opticnav._checks import as_gray_image
-from opticnav.features import _surf_kernels as _k
 from opticnav.features.keypoints import Keypoints
 
 __all__ = [
@@ -111,6 +110,16 @@ __all__ = [
 ]
 
 _MAX_FIT_ITER = 5
+
+
+def _kernels():
+    """The numba kernels (``_surf_kernels``), imported at their first use: importing this
+    module (and ``skin.pipeline``) does not import numba, so that a whole ``opticnav skin``
+    run decodes its images while numba starts on a thread (``load_kernels``)."""
+    from opticnav.features import _surf_kernels
+
+    return _surf_kernels
+
 #: ``search_step_factor`` 2 keeps its coarse-grid keypoints only if at least this share of
 #: them lie in cells the density bound filled (module docstring; skin phantom 0.93, the
 #: dino views 0.34-0.57)
@@ -412,7 +421,7 @@ def _detect(ii, shape, options: SurfOptions, mask, threshold: float) -> Keypoint
         n_bands = max(1, min(64, ((h - 1) // search + 1) // 16))
         cap = 256
         while True:
-            counts, xs, ys, ls, resp, sign, key = _k.detect_octave(
+            counts, xs, ys, ls, resp, sign, key = _kernels().detect_octave(
                 ii, sizes, search, step, thr, n_bands, cap, _MAX_FIT_ITER)
             if counts.max() <= cap:
                 break
@@ -480,11 +489,11 @@ def _describe(ii, keypoints: Keypoints, upright, orient, extended):
     if upright:
         angle = np.zeros(len(keypoints))
     elif orient:
-        angle = _k.orientations(ii, xy, scale) if len(keypoints) else np.zeros(0)
+        angle = _kernels().orientations(ii, xy, scale) if len(keypoints) else np.zeros(0)
     else:
         angle = np.ascontiguousarray(keypoints.angle, np.float64)
     if len(keypoints):
-        desc, valid = _k.descriptors(ii, xy, scale, angle, bool(extended))
+        desc, valid = _kernels().descriptors(ii, xy, scale, angle, bool(extended))
     else:
         desc, valid = np.zeros((0, 128 if extended else 64), np.float32), np.zeros(0, bool)
     kp = Keypoints(xy, keypoints.scale, angle, keypoints.response, keypoints.sign)
@@ -645,7 +654,7 @@ def detect_surf_windows(ii, centres_xy, sigma_px, *, radius_px,
     fine = int(steps.max()) if fine_step_px is None else int(fine_step_px)
     cap = 8
     while True:
-        counts, xs, ys, ls, resp, sign, key = _k.detect_windows(
+        counts, xs, ys, ls, resp, sign, key = _kernels().detect_windows(
             ii, tab, nl, steps, np.ascontiguousarray(c[:, 0]), np.ascontiguousarray(c[:, 1]),
             octave, layer, rad, float(options.hessian_threshold), cap, _MAX_FIT_ITER, fine)
         if counts.max() <= cap:

@@ -15,7 +15,6 @@ import cv2
 import numpy as np
 
 from opticnav._checks import as_array, as_points
-from opticnav.geometry._distortion_kernels import undistort_newton
 from opticnav.geometry.rigid import Rigid3
 
 NAME_RE = re.compile(r"^[A-Za-z0-9_-]+\Z")  # \Z: no trailing newline
@@ -42,7 +41,19 @@ def undistort_normalized(xyd: np.ndarray, dist: np.ndarray, *, iterations: int =
     xyd = np.ascontiguousarray(xyd, dtype=np.float64)
     if not np.any(dist):
         return xyd.copy()
+    # imported here: importing a camera (a rig, a capture) must not import numba, so that a
+    # whole run can decode its images while numba starts on a thread
+    from opticnav.geometry._distortion_kernels import undistort_newton
+
     return undistort_newton(xyd, np.asarray(dist, dtype=np.float64), iterations, tol)
+
+
+def load_undistort_kernel() -> None:
+    """Load ``undistort_normalized``'s numba kernel for batches of fewer than 20 000 points
+    (from numba's on-disk cache; compiled on a first run) by running it on one point, so
+    that numba's start-up can run on a thread before the first real call (``skin.pipeline``).
+    Not to be run while another thread calls a numba kernel."""
+    undistort_normalized(np.zeros((1, 2)), np.array([1e-3, 0.0, 0.0, 0.0, 0.0]))
 
 
 @dataclass(frozen=True, eq=False)

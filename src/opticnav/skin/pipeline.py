@@ -56,7 +56,7 @@ from opticnav.features.surf import (
     integral_image,
     load_kernels,
 )
-from opticnav.geometry.camera import Camera
+from opticnav.geometry.camera import Camera, load_undistort_kernel
 from opticnav.geometry.rig import Rig
 from opticnav.geometry.robust import Plane, fit_plane, fit_plane_msac, fit_quadric_msac
 from opticnav.geometry.triangulation import refine_points, triangulate_dlt, triangulate_midpoint
@@ -855,7 +855,8 @@ def process_capture_frame(capture, frame: int, *, options: SkinOptions = SkinOpt
     """``process_frame`` on one frame of an opened capture, its MSAC seeded with
     ``default_rng([seed, frame])``: the unit of work of ``process_capture`` (and of a batch
     run), so results do not depend on which process runs which frame."""
-    _load_kernels_in_background(upright=options.surf_upright)
+    _load_kernels_in_background(upright=options.surf_upright,
+                                distortion=any(np.any(c.dist) for c in capture.rig.cameras))
     images = capture.read_frame(frame, workers=_thread_budget())
     return process_frame(capture.rig, images, options=options, rois=rois,
                          rng=np.random.default_rng([seed, frame]), frame=frame)
@@ -865,20 +866,25 @@ _KERNELS: dict = {}  # "thread": the thread loading SURF's numba kernels, once p
 _KERNELS_LOCK = threading.Lock()
 
 
-def _load_kernels_in_background(*, upright: bool) -> None:
-    """Start ``features.surf.load_kernels`` on a thread, once per process: numba's start-up
-    overlaps the decoding and preprocessing of the first frame (which call no kernel)."""
+def _load_kernels_in_background(*, upright: bool, distortion: bool) -> None:
+    """Start ``_load_kernels_quietly`` on a thread, once per process: numba's start-up (its
+    import, its compiler target, the kernels from the cache) overlaps the decoding and
+    preprocessing of the first frame (which call no kernel)."""
     with _KERNELS_LOCK:
         if "thread" not in _KERNELS:
-            t = threading.Thread(target=_load_kernels_quietly, args=(upright,),
+            t = threading.Thread(target=_load_kernels_quietly, args=(upright, distortion),
                                  name="opticnav-numba", daemon=True)
             _KERNELS["thread"] = t
             t.start()
 
 
-def _load_kernels_quietly(upright: bool) -> None:
+def _load_kernels_quietly(upright: bool, distortion: bool) -> None:
+    """The kernels a frame calls: SURF's (``features.surf.load_kernels``) and, for a rig
+    with distortion, the one that undistorts the tracks' pixels for their triangulation."""
     try:
         load_kernels(upright=upright)
+        if distortion:
+            load_undistort_kernel()
     except Exception:  # noqa: BLE001 -- a real failure shows at the real call, in place
         pass
 
