@@ -94,7 +94,7 @@ def run(args) -> int:
     options = pipeline_options(args)
     run_kw = {"options": options, "frames": frames, "jobs": args.jobs, "seed": args.seed,
               "use_rois": not args.no_rois}
-    if args.quiet:
+    if args.quiet or not sys.stderr.isatty():  # (rich draws no bar off a terminal anyway)
         n_rows, summary = analyze_capture(args.capture, args.out, **run_kw)
     else:
         from rich.progress import BarColumn, MofNCompleteColumn, Progress, TimeRemainingColumn

@@ -357,11 +357,11 @@ def response_threshold(image, options: SurfOptions, mask=None) -> float:
     return _threshold(a, options, _check_mask(mask, a.shape))
 
 
-def _threshold(a: np.ndarray, options: SurfOptions, m) -> float:
+def _threshold(a: np.ndarray, options: SurfOptions, m, levels=None) -> float:
     thr = float(options.hessian_threshold)
     if options.contrast_fraction is None and options.noise_factor is None:
         return thr
-    contrast, noise = _levels(a, m)
+    contrast, noise = _levels(a, m) if levels is None else map(float, levels)
     c_min = 0.0
     if options.contrast_fraction is not None:
         c_min = max(c_min, options.contrast_fraction * contrast)
@@ -534,13 +534,16 @@ def describe_surf(image, keypoints: Keypoints, *, upright: bool = False, orient:
 
 
 def detect_and_describe_surf(image, *, options: SurfOptions = SurfOptions(),
-                             mask=None, integral: np.ndarray | None = None
+                             mask=None, integral: np.ndarray | None = None,
+                             levels: tuple[float, float] | None = None
                              ) -> tuple[Keypoints, np.ndarray]:
     """Detect SURF keypoints and describe them (``options.upright``, ``options.extended``).
 
     Returns ``(keypoints, descriptors)`` with angles filled in, strongest first; keypoints
     whose descriptor window leaves the image are dropped. ``max_keypoints`` counts the kept
-    keypoints. ``integral``: as ``describe_surf``.
+    keypoints. ``integral``: as ``describe_surf``. ``levels``: ``image_levels(image, mask)``
+    when the caller already has it (``skin.pipeline`` computes it with the preprocessing, on
+    its threads); None = computed here when the threshold needs it.
     """
     if not isinstance(options, SurfOptions):
         raise ValueError(f"options: expected SurfOptions, got {type(options).__name__}")
@@ -548,7 +551,7 @@ def detect_and_describe_surf(image, *, options: SurfOptions = SurfOptions(),
     m = _check_mask(mask, img.shape)
     ii = integral_image(img) if integral is None else _checked_integral(integral, img.shape)
     det_opts = SurfOptions(**{**options.__dict__, "max_keypoints": None})
-    kp = _detect(ii, img.shape, det_opts, m, _threshold(img, options, m))
+    kp = _detect(ii, img.shape, det_opts, m, _threshold(img, options, m, levels))
     kp, desc, valid = _describe(ii, kp, options.upright, True, options.extended)
     idx = np.flatnonzero(valid)
     if options.max_keypoints is not None:

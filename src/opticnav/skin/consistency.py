@@ -56,13 +56,15 @@ class View:
     camera: the camera (its ideal pinhole model is used: the image is undistorted);
     image: the grey image the descriptors were computed on (undistorted, CLAHE);
     integral: ``features.surf.integral_image(image)``; mask: None or the (H, W) ROI mask
-    (non-zero = usable).
+    (non-zero = usable); levels: ``features.surf.image_levels(image, mask)`` where it was
+    computed with the view (SURF's threshold reads it), else None.
     """
 
     camera: Camera
     image: np.ndarray
     integral: np.ndarray
     mask: np.ndarray | None = None
+    levels: tuple[float, float] | None = None
 
 
 def _ideal_projection(cam: Camera, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -53,6 +53,7 @@ from opticnav.features.surf import (
     SurfOptions,
     describe_surf,
     detect_and_describe_surf,
+    image_levels,
     integral_image,
     load_kernels,
 )
@@ -501,7 +502,10 @@ def _prepare_view(cam: Camera, image: np.ndarray, boxes, options: SkinOptions
         m = a if m is None else np.minimum(m, a)
     if options.preprocess.clahe:
         img = preprocess_image(cam, img, options=replace(options.preprocess, undistort=False))
-    return View(cam, img, integral_image(img), m), messages
+    # SURF's contrast and noise (its threshold) here, on the preprocessing threads: numpy
+    # work that a whole run does while numba starts, not after
+    levels = image_levels(img, m) if "surf" in options.detectors else None
+    return View(cam, img, integral_image(img), m, levels), messages
 
 
 def _thread_budget() -> int:
@@ -536,13 +540,14 @@ def _prepare_views(rig: Rig, images: Mapping[str, np.ndarray], names: Sequence[s
 
 def _detect_describe(det: str, cam: Camera, img: np.ndarray, mask, options: SkinOptions,
                      timings: dict[str, float], integral: np.ndarray | None = None, *,
-                     distance_mm: float) -> tuple[Keypoints, np.ndarray]:
+                     distance_mm: float, levels=None) -> tuple[Keypoints, np.ndarray]:
     if mask is not None and not np.any(mask):
         return Keypoints.empty(), np.zeros((0, 64), np.float32)
     if det == "surf":
         t0 = time.perf_counter()
         sopt = options.surf_options(cam, distance_mm)
-        kp, desc = detect_and_describe_surf(img, options=sopt, mask=mask, integral=integral)
+        kp, desc = detect_and_describe_surf(img, options=sopt, mask=mask, integral=integral,
+                                            levels=levels)
         if options.surf_dark_only:
             keep = np.flatnonzero(kp.sign > 0)
             kp, desc = kp.subset(keep), desc[keep]
@@ -672,7 +677,8 @@ def _run_detector(det: str, rig: Rig, views: dict[str, View], pairs_used,
                                                             + options.max_depth_mm))
     for name, v in views.items():
         kps[name], descs[name] = _detect_describe(det, rig[name], v.image, v.mask, options, tm,
-                                                  v.integral, distance_mm=dist)
+                                                  v.integral, distance_mm=dist,
+                                                  levels=v.levels)
     raw = {}
     t0 = time.perf_counter()
     for name, kp in kps.items():
