@@ -12,6 +12,7 @@ import argparse
 import ast
 import importlib
 import importlib.util
+import re
 import sys
 import warnings
 from pathlib import Path
@@ -44,12 +45,18 @@ def _load(name: str):
     return importlib.import_module(f"opticnav.cli.{COMMANDS[name]}")
 
 
+# a module's leading string literal (after comments and blank lines)
+_DOC_RE = re.compile(r"""\s*(?:#[^\n]*\s*)*[rRuU]?(\"\"\"|''')(?:\\.|(?!\1).)*\1""", re.S)
+
+
 def command_doc(name: str) -> str:
     """A sub-command's help (its module docstring), read from the source without importing
-    the module: ``opticnav --help`` and ``--version`` must not pay for OpenCV, numba, scipy."""
+    the module: ``opticnav --help`` must not pay for OpenCV, numba, scipy. Only the leading
+    string literal is parsed (the whole module where none is found)."""
     spec = importlib.util.find_spec(f"opticnav.cli.{COMMANDS[name]}")
     source = Path(spec.origin).read_text(encoding="utf-8")
-    return (ast.get_docstring(ast.parse(source)) or name).strip()
+    m = _DOC_RE.match(source)
+    return (ast.get_docstring(ast.parse(m.group(0) if m else source)) or name).strip()
 
 
 def _command_in(argv: list[str]) -> str | None:
@@ -61,8 +68,10 @@ def _command_in(argv: list[str]) -> str | None:
     return None
 
 
-def build_parser(command: str | None = None) -> argparse.ArgumentParser:
-    """The parser; only ``command``'s module is imported (for its arguments and ``run``)."""
+def build_parser(command: str | None = None, *, docs: bool = True
+                 ) -> argparse.ArgumentParser:
+    """The parser; only ``command``'s module is imported (for its arguments and ``run``).
+    ``docs=False``: the other commands' help is left out (nothing prints it)."""
     parser = argparse.ArgumentParser(
         prog="opticnav", description=__doc__.splitlines()[0],
         formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -72,7 +81,7 @@ def build_parser(command: str | None = None) -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     for name in COMMANDS:
         # the other commands' help is only shown by ``opticnav --help`` (no command given)
-        doc = command_doc(name) if command in (None, name) else name
+        doc = command_doc(name) if name == command or (command is None and docs) else name
         p = sub.add_parser(name, help=doc.splitlines()[0].replace("%", "%%"), description=doc,
                            formatter_class=argparse.RawDescriptionHelpFormatter)
         if name == command:
@@ -84,7 +93,11 @@ def build_parser(command: str | None = None) -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else list(argv)
-    parser = build_parser(_command_in(argv))
+    command = _command_in(argv)
+    # with no command, the commands' help is printed only by -h/--help or an empty line
+    # (``opticnav --version`` reads no docstring)
+    parser = build_parser(command, docs=command is not None or not argv
+                          or any(a in ("-h", "--help") for a in argv))
     args = parser.parse_args(argv)
     if not getattr(args, "_run", None):
         parser.print_help()
