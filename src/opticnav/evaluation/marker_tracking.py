@@ -11,9 +11,11 @@ from pathlib import Path
 
 import numpy as np
 
+from opticnav._kernel_loading import load_in_background
 from opticnav.evaluation.stats import describe
 from opticnav.geometry.rig import Rig
 from opticnav.io.atomic import write_json
+from opticnav.markers.aruco import load_kernels
 from opticnav.markers.poses_io import rows_from_results, write_poses
 from opticnav.markers.rolling_shutter import MODES
 from opticnav.markers.tracking import FrameResult, Tracker, TrackingOptions
@@ -75,6 +77,9 @@ def track_to_files(rig: Rig, frames: Iterable[tuple[int, dict]], out: str | Path
     """Track every frame of ``frames`` ((index, images) pairs), write OUT/poses.csv and
     OUT/summary.json. ``progress()`` is called after each frame. A KeyboardInterrupt stops
     the loop; what was tracked is still written (``interrupted``)."""
+    # numba starts on a thread while the first frames are decoded and their markers detected
+    # (its kernels are serial: the tracker may call one while the thread loads another)
+    load_in_background("numba-markers", load_kernels)
     tracker = Tracker(rig, options)
     results: list[FrameResult] = []
     read_s = 0.0

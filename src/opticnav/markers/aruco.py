@@ -36,7 +36,6 @@ import numpy as np
 from opticnav._checks import as_gray_image
 from opticnav.errors import InputError
 from opticnav.geometry.camera import Camera
-from opticnav.markers._edge_kernels import fit_lines, locate_edges
 
 REFINE_METHODS = ("none", "subpix", "contour", "apriltag", "edge")
 
@@ -265,6 +264,8 @@ def _edge_points(gray_f: np.ndarray, q: np.ndarray, bits: int, options: EdgeFitO
     my = pts[..., 1].reshape(-1, L).astype(np.float32)
     prof = cv2.remap(gray_f, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT,
                      borderValue=np.nan).reshape(N, 4, S, L).astype(np.float64)
+    from opticnav.markers._edge_kernels import locate_edges  # (numba: imported at first use)
+
     s, good = locate_edges(prof, offs_unit, half, float(options.step_px), P,
                            options.locator == "area", float(options.area_half_px))
     edge = base + np.where(good, s, 0.0)[..., None] * n[:, :, None, :]
@@ -278,8 +279,19 @@ def _fit_lines(pts: np.ndarray, w: np.ndarray, outlier_sigma: float,
     Returns homogeneous lines (M, 3) (unit normal, a x + b y + c = 0), RMS of the
     inlier distances (M,) and inlier counts (M,).
     """
+    from opticnav.markers._edge_kernels import fit_lines  # (numba: imported at first use)
+
     return fit_lines(np.ascontiguousarray(pts, dtype=np.float64),
                      np.ascontiguousarray(w, dtype=np.float64), float(outlier_sigma))
+
+
+def load_kernels() -> None:
+    """Start numba (its import, its compiler target) and load the line-fit kernel from its
+    on-disk cache by fitting one small line set: a tracking run does it on a thread while
+    its first frames are decoded and detected (``evaluation.marker_tracking``). The other
+    kernels load at their first call, which then costs milliseconds."""
+    x = np.arange(4.0)
+    _fit_lines(np.stack([x, 2.0 * x + 1.0], axis=1)[None], np.ones((1, 4)), 3.0)
 
 
 def refine_corners_edges(gray: np.ndarray, corners_px, *, bits: int = 4,

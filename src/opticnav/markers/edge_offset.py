@@ -35,7 +35,6 @@ import numpy as np
 from opticnav.geometry.camera import Camera
 from opticnav.geometry.pose import levenberg_marquardt_pose
 from opticnav.geometry.rigid import Rigid3
-from opticnav.markers._pose_kernels import edge_offset_residual_jac
 
 _NEXT = np.array([1, 2, 3, 0])
 _PREV = np.array([3, 0, 1, 2])
@@ -75,6 +74,8 @@ def refine_pose_with_edge_offsets(cameras: Sequence[Camera], corners_px: Sequenc
     Rcs = np.stack([c.cam_from_world.R for c in cameras])
     tcs = np.stack([c.cam_from_world.t for c in cameras])
     obs_all = np.ascontiguousarray(np.stack(obs))
+
+    from opticnav.markers._pose_kernels import edge_offset_residual_jac  # numba, at first use
 
     def residual_jac(R, t, delta):  # projection_jacobian + inward_corner_directions, compiled
         return edge_offset_residual_jac(X, np.ascontiguousarray(R), t, delta, Ks, dists, Rcs,

@@ -39,7 +39,6 @@ from __future__ import annotations
 
 import math
 import os
-import threading
 import time
 from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass, field, replace
@@ -47,6 +46,7 @@ from dataclasses import dataclass, field, replace
 import cv2
 import numpy as np
 
+from opticnav._kernel_loading import load_in_background, wait_for
 from opticnav.errors import InputError
 from opticnav.features.keypoints import Keypoints
 from opticnav.features.surf import (
@@ -868,39 +868,25 @@ def process_capture_frame(capture, frame: int, *, options: SkinOptions = SkinOpt
                          rng=np.random.default_rng([seed, frame]), frame=frame)
 
 
-_KERNELS: dict = {}  # "thread": the thread loading SURF's numba kernels, once per process
-_KERNELS_LOCK = threading.Lock()
+def _load_kernels(upright: bool, distortion: bool) -> None:
+    """The kernels a frame calls: SURF's (``features.surf.load_kernels``) and, for a rig
+    with distortion, the one that undistorts the tracks' pixels for their triangulation."""
+    load_kernels(upright=upright)
+    if distortion:
+        load_undistort_kernel()
 
 
 def _load_kernels_in_background(*, upright: bool, distortion: bool) -> None:
-    """Start ``_load_kernels_quietly`` on a thread, once per process: numba's start-up (its
-    import, its compiler target, the kernels from the cache) overlaps the decoding and
-    preprocessing of the first frame (which call no kernel)."""
-    with _KERNELS_LOCK:
-        if "thread" not in _KERNELS:
-            t = threading.Thread(target=_load_kernels_quietly, args=(upright, distortion),
-                                 name="opticnav-numba", daemon=True)
-            _KERNELS["thread"] = t
-            t.start()
-
-
-def _load_kernels_quietly(upright: bool, distortion: bool) -> None:
-    """The kernels a frame calls: SURF's (``features.surf.load_kernels``) and, for a rig
-    with distortion, the one that undistorts the tracks' pixels for their triangulation."""
-    try:
-        load_kernels(upright=upright)
-        if distortion:
-            load_undistort_kernel()
-    except Exception:  # noqa: BLE001 -- a real failure shows at the real call, in place
-        pass
+    """``_load_kernels`` on a thread, once per process: numba's start-up (its import, its
+    compiler target, the kernels from the cache) overlaps the decoding and preprocessing of
+    the first frame (which call no kernel)."""
+    load_in_background("numba", lambda: _load_kernels(upright, distortion))
 
 
 def _wait_for_kernels() -> None:
     """Join the loading thread, if one was started: no two threads call numba kernels at
     once (numba's workqueue threading layer does not allow it)."""
-    t = _KERNELS.get("thread")
-    if t is not None:
-        t.join()
+    wait_for("numba")
 
 
 _WORKER: dict = {}
