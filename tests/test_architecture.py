@@ -16,7 +16,8 @@ SRC = Path(__file__).resolve().parents[1] / "src" / "opticnav"
 
 LAYERS: dict[str, int] = {
     # 0: the foundation
-    "opticnav": 0, "_checks": 0, "errors": 0, "conventions": 0, "io": 0, "geometry": 0,
+    "opticnav": 0, "_checks": 0, "_kernel_loading": 0, "errors": 0, "conventions": 0, "io": 0,
+    "geometry": 0,
     # 1: data in: captures, image features, synthetic captures
     "capture": 1, "features": 1, "phantom": 1,
     # 2: the methods
