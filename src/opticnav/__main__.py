@@ -1,5 +1,3 @@
-import sys
+from opticnav.cli.main import entry
 
-from opticnav.cli.main import main
-
-sys.exit(main())
+entry()

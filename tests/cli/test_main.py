@@ -75,3 +75,20 @@ def test_skin_run_imports_no_plotting_cluster_or_progress_module(tmp_path):
                        timeout=300)
     assert r.returncode == 0, r.stderr
     assert "RC 0 LOADED []" in r.stdout, r.stdout + r.stderr
+
+
+def test_process_exit_keeps_the_exit_code_and_flushes_both_streams(tmp_path):
+    """The entry point skips the interpreter's teardown (``_exit_now``): the piped output,
+    the error line and the exit code are still those of ``main``."""
+    from _fuzz import make_base_capture
+
+    cap = make_base_capture(tmp_path / "capture")
+    ok = subprocess.run([sys.executable, "-m", "opticnav", "info", str(cap)],
+                        capture_output=True, text=True, timeout=120)
+    assert ok.returncode == 0, ok.stderr
+    assert "Capture" in ok.stdout  # (rich's table, block-buffered into the pipe)
+    bad = subprocess.run([sys.executable, "-m", "opticnav", "skin", str(tmp_path / "nope"),
+                          "--out", str(tmp_path / "out")], capture_output=True, text=True,
+                         timeout=120)
+    assert bad.returncode == 2
+    assert "nope" in bad.stderr and "Traceback" not in bad.stderr

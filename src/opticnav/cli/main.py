@@ -122,5 +122,34 @@ def main(argv: list[str] | None = None) -> int:
         return 130
 
 
+def entry() -> None:
+    """The process's entry point (the ``opticnav`` script, ``python -m opticnav``): ``main()``,
+    then the exit without Python's teardown of the interpreter's objects (``_exit_now``).
+    ``main`` itself returns normally (tests and ``opticnav demo`` call it in-process)."""
+    _exit_now(main())
+
+
+def _exit_now(rc: int) -> None:
+    """Exit with ``rc`` after the atexit handlers and flushing stdout and stderr, skipping
+    the interpreter's teardown: after a run that loaded numba kernels, tearing down numba's
+    and LLVM's objects took 0.3-1.3 s (measured) that no output needs (every output file is
+    written and closed, atomically, before ``main`` returns). With a non-daemon thread still
+    running, the usual exit (which waits for it)."""
+    import atexit
+    import os
+    import threading
+
+    if any(t is not threading.main_thread() and not t.daemon and t.is_alive()
+           for t in threading.enumerate()):
+        sys.exit(rc)
+    atexit._run_exitfuncs()
+    for stream in (sys.stdout, sys.stderr):
+        try:
+            stream.flush()
+        except (OSError, ValueError):  # a closed pipe: nothing more to say
+            pass
+    os._exit(rc)
+
+
 if __name__ == "__main__":
-    sys.exit(main())
+    entry()
