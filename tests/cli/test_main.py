@@ -1,3 +1,4 @@
+import json
 import subprocess
 import sys
 
@@ -41,14 +42,28 @@ def test_console_entry_point_runs():
 def test_help_and_version_import_no_heavy_module(argv):
     """--help and --version read the commands' docstrings from source; only the named
     command's module is imported (skin --help needs no OpenCV: its imports are inline)."""
-    code = ("import sys\nfrom opticnav.cli.main import main\n"
-            f"try:\n    main({argv!r})\nexcept SystemExit:\n    pass\n"
-            "heavy = sorted(m for m in ('cv2', 'numba', 'scipy', 'matplotlib', 'dask')"
-            " if m in sys.modules)\nprint('HEAVY', heavy)")
+    code = (f"from opticnav.cli.main import main\ntry:\n    main({argv!r})\n"
+            "except SystemExit:\n    pass\n")
+    assert _loaded_after(code, ("cv2", "numba", "scipy", "matplotlib", "dask")) == []
+
+
+def test_what_a_run_imports_before_decoding_imports_no_numba():
+    """A whole skin or markers run decodes its images while numba starts on a thread
+    (``opticnav._kernel_loading``): the modules it imports first do not import numba."""
+    code = ("import opticnav.cli.skin, opticnav.cli.markers, opticnav.capture.reader\n"
+            "import opticnav.skin.pipeline, opticnav.evaluation.skin_analysis\n"
+            "import opticnav.evaluation.marker_tracking\n")
+    assert _loaded_after(code, ("numba", "scipy")) == []
+
+
+def _loaded_after(code: str, modules) -> list[str]:
+    """Which of ``modules`` a fresh interpreter has imported after running ``code``."""
+    code += (f"import json, sys\nprint('LOADED', json.dumps(sorted(m for m in "
+             f"{tuple(modules)!r} if m in sys.modules)))")
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                        timeout=120)
     assert r.returncode == 0, r.stderr
-    assert "HEAVY []" in r.stdout
+    return json.loads(r.stdout.rsplit("LOADED", 1)[1])
 
 
 def test_help_lists_every_command_with_its_first_doc_line(capsys):
