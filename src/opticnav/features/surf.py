@@ -106,7 +106,6 @@ import cv2
 import numpy as np
 
 from opticnav._checks import as_gray_image
-from opticnav.features import _surf_kernels as _k
 from opticnav.features.keypoints import Keypoints
 
 __all__ = [
@@ -125,6 +124,16 @@ __all__ = [
 ]
 
 _MAX_FIT_ITER = 5
+
+
+def _kernels():
+    """The numba kernels (``_surf_kernels``), imported at their first use: importing this
+    module (and ``skin.pipeline``) does not import numba, so that a whole ``opticnav skin``
+    run decodes its images while numba starts on a thread (``load_kernels``)."""
+    from opticnav.features import _surf_kernels
+
+    return _surf_kernels
+
 #: ``search_step_factor`` 2 keeps its coarse-grid keypoints only if at least this share of
 #: them lie in cells the density bound filled (module docstring; skin phantom 0.93, the
 #: dino views 0.34-0.57)
@@ -380,11 +389,11 @@ def response_threshold(image, options: SurfOptions, mask=None) -> float:
     return _threshold(a, options, _check_mask(mask, a.shape))
 
 
-def _threshold(a: np.ndarray, options: SurfOptions, m) -> float:
+def _threshold(a: np.ndarray, options: SurfOptions, m, levels=None) -> float:
     thr = float(options.hessian_threshold)
     if options.contrast_fraction is None and options.noise_factor is None:
         return thr
-    contrast, noise = _levels(a, m)
+    contrast, noise = _levels(a, m) if levels is None else map(float, levels)
     c_min = 0.0
     if options.contrast_fraction is not None:
         c_min = max(c_min, options.contrast_fraction * contrast)
@@ -499,7 +508,7 @@ def _detect(ii, shape, options: SurfOptions, mask, threshold: float) -> Keypoint
         n_bands = max(1, min(64, ((h - 1) // search + 1) // 16))
         cap = 256
         while True:
-            counts, xs, ys, ls, resp, sign, key = _k.detect_octave(
+            counts, xs, ys, ls, resp, sign, key = _kernels().detect_octave(
                 ii, sizes, search, step, thr, n_bands, cap, _MAX_FIT_ITER)
             if counts.max() <= cap:
                 break
@@ -572,11 +581,11 @@ def _describe(ii, keypoints: Keypoints, upright, orient, extended):
     if upright:
         angle = np.zeros(len(keypoints))
     elif orient:
-        angle = _k.orientations(ii, xy, scale) if len(keypoints) else np.zeros(0)
+        angle = _kernels().orientations(ii, xy, scale) if len(keypoints) else np.zeros(0)
     else:
         angle = np.ascontiguousarray(keypoints.angle, np.float64)
     if len(keypoints):
-        desc, valid = _k.descriptors(ii, xy, scale, angle, bool(extended))
+        desc, valid = _kernels().descriptors(ii, xy, scale, angle, bool(extended))
     else:
         desc, valid = np.zeros((0, 128 if extended else 64), np.float32), np.zeros(0, bool)
     kp = Keypoints(xy, keypoints.scale, angle, keypoints.response, keypoints.sign)
@@ -617,13 +626,16 @@ def describe_surf(image, keypoints: Keypoints, *, upright: bool = False, orient:
 
 
 def detect_and_describe_surf(image, *, options: SurfOptions = SurfOptions(),
-                             mask=None, integral: np.ndarray | None = None
+                             mask=None, integral: np.ndarray | None = None,
+                             levels: tuple[float, float] | None = None
                              ) -> tuple[Keypoints, np.ndarray]:
     """Detect SURF keypoints and describe them (``options.upright``, ``options.extended``).
 
     Returns ``(keypoints, descriptors)`` with angles filled in, strongest first; keypoints
     whose descriptor window leaves the image are dropped. ``max_keypoints`` counts the kept
-    keypoints. ``integral``: as ``describe_surf``.
+    keypoints. ``integral``: as ``describe_surf``. ``levels``: ``image_levels(image, mask)``
+    when the caller already has it (``skin.pipeline`` computes it with the preprocessing, on
+    its threads); None = computed here when the threshold needs it.
     """
     if not isinstance(options, SurfOptions):
         raise ValueError(f"options: expected SurfOptions, got {type(options).__name__}")
@@ -631,7 +643,7 @@ def detect_and_describe_surf(image, *, options: SurfOptions = SurfOptions(),
     m = _check_mask(mask, img.shape)
     ii = integral_image(img) if integral is None else _checked_integral(integral, img.shape)
     det_opts = SurfOptions(**{**options.__dict__, "max_keypoints": None})
-    kp = _detect(ii, img.shape, det_opts, m, _threshold(img, options, m))
+    kp = _detect(ii, img.shape, det_opts, m, _threshold(img, options, m, levels))
     kp, desc, valid = _describe(ii, kp, options.upright, True, options.extended)
     idx = np.flatnonzero(valid)
     if options.max_keypoints is not None:
@@ -737,7 +749,7 @@ def detect_surf_windows(ii, centres_xy, sigma_px, *, radius_px,
     fine = int(steps.max()) if fine_step_px is None else int(fine_step_px)
     cap = 8
     while True:
-        counts, xs, ys, ls, resp, sign, key = _k.detect_windows(
+        counts, xs, ys, ls, resp, sign, key = _kernels().detect_windows(
             ii, tab, nl, steps, np.ascontiguousarray(c[:, 0]), np.ascontiguousarray(c[:, 1]),
             octave, layer, rad, float(options.hessian_threshold), cap, _MAX_FIT_ITER, fine)
         if counts.max() <= cap:

@@ -39,7 +39,6 @@ from __future__ import annotations
 
 import math
 import os
-import threading
 import time
 from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass, field, replace
@@ -47,17 +46,19 @@ from dataclasses import dataclass, field, replace
 import cv2
 import numpy as np
 
+from opticnav._kernel_loading import load_in_background, wait_for
 from opticnav.errors import InputError
 from opticnav.features.keypoints import Keypoints
 from opticnav.features.surf import (
     SurfOptions,
     describe_surf,
     detect_and_describe_surf,
+    image_levels,
     integral_image,
     load_kernels,
     nested_blobs,
 )
-from opticnav.geometry.camera import Camera
+from opticnav.geometry.camera import Camera, load_undistort_kernel
 from opticnav.geometry.rig import Rig
 from opticnav.geometry.robust import (
     Plane,
@@ -554,7 +555,10 @@ def _prepare_view(cam: Camera, image: np.ndarray, boxes, options: SkinOptions
         m = a if m is None else np.minimum(m, a)
     if options.preprocess.clahe:
         img = preprocess_image(cam, img, options=replace(options.preprocess, undistort=False))
-    return View(cam, img, integral_image(img), m), messages
+    # SURF's contrast and noise (its threshold) here, on the preprocessing threads: numpy
+    # work that a whole run does while numba starts, not after
+    levels = image_levels(img, m) if "surf" in options.detectors else None
+    return View(cam, img, integral_image(img), m, levels), messages
 
 
 def _thread_budget() -> int:
@@ -589,13 +593,14 @@ def _prepare_views(rig: Rig, images: Mapping[str, np.ndarray], names: Sequence[s
 
 def _detect_describe(det: str, cam: Camera, img: np.ndarray, mask, options: SkinOptions,
                      timings: dict[str, float], integral: np.ndarray | None = None, *,
-                     distance_mm: float) -> tuple[Keypoints, np.ndarray]:
+                     distance_mm: float, levels=None) -> tuple[Keypoints, np.ndarray]:
     if mask is not None and not np.any(mask):
         return Keypoints.empty(), np.zeros((0, 64), np.float32)
     if det == "surf":
         t0 = time.perf_counter()
         sopt = options.surf_options(cam, distance_mm)
-        kp, desc = detect_and_describe_surf(img, options=sopt, mask=mask, integral=integral)
+        kp, desc = detect_and_describe_surf(img, options=sopt, mask=mask, integral=integral,
+                                            levels=levels)
         if options.surf_dark_only:
             keep = np.flatnonzero(kp.sign > 0)
             kp, desc = kp.subset(keep), desc[keep]
@@ -729,7 +734,8 @@ def _run_detector(det: str, rig: Rig, views: dict[str, View], pairs_used,
                                                             + options.max_depth_mm))
     for name, v in views.items():
         kps[name], descs[name] = _detect_describe(det, rig[name], v.image, v.mask, options, tm,
-                                                  v.integral, distance_mm=dist)
+                                                  v.integral, distance_mm=dist,
+                                                  levels=v.levels)
     raw = {}
     t0 = time.perf_counter()
     for name, kp in kps.items():
@@ -912,40 +918,32 @@ def process_capture_frame(capture, frame: int, *, options: SkinOptions = SkinOpt
     """``process_frame`` on one frame of an opened capture, its MSAC seeded with
     ``default_rng([seed, frame])``: the unit of work of ``process_capture`` (and of a batch
     run), so results do not depend on which process runs which frame."""
-    _load_kernels_in_background(upright=options.surf_upright)
+    _load_kernels_in_background(upright=options.surf_upright,
+                                distortion=any(np.any(c.dist) for c in capture.rig.cameras))
     images = capture.read_frame(frame, workers=_thread_budget())
     return process_frame(capture.rig, images, options=options, rois=rois,
                          rng=np.random.default_rng([seed, frame]), frame=frame)
 
 
-_KERNELS: dict = {}  # "thread": the thread loading SURF's numba kernels, once per process
-_KERNELS_LOCK = threading.Lock()
+def _load_kernels(upright: bool, distortion: bool) -> None:
+    """The kernels a frame calls: SURF's (``features.surf.load_kernels``) and, for a rig
+    with distortion, the one that undistorts the tracks' pixels for their triangulation."""
+    load_kernels(upright=upright)
+    if distortion:
+        load_undistort_kernel()
 
 
-def _load_kernels_in_background(*, upright: bool) -> None:
-    """Start ``features.surf.load_kernels`` on a thread, once per process: numba's start-up
-    overlaps the decoding and preprocessing of the first frame (which call no kernel)."""
-    with _KERNELS_LOCK:
-        if "thread" not in _KERNELS:
-            t = threading.Thread(target=_load_kernels_quietly, args=(upright,),
-                                 name="opticnav-numba", daemon=True)
-            _KERNELS["thread"] = t
-            t.start()
-
-
-def _load_kernels_quietly(upright: bool) -> None:
-    try:
-        load_kernels(upright=upright)
-    except Exception:  # noqa: BLE001 -- a real failure shows at the real call, in place
-        pass
+def _load_kernels_in_background(*, upright: bool, distortion: bool) -> None:
+    """``_load_kernels`` on a thread, once per process: numba's start-up (its import, its
+    compiler target, the kernels from the cache) overlaps the decoding and preprocessing of
+    the first frame (which call no kernel)."""
+    load_in_background("numba", lambda: _load_kernels(upright, distortion))
 
 
 def _wait_for_kernels() -> None:
     """Join the loading thread, if one was started: no two threads call numba kernels at
     once (numba's workqueue threading layer does not allow it)."""
-    t = _KERNELS.get("thread")
-    if t is not None:
-        t.join()
+    wait_for("numba")
 
 
 _WORKER: dict = {}
