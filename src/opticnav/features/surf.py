@@ -420,7 +420,7 @@ def _blob_shape(ii, xs, ys, ls, resp, sign, options: SurfOptions):
                                       for o in range(options.n_octaves)]))
     if len(xs) == 0:
         return np.zeros(0, bool), np.zeros(0, bool)
-    return _k.blob_shape(ii, np.ascontiguousarray(xs, np.float64),
+    return _kernels().blob_shape(ii, np.ascontiguousarray(xs, np.float64),
                          np.ascontiguousarray(ys, np.float64),
                          np.ascontiguousarray(ls, np.float64),
                          np.ascontiguousarray(resp, np.float64),
@@ -451,7 +451,8 @@ def nested_blobs(integral, keypoints: Keypoints, *, nested_share: float,
     h, w = ii.shape[0] - 1, ii.shape[1] - 1
     xi = np.clip(np.rint(keypoints.xy[:, 0]), 0, w - 1).astype(np.int64)
     yi = np.clip(np.rint(keypoints.xy[:, 1]), 0, h - 1).astype(np.int64)
-    resp = np.array([_k._det_px(ii, int(y), int(x), int(s)) for x, y, s in zip(xi, yi, near)])
+    det_px = _kernels()._det_px
+    resp = np.array([det_px(ii, int(y), int(x), int(s)) for x, y, s in zip(xi, yi, near)])
     _, nested = _blob_shape(ii, keypoints.xy[:, 0], keypoints.xy[:, 1], ls, resp,
                             keypoints.sign, o)
     return nested & (resp > 0)
