@@ -4,6 +4,9 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 DEMO_OUT ?= demo_out
+# test processes (pytest-xdist): the suite's modules run side by side, one module per process
+# (its fixtures render once); CI has 2 cores
+TEST_JOBS ?= 2
 
 .PHONY: install demo test bench lint clean
 
@@ -23,7 +26,7 @@ demo: $(STAMP)
 
 test: $(STAMP)
 	$(BIN)/ruff check src tests benchmarks
-	$(BIN)/python -m pytest -q tests
+	$(BIN)/python -m pytest -q -n $(TEST_JOBS) --dist loadfile tests
 
 bench: $(STAMP)
 	$(BIN)/python -m benchmarks.run
