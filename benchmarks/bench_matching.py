@@ -30,7 +30,6 @@ from __future__ import annotations
 
 import argparse
 import sys
-from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -63,15 +62,11 @@ def before_options(rig) -> SkinOptions:
 
 
 def variants(rig) -> dict[str, SkinOptions]:
-    # the object's features are not skin spots: no blob-shape tests (they drop composite
-    # and edge-like maxima, which on this matte textured object match correctly: 41 % of
-    # object_fine's correct matches on views 2-4, 5-7 and 12-14)
-    skin = SkinOptions()
-    obj = SkinOptions(mole_diameter_mm=(0.8, 30.0), surf_max_per_cm2=None,
-                      surf=replace(skin.surf, edge_ratio=None, nested_share=None),
-                      mser_nested_share=None)
-    return {"before": before_options(rig), "default": SkinOptions(), "object": obj,
-            "object_fine": obj.with_(surf=replace(obj.surf, search_step_factor=1))}
+    # the object's features are not skin spots: SkinOptions.for_objects (no blob-shape
+    # tests, no skin density bound, the object's feature sizes)
+    return {"before": before_options(rig), "default": SkinOptions(),
+            "object": SkinOptions.for_objects(full_grid=False),
+            "object_fine": SkinOptions.for_objects()}
 
 
 def measure(triple, names) -> dict:

@@ -3,8 +3,6 @@ real Middlebury dino views (the data set's bounding box is the ground truth)."""
 
 from __future__ import annotations
 
-from dataclasses import replace
-
 import cv2
 import numpy as np
 import pytest
@@ -136,11 +134,10 @@ def test_loop_closure_scale_and_decision():
 
 needs_dino = pytest.mark.skipif(not _dino.DINO.exists(),
                                 reason=f"Middlebury dino views not available: {_dino.DINO}")
-#: the pipeline with the plaster object's feature sizes (0.8-30 mm), no skin density bound
-#: and SURF's maxima searched on the full sampling grid (the skin default searches a 2x
-#: coarser grid for speed: on these small features that finds a third fewer keypoints)
-_OBJ = SkinOptions(detectors=("surf",), mole_diameter_mm=(0.8, 30.0), surf_max_per_cm2=None)
-OBJECT = _OBJ.with_(surf=replace(_OBJ.surf, search_step_factor=1))
+#: the pipeline for a textured object (SkinOptions.for_objects: the plaster object's feature
+#: sizes 0.8-30 mm, no skin density bound or blob-shape tests, SURF's maxima searched on the
+#: full sampling grid), SURF only
+OBJECT = SkinOptions.for_objects(detectors=("surf",))
 
 
 @needs_dino

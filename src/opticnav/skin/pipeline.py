@@ -253,6 +253,21 @@ class SkinOptions:
             if isinstance(v, bool) or not isinstance(v, int) or v < lo:
                 raise ValueError(f"SkinOptions.{f}: expected an integer >= {lo}, got {v!r}")
 
+    @classmethod
+    def for_objects(cls, *, feature_diameter_mm: tuple[float, float] = (0.8, 30.0),
+                    full_grid: bool = True, **kw) -> SkinOptions:
+        """The pipeline for a textured object that is not skin (the Middlebury plaster
+        dino, a phantom's printed texture): features of ``feature_diameter_mm``, no skin
+        density bound, none of the skin's blob-shape tests (composite and edge-like maxima
+        are real, correctly matching features there: 41 % of the dino's correct matches),
+        and SURF's maxima searched on the full sampling grid when ``full_grid`` (the skin
+        default's 2x coarser grid finds a third fewer of such small features).
+        ``kw``: any other field."""
+        surf = replace(cls().surf, edge_ratio=None, nested_share=None,
+                       search_step_factor=1 if full_grid else 2)
+        return cls(**{"mole_diameter_mm": feature_diameter_mm, "surf_max_per_cm2": None,
+                      "surf": surf, "mser_nested_share": None, **kw})
+
     def mser_options(self, camera: Camera) -> MserOptions:
         return mole_mser_options(self, camera)
 
