@@ -31,7 +31,16 @@ import math
 
 import numpy as np
 
-__all__ = ["select_spread", "grid_quality_mm", "patch_coordinates_mm"]
+__all__ = ["select_spread", "grid_quality_mm", "patch_coordinates_mm", "patch_frame"]
+
+
+def patch_frame(points_mm: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(centroid (3,), axes (3, 3)) of a patch of points: the columns of ``axes`` are its
+    principal axes, largest extent first (the last is the patch's normal direction)."""
+    X = np.asarray(points_mm, np.float64)
+    c = X.mean(axis=0)
+    _, vec = np.linalg.eigh(np.cov((X - c).T))
+    return c, vec[:, [2, 1, 0]]
 
 
 def patch_coordinates_mm(points_mm: np.ndarray) -> np.ndarray:
@@ -40,9 +49,8 @@ def patch_coordinates_mm(points_mm: np.ndarray) -> np.ndarray:
     X = np.asarray(points_mm, np.float64)
     if len(X) < 3:
         return np.zeros((len(X), 2))
-    c = X - X.mean(axis=0)
-    _, vec = np.linalg.eigh(np.cov(c.T))
-    return c @ vec[:, [2, 1]]
+    c, axes = patch_frame(X)
+    return (X - c) @ axes[:, :2]
 
 
 def grid_quality_mm(cov_mm2: np.ndarray, rms_px: np.ndarray, n_views: np.ndarray, *,

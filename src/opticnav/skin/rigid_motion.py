@@ -21,23 +21,33 @@ which the grid's N features were found in the frame's C cameras (NaN = not found
    degrees of freedom (so a feature hidden in one camera, where its window found something
    else, keeps its other views); refinement and inliers are iterated until the set is
    stable (at most 5 times). A feature is an inlier if any of its observations is.
-3. **The pose** (``isotropic_pose``, the default): the least-squares rigid motion
-   (Kabsch, every point alike) from the reference points to the inlier features with two
-   or more inlier views, triangulated from those views only; its covariance is the
-   sandwich ``H^-1 (sum B^T S B) H^-1`` of that estimator under the points' covariances.
-   Why not the maximum-likelihood pose of step 2: the skin is not rigid (a breathing
-   cylinder stretches by tenths of a mm across the patch), its "rigid motion" is by
-   definition the least-squares fit of its points with every point alike (so
-   ``evaluation.motion``'s skin truth, and a marker-based registration), and the
-   covariance weighting trusts some points many times more than others (seen by four
-   cameras against two, whose depth is poorly placed; the coverage varies across the
-   patch), so it fits another rigid approximation of the stretch. Measured on realistic
-   half-size cylinders (seeds 91, 92, 3 frames each, the same matches, grid capped at
-   400): TRE RMS 0.068 / 0.069 mm (ML) against 0.016 / 0.034 mm (Kabsch), rotation
-   0.017 / 0.034 deg against 0.014 / 0.015 deg.
-   With exact pixels of the true moved points the ML pose still errs by 0.11 mm on
-   seed 91's last frame, the Kabsch fit of the same points by 0.03 mm: the bias is the
-   weighting's, not the detector's. Off: the maximum-likelihood pose and its covariance.
+3. **The pose** (``isotropic_pose``, the default): the rigid motion of the skin patch
+   (``skin.patch_motion.patch_rigid_motion``, ``patch_degree``) from the inlier features
+   with two or more inlier views, triangulated from those views only: a smooth
+   (quadratic) displacement field over the patch is fitted to their 3-D residuals under
+   the ML pose, weighted by their covariances and robustly (Tukey, ``patch_cutoff``), and
+   the pose is the least-squares rigid motion of a uniform sampling of the patch under
+   it; its covariance is that linear estimator's under the points' covariances. With
+   too few points for the field (< 12) or ``patch_degree=None``: the least-squares rigid
+   motion (Kabsch, every point alike) of the points themselves, with its sandwich
+   covariance ``H^-1 (sum B^T S B) H^-1``.
+   Why not the maximum-likelihood pose of step 2, nor the points' own rigid fit: the skin
+   is not rigid (a breathing cylinder stretches by tenths of a mm across the patch), and
+   the least-squares rigid motion of a stretching patch depends on where the points it is
+   fitted to lie. The covariance weighting of the ML pose trusts some points many times
+   more than others (seen by four cameras against two; the coverage varies across the
+   patch), so it fits another rigid approximation of the stretch (with exact pixels of
+   the true moved points it erred by 0.11 mm on seed 91's last frame, the Kabsch fit of
+   the same points by 0.03 mm); the plain fit of the points is the rigid motion of where
+   the features happen to be, and cannot give its noisy features less weight without the
+   same bias. Measured on realistic half-size cylinders (diagnosis seed 74, tuning seeds
+   91, 92; 3 frames each, the tracker's own matches): the rotation error RMS of the
+   points' fit was 0.027-0.038 deg (SURF) and 0.024-0.032 deg (MSER), of which the
+   sampling alone (the same fit to the points' exact motion) 0.020 deg on seed 74 (SURF),
+   the rest the depth errors of the SURF features on no mole (median 3-D error 0.21-0.24
+   mm against 0.05 for moles, in depth mostly); the patch's motion 0.005-0.016 deg, both
+   detectors (``skin.patch_motion``).
+   Off (``isotropic_pose=False``): the maximum-likelihood pose and its covariance.
 4. **Quality**: inliers (features), residual (RMS 3-D distance of the features with
    two or more inlier observations, triangulated from those only, to the moved
    reference points, mm; RMS reprojection error of all inlier
@@ -68,6 +78,7 @@ from opticnav.geometry.triangulation import (
     projection_jacobian,
     triangulate_points,
 )
+from opticnav.skin.patch_motion import MEDIAN_NORM_3D, patch_rigid_motion
 
 __all__ = ["STATUS_OK", "STATUS_LOST", "MotionOptions", "MotionEstimate", "estimate_motion"]
 
@@ -101,10 +112,18 @@ class MotionOptions:
     max_chi2_per_dof:         largest chi^2 per degree of freedom (the residual measured
                               against what the covariances predict).
     max_uncertainty_mm:       largest predicted RMS error at the target.
-    isotropic_pose:           the pose is the least-squares rigid motion of the inlier
-                              features' 3-D points (every point alike, as the skin's
-                              rigid motion is defined), not the maximum-likelihood pose
-                              (module docstring, step 3); False: the latter.
+    isotropic_pose:           the pose is the rigid motion of the inlier features' 3-D
+                              points (the patch's, or their least-squares fit), not the
+                              maximum-likelihood pose (module docstring, step 3); False:
+                              the latter.
+    patch_degree:             (keyword) the degree of the smooth displacement field the
+                              patch's rigid motion is separated from
+                              (``skin.patch_motion``); None: the least-squares rigid fit of
+                              the inlier points, every point alike.
+    patch_cutoff:             (keyword) Tukey's biweight cutoff of that fit, in robust
+                              standard deviations of the whitened 3-D residual (4.685:
+                              the usual constant).
+    patch_step_mm:            (keyword) spacing of the patch's uniform sampling, mm.
     """
 
     model_error_mm: float = 0.05
@@ -121,10 +140,21 @@ class MotionOptions:
     max_chi2_per_dof: float = 4.0
     max_uncertainty_mm: float = 0.25
     isotropic_pose: bool = field(default=True, kw_only=True)
+    patch_degree: int | None = field(default=2, kw_only=True)
+    patch_cutoff: float = field(default=4.685, kw_only=True)
+    patch_step_mm: float = field(default=4.0, kw_only=True)
 
     def __post_init__(self):
         if not isinstance(self.isotropic_pose, bool):
             raise ValueError("MotionOptions.isotropic_pose: expected a bool")
+        d = self.patch_degree
+        if d is not None and (isinstance(d, bool) or not isinstance(d, int) or not 1 <= d <= 3):
+            raise ValueError(f"MotionOptions.patch_degree: expected None or an integer in "
+                             f"1..3, got {d!r}")
+        for f in ("patch_cutoff", "patch_step_mm"):
+            if not (_num(getattr(self, f)) and getattr(self, f) > 0):
+                raise ValueError(f"MotionOptions.{f}: expected a number > 0, got "
+                                 f"{getattr(self, f)!r}")
         for f in ("model_error_mm",):
             if not (_num(getattr(self, f)) and getattr(self, f) >= 0):
                 raise ValueError(f"MotionOptions.{f}: expected a number >= 0, got "
@@ -223,17 +253,13 @@ def _view_chi2(cams, X, px, obs, S_ref, sigma: float, pose: Rigid3) -> np.ndarra
     return out
 
 
-#: the median length of a 3-D standard normal vector
-_MEDIAN_NORM_3D = 1.5382
-
-
 def _model_error(d: np.ndarray, cov: np.ndarray, options: MotionOptions) -> float:
     """The model error (mm) the residuals ``d`` (M, 3) show beyond their measurement
     covariances ``cov`` (M, 3, 3): robust (the median residual length, so up to half of
     them may be wrong matches), within [model_error_mm, max_model_error_mm]."""
     if len(d) == 0:
         return options.model_error_mm
-    s2 = (np.median(np.linalg.norm(d, axis=1)) / _MEDIAN_NORM_3D) ** 2
+    s2 = (np.median(np.linalg.norm(d, axis=1)) / MEDIAN_NORM_3D) ** 2
     noise = np.median(np.trace(cov, axis1=1, axis2=2) / 3.0)
     e = math.sqrt(max(s2 - noise, 0.0))
     return float(min(max(e, options.model_error_mm), options.max_model_error_mm))
@@ -329,8 +355,16 @@ def estimate_motion(grid, cameras: Sequence[Camera], pixels, *, options: MotionO
         ok = np.all(np.isfinite(Yi), axis=1)
         S = np.einsum("ij,njk,lk->nil", pose.R, S_ref[m_in[ok]], pose.R) + point_covariance(
             cams, Yi[ok], sigma_px=sigma, observed=used[:, m_in[ok]])
-        iso, iso_cov = (_isotropic_pose(X[m_in[ok]], Yi[ok], S) if np.count_nonzero(ok) >= 3
-                        else (None, None))
+        iso, iso_cov = None, None
+        if options.patch_degree is not None:
+            pm = patch_rigid_motion(X[m_in[ok]], Yi[ok], pose, information=np.linalg.inv(S),
+                                    covariance=S, degree=options.patch_degree,
+                                    cutoff=options.patch_cutoff,
+                                    step_mm=options.patch_step_mm)
+            if pm:
+                iso, iso_cov = pm.pose, pm.covariance
+        if iso is None and np.count_nonzero(ok) >= 3:
+            iso, iso_cov = _isotropic_pose(X[m_in[ok]], Yi[ok], S)
         if iso is None:
             return _lost(N, found, "too few multi-view inliers for the pose", candidate=pose)
         pose, pose_cov = iso, iso_cov
