@@ -44,7 +44,9 @@ def test_recovers_the_motion_with_outliers(seed):
     assert np.count_nonzero(est.used & ~wrong) >= 0.98 * np.count_nonzero(found & ~wrong)
     err = _target_error(est, grid)
     assert err < 4 * est.uncertainty_mm and err < 0.05
-    assert np.degrees(rotation_angle(est.world_k_from_reference.R @ MOTION.R.T)) < 0.01
+    # (rigid points, 0.25 px noise: over seeds 0-11 the rotation error is 0.007 deg RMS,
+    # 0.010-0.012 deg at most, for the patch's pose and the points' own fit alike)
+    assert np.degrees(rotation_angle(est.world_k_from_reference.R @ MOTION.R.T)) < 0.015
     assert 0.2 < est.chi2_per_dof < 1.5  # the covariances hold the noise (model error: < 1)
     assert est.residual_mm < 0.1 and est.spread_mm > 40
 
@@ -144,37 +146,43 @@ def test_options_validated():
                         rng=rng)
 
 
-def test_a_breathing_cylinder_gets_its_points_least_squares_motion():
+def test_a_breathing_cylinder_gets_its_patch_motion():
     """The skin of a breathing cylinder (radius 320 mm, 1.7 mm radially out: a stretch of
-    0.5 % across the patch) is not rigid; its rigid motion is, by definition
-    (``evaluation.motion``), the least-squares fit of its points, every point alike. The
-    default pose is that fit (to the pixel noise). The covariance-weighted
-    maximum-likelihood pose misses it when the covariances differ across the patch (as
-    they do: a feature seen by two cameras is poorly placed in depth): here one side of
-    the patch is seen by two cameras only, the ML pose follows the other side."""
+    0.5 % across the patch) is not rigid; its rigid motion is the least-squares fit of the
+    whole patch (``evaluation.motion`` takes the truth's features; a dense uniform
+    sampling here). The default pose is the patch's (``skin.patch_motion``; that it does
+    not follow where the features crowd is tested there), also when one side of the
+    patch is seen by two cameras only (poorly placed in depth there; the
+    covariance-weighted maximum-likelihood pose follows the other side). Measured over
+    seeds 11-15: 0.005-0.014 mm at the target, the features' own exact rigid fit
+    0.004-0.028 mm, the ML pose 0.010-0.035 mm."""
     rng = np.random.default_rng(11)
     n, r0, breath = 300, 320.0, 1.7
-    theta = rng.uniform(-85, 85, n) / r0
     axis_z = 650.0 + r0
-    X = np.column_stack([rng.uniform(-120, 120, n), r0 * np.sin(theta),
-                         axis_z - r0 * np.cos(theta)])
+
+    def cylinder(u, v):
+        th = u / r0
+        return (np.column_stack([v, r0 * np.sin(th), axis_z - r0 * np.cos(th)]),
+                np.column_stack([np.zeros_like(th), np.sin(th), -np.cos(th)]))
+
+    u, v = rng.uniform(-85, 85, n), rng.uniform(-120, 120, n)
+    X, _ = cylinder(u, v)
     grid, X = synthetic_grid(RIG, rng, points=X, sigma_px=0.05)
     seen = np.ones((4, n), bool)
-    seen[2:, theta > 0] = False  # one side of the patch: two cameras only
+    seen[2:, u > 0] = False  # one side of the patch: two cameras only
     grid = replace(grid, xy_px=np.where(seen[..., None], grid.xy_px, np.nan),
                    cov_mm2=point_covariance(RIG.cameras, grid.points_mm, sigma_px=0.05,
                                             observed=seen))
-    radial = np.column_stack([np.zeros(n), np.sin(theta), -np.cos(theta)])
+    _, radial = cylinder(u, v)
     moved = MOTION.apply(X + breath * radial)
-    truth = align(X, moved).dst_from_src
+    uu, vv = np.meshgrid(np.arange(-85, 85.1, 1.0), np.arange(-120, 120.1, 1.0))
+    D, Dr = cylinder(uu.ravel(), vv.ravel())
+    truth = align(D, MOTION.apply(D + breath * Dr)).dst_from_src
     px = frame_pixels(RIG, moved, Rigid3(), rng, sigma_px=0.05)
     px[~seen] = np.nan
     t = grid.target_mm[None]
-    errs = {}
-    for iso in (True, False):
-        est = estimate_motion(grid, RIG.cameras, px, options=MotionOptions(isotropic_pose=iso),
-                              rng=np.random.default_rng(0))
-        assert est, est.reason
-        errs[iso] = float(np.linalg.norm(est.world_k_from_reference.apply(t) - truth.apply(t)))
-    assert errs[True] < 0.01, errs
-    assert errs[False] > 3 * errs[True], errs
+    est = estimate_motion(grid, RIG.cameras, px, options=MotionOptions(),
+                          rng=np.random.default_rng(0))
+    assert est, est.reason
+    err = float(np.linalg.norm(est.world_k_from_reference.apply(t) - truth.apply(t)))
+    assert err < 0.02, err
