@@ -45,7 +45,7 @@ which the grid's N features were found in the frame's C cameras (NaN = not found
    points' fit was 0.027-0.038 deg (SURF) and 0.024-0.032 deg (MSER), of which the
    sampling alone (the same fit to the points' exact motion) 0.020 deg on seed 74 (SURF),
    the rest the depth errors of the SURF features on no mole (median 3-D error 0.21-0.24
-   mm against 0.05 for moles, in depth mostly); the patch's motion 0.005-0.016 deg, both
+   mm against 0.05 for moles, in depth mostly); the patch's motion 0.005-0.018 deg, both
    detectors (``skin.patch_motion``).
    Off (``isotropic_pose=False``): the maximum-likelihood pose and its covariance.
 4. **Quality**: inliers (features), residual (RMS 3-D distance of the features with
