@@ -66,7 +66,7 @@ def test_the_patch_motion_does_not_depend_on_where_the_features_lie():
         Y = _breathing(X, radial)
         own = align(X, Y).dst_from_src
         pm = _fit(X, Y, own, 0.05)
-        assert pm and pm.degree == 2
+        assert pm and pm.degree == 2 and min(pm.factors) > 0.9, pm.factors  # the stretch is kept
         e_patch, e_own = _errors(pm.pose, truth), _errors(own, truth)
         assert e_patch[0] < 0.003 and e_patch[1] < 0.001, (e_patch, e_own)
         assert e_own[0] > 5 * e_patch[0] and e_own[1] > 5 * e_patch[1], (e_patch, e_own)
@@ -122,3 +122,29 @@ def test_too_few_or_degenerate_points_are_falsy():
         patch_rigid_motion(X, Y, Rigid3(), information=np.zeros((3, 3, 3)),
                            covariance=np.zeros((40, 3, 3)), degree=2, cutoff=4.685,
                            step_mm=4.0)
+
+
+def test_a_rigid_patch_keeps_the_simpler_model():
+    """A rigid plane (no stretch), features crowded in a corner, depth three times noisier
+    than the plane: the stretch the higher degrees would fit is noise, so the selection
+    shrinks it away (small factors) and the pose errs less than the fixed quadratic field.
+    On the stretching cylinder (the first test) the same data keep the full field."""
+    rng = np.random.default_rng(8)
+    err = {"fixed": [], "shrink": []}
+    factors = []
+    for _ in range(16):
+        X, _ = _features(rng, n=140)
+        X = np.column_stack([X[:, 0], X[:, 1], np.full(len(X), 650.0)])  # flattened
+        sd = np.where(rng.random(len(X)) < 0.5, 0.03, 0.08)
+        S = np.einsum("n,ij->nij", sd ** 2, np.diag([1.0, 1.0, 9.0]))
+        Y = MOTION.apply(X) + rng.normal(0, 1, X.shape) * np.sqrt(np.diagonal(S, axis1=1, axis2=2))
+        pose0 = align(X, Y).dst_from_src
+        for sel in err:
+            pm = patch_rigid_motion(X, Y, pose0, information=np.linalg.inv(S), covariance=S,
+                                    degree=2, cutoff=4.685, step_mm=8.0, selection=sel)
+            err[sel].append(_errors(pm.pose, MOTION)[1])
+            if sel == "shrink":
+                factors.append(pm.factors)
+    rms = {k: math.sqrt(np.mean(np.square(v))) for k, v in err.items()}
+    assert rms["shrink"] < 0.95 * rms["fixed"], rms
+    assert np.mean(factors, axis=0).max() < 0.6, np.mean(factors, axis=0)

@@ -136,7 +136,8 @@ def test_garbage_is_never_a_wrong_trusted_pose(seed):
 
 def test_options_validated():
     for bad in ({"min_inliers": 2}, {"max_uncertainty_mm": 0}, {"inlier_quantile": 1.0},
-                {"model_error_mm": -1.0}, {"min_inlier_ratio": 1.5}):
+                {"model_error_mm": -1.0}, {"min_inlier_ratio": 1.5},
+                {"patch_selection": "bic"}, {"patch_degree": 4}):
         with pytest.raises(ValueError, match=next(iter(bad))):
             MotionOptions(**bad)
     rng = np.random.default_rng(0)

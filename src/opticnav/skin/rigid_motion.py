@@ -25,7 +25,9 @@ which the grid's N features were found in the frame's C cameras (NaN = not found
    (``skin.patch_motion.patch_rigid_motion``, ``patch_degree``) from the inlier features
    with two or more inlier views, triangulated from those views only: a smooth
    (quadratic) displacement field over the patch is fitted to their 3-D residuals under
-   the ML pose, weighted by their covariances and robustly (Tukey, ``patch_cutoff``), and
+   the ML pose, weighted by their covariances and robustly (Tukey, ``patch_cutoff``), as
+   much of it as the frame's evidence supports (``patch_selection``: no deformation,
+   degree 1, 2, each step shrunk by its significance for the pose), and
    the pose is the least-squares rigid motion of a uniform sampling of the patch under
    it; its covariance is that linear estimator's under the points' covariances. With
    too few points for the field (< 12) or ``patch_degree=None``: the least-squares rigid
@@ -78,7 +80,7 @@ from opticnav.geometry.triangulation import (
     projection_jacobian,
     triangulate_points,
 )
-from opticnav.skin.patch_motion import MEDIAN_NORM_3D, patch_rigid_motion
+from opticnav.skin.patch_motion import MEDIAN_NORM_3D, SELECTIONS, patch_rigid_motion
 
 __all__ = ["STATUS_OK", "STATUS_LOST", "MotionOptions", "MotionEstimate", "estimate_motion"]
 
@@ -116,7 +118,7 @@ class MotionOptions:
                               points (the patch's, or their least-squares fit), not the
                               maximum-likelihood pose (module docstring, step 3); False:
                               the latter.
-    patch_degree:             (keyword) the degree of the smooth displacement field the
+    patch_degree:             (keyword) the highest degree of the smooth displacement field the
                               patch's rigid motion is separated from
                               (``skin.patch_motion``); None: the least-squares rigid fit of
                               the inlier points, every point alike.
@@ -124,6 +126,11 @@ class MotionOptions:
                               standard deviations of the whitened 3-D residual (4.685:
                               the usual constant).
     patch_step_mm:            (keyword) spacing of the patch's uniform sampling, mm.
+    patch_selection:          (keyword) how much of the field the frame's evidence
+                              admits (``skin.patch_motion``, step 3): "shrink" (James-Stein
+                              shrinkage of each model's change of the pose, no deformation
+                              -> degree 1 -> .. -> ``patch_degree``), "test" (each kept at
+                              95 %), "fixed" (``patch_degree`` always).
     """
 
     model_error_mm: float = 0.05
@@ -143,6 +150,7 @@ class MotionOptions:
     patch_degree: int | None = field(default=2, kw_only=True)
     patch_cutoff: float = field(default=4.685, kw_only=True)
     patch_step_mm: float = field(default=4.0, kw_only=True)
+    patch_selection: str = field(default="shrink", kw_only=True)
 
     def __post_init__(self):
         if not isinstance(self.isotropic_pose, bool):
@@ -151,6 +159,9 @@ class MotionOptions:
         if d is not None and (isinstance(d, bool) or not isinstance(d, int) or not 1 <= d <= 3):
             raise ValueError(f"MotionOptions.patch_degree: expected None or an integer in "
                              f"1..3, got {d!r}")
+        if self.patch_selection not in SELECTIONS:
+            raise ValueError(f"MotionOptions.patch_selection: expected one of {SELECTIONS}, "
+                             f"got {self.patch_selection!r}")
         for f in ("patch_cutoff", "patch_step_mm"):
             if not (_num(getattr(self, f)) and getattr(self, f) > 0):
                 raise ValueError(f"MotionOptions.{f}: expected a number > 0, got "
@@ -360,7 +371,8 @@ def estimate_motion(grid, cameras: Sequence[Camera], pixels, *, options: MotionO
             pm = patch_rigid_motion(X[m_in[ok]], Yi[ok], pose, information=np.linalg.inv(S),
                                     covariance=S, degree=options.patch_degree,
                                     cutoff=options.patch_cutoff,
-                                    step_mm=options.patch_step_mm)
+                                    step_mm=options.patch_step_mm,
+                                    selection=options.patch_selection)
             if pm:
                 iso, iso_cov = pm.pose, pm.covariance
         if iso is None and np.count_nonzero(ok) >= 3:
