@@ -25,10 +25,12 @@ used for tuning) three phantoms of a 30 mm marker on the inclined circle at 600 
 (30 fps, 30 frames) and 20 board views: ``ideal``; ``warp+rs`` (ideal, but the board
 bent into a 0.5 mm bowl and a 10 ms rolling-shutter readout); ``realistic`` (the
 preset: MJPEG 80, Bayer + demosaicing + a 2.2 tone curve, auto-exposure, defocus, a
-10 ms readout, the board bent 0.5 mm and printed 0.1 % large). Each is calibrated by
-opticnav three ways: ``own`` (the default: warp estimated, the print's measured square
-size given, as a user must), ``flat`` (the board taken as flat) and ``nominal`` (the
-unmeasured print, 25 mm); the rig gets the sensor's row time, and the marker is
+10 ms readout, the board bent 0.5 mm, cockled, printed 0.1 % large with a 0.065 mm
+placement error). Each is calibrated by opticnav four ways: ``own`` (the default: warp,
+cockle and print error estimated, the print's measured square size given, as a user
+must), ``no print`` (without the print error's model), ``flat`` (the board taken as
+flat) and ``nominal`` (the unmeasured print, 25 mm); ``pred`` is the report's
+triangulation uncertainty at 600 mm; the rig gets the sensor's row time, and the marker is
 tracked offline at the frames' times and compared with the truth with no alignment
 (RMSE, max, rotation median). ``true rig`` tracks with the phantom's rig (the
 tracker's share), ``no RS`` with opticnav's rig but the rolling shutter left
@@ -51,7 +53,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from benchmarks.bench_conditions import SHARED, real_calibrations
+from benchmarks.bench_conditions import SHARED, geometry_calibration, real_calibrations
 from opticnav.calib.boards import ChessboardSpec
 from opticnav.calib.calibration import CalibrationOptions, calibrate_rig
 from opticnav.calib.detection import Detection, detect_chessboard, detect_recording
@@ -177,10 +179,14 @@ def run_condition(root: Path) -> dict:
     views, _ = detect_recording(root / "calib", SPEC, "classic")
     out = {"warp_true_mm": board["warp_mm"], "print_scale": board["print_scale"]}
     rigs = {}
-    for label, scale, warp in (("own", measured, True), ("flat", measured, False),
-                               ("nominal", 1.0, True)):
+    for label, scale, warp, prt in (("own", measured, True, True),
+                                    ("no print", measured, True, False),
+                                    ("flat", measured, False, False),
+                                    ("nominal", 1.0, True, True)):
         rig, rep = calibrate_rig(_scaled(views, scale), options=CalibrationOptions(
-            estimate_warp=warp, holdout_folds=0))
+            estimate_warp=warp, estimate_print=prt, holdout_folds=0,
+            uncertainty_distance_mm=600.0))
+        unc = rep.pairs[0].triangulation_uncertainty
         tri = rig_triangulation_error(rig, true, _points_600(), a="left", b="right")
         rigs[label] = rig
         out[label] = {
@@ -192,7 +198,8 @@ def run_condition(root: Path) -> dict:
             "baseline_err_mm": rig.baseline_mm("left", "right") - true.baseline_mm("left",
                                                                                    "right"),
             "warp_mm": None if rep.board_warp is None else rep.board_warp["depth_mm"],
-            "tri_rms_mm": float(np.sqrt(np.nanmean(tri ** 2)))}
+            "tri_rms_mm": float(np.sqrt(np.nanmean(tri ** 2))),
+            "pred_mm": float("nan") if unc is None else unc["rms_mm"]}
     fps, mm = o["fps"], o["marker_mm"]
     for label, rig in rigs.items():  # the user gives the sensor's row time too
         out[label].update(_track_rmse(rig.with_line_times(line_us), root, mm, fps))
@@ -230,25 +237,26 @@ def conditions_benchmark(seeds, variants, *, frames: int, workers: int,
                 r["corners"] = run_seed(root) if corners else {}
                 rows.append((seed, v, r))
                 print(f"{v} seed {seed}: {time.perf_counter() - t0:.0f} s", flush=True)
-    print("\ncalibration (own = board warp estimated, measured print; flat = board taken "
-          "flat; nominal = the unmeasured print, 25 mm)")
+    print("\ncalibration (own = board warp and print error estimated, measured print; no "
+          "print = without the print's in-plane model; flat = board taken flat; nominal = "
+          "the unmeasured print, 25 mm; pred = the report's uncertainty at 600 mm)")
     print(f"{'seed':>5} {'variant':>10} {'calib':>8} {'RMS px':>7} {'focal %':>8} "
-          f"{'pp px':>6} {'base mm':>8} {'warp mm':>8} {'tri mm':>7} | {'RMSE mm':>8} "
-          f"{'max mm':>7} {'rot med':>8} {'found':>6}")
+          f"{'pp px':>6} {'base mm':>8} {'warp mm':>8} {'tri mm':>7} {'pred mm':>8} | "
+          f"{'RMSE mm':>8} {'max mm':>7} {'rot med':>8} {'found':>6}")
     for seed, v, r in rows:
-        for label in ("own", "flat", "nominal"):
+        for label in ("own", "no print", "flat", "nominal"):
             m = r[label]
             w = "-" if m["warp_mm"] is None else f"{m['warp_mm']:.3f}"
             print(f"{seed:>5} {v:>10} {label:>8} {m['rms_px']:>7.3f} {m['focal_err_pct']:>8.4f} "
                   f"{m['pp_err_px']:>6.2f} {m['baseline_err_mm']:>+8.3f} {w:>8} "
-                  f"{m['tri_rms_mm']:>7.3f} | {m['rmse_mm']:>8.3f} {m['max_mm']:>7.3f} "
-                  f"{m['rot_median_deg']:>8.3f} {m['detection_rate']:>6.2f}")
+                  f"{m['tri_rms_mm']:>7.3f} {m['pred_mm']:>8.3f} | {m['rmse_mm']:>8.3f} "
+                  f"{m['max_mm']:>7.3f} {m['rot_median_deg']:>8.3f} {m['detection_rate']:>6.2f}")
         t = r["true_rig"]
-        print(f"{seed:>5} {v:>10} {'true rig':>8} {'':>58} | {t['rmse_mm']:>8.3f} "
+        print(f"{seed:>5} {v:>10} {'true rig':>8} {'':>67} | {t['rmse_mm']:>8.3f} "
               f"{t['max_mm']:>7.3f} {t['rot_median_deg']:>8.3f} {t['detection_rate']:>6.2f}")
         if "own_no_rs" in r:
             t = r["own_no_rs"]
-            print(f"{seed:>5} {v:>10} {'no RS':>8} {'':>58} | {t['rmse_mm']:>8.3f} "
+            print(f"{seed:>5} {v:>10} {'no RS':>8} {'':>67} | {t['rmse_mm']:>8.3f} "
                   f"{t['max_mm']:>7.3f} {t['rot_median_deg']:>8.3f} {t['detection_rate']:>6.2f}")
     print("\ncorners against the truth (px), and the rig each detector's corners calibrate")
     print(f"{'seed':>5} {'variant':>10} {'corners':>7} {'median px':>10} {'RMS px':>8} "
@@ -315,9 +323,61 @@ def corners_benchmark(seeds, workers) -> bool:
     return ok
 
 
+#: the seeds the realistic board (its print error) and the print model were tuned on
+TUNING_SEEDS = (1001, 1002, 1003, 1004)
+#: capture designs of the geometry part: label -> (views, largest tilt in degrees or None
+#: for the phantom's 42)
+DESIGNS = {"20 views": (20, None), "60 views": (60, None), "20, 60 deg": (20, 60.0)}
+
+
+def geometry_benchmark(seeds, *, noise_px: float, designs) -> bool:
+    """Ideal next to realistic without rendering: exact projections (+ noise) of each seed's
+    printed board in its calibration views (``bench_conditions.geometry_calibration``: the
+    print's measured size given), calibrated by opticnav with the print model (``own``) and
+    without (``no print``), per capture design. ``tri`` is the triangulation RMS of the
+    calibrated rig at 550-650 mm (the marker's RMSE with a perfect detector, no alignment),
+    ``pred`` the report's own uncertainty there (1 sigma)."""
+    print(f"\nwithout images: corner noise {noise_px} px, the print's size measured; seeds "
+          f"{list(TUNING_SEEDS)} tuned on, the others not")
+    print(f"{'seed':>5} {'conditions':>10} {'design':>11} {'model':>9} {'RMS px':>7} "
+          f"{'focal %':>8} {'pp px':>6} {'tri mm':>7} {'pred mm':>8}")
+    worst = {}
+    for seed in seeds:
+        for cond in ("ideal", "realistic"):
+            for design in designs:
+                views, tilt = DESIGNS[design]
+                for model, ep in (("own", True), ("no print", False)):
+                    if cond == "ideal" and not ep:
+                        continue
+                    r = geometry_calibration(seed, cond, noise_px=noise_px, views=views,
+                                             board_known=False, print_measured=True,
+                                             estimate_print=ep, max_tilt_deg=tilt)
+                    tag = "" if seed not in TUNING_SEEDS else " (tuned)"
+                    print(f"{seed:>5} {cond:>10} {design:>11} {model:>9} {r['rms']['rig']:>7.3f} "
+                          f"{r['focal_err_pct']:>8.4f} {r['pp_err_px']:>6.2f} "
+                          f"{r['tri_rms_mm']:>7.3f} {r['pred_mm']:>8.3f}{tag}", flush=True)
+                    if seed not in TUNING_SEEDS:
+                        k = (cond, design, model)
+                        worst[k] = max(worst.get(k, 0.0), r["tri_rms_mm"])
+    for (cond, design, model), w in worst.items():
+        print(f"  untuned seeds, {cond}, {design}, {model}: worst tri RMS {w:.3f} mm")
+    own = [w for (c, d, m), w in worst.items() if c == "realistic" and m == "own"
+           and d == "20 views"]
+    ok = bool(own) and max(own) <= 0.15
+    print(f"  realistic, own calibration, 20 views: tri RMS <= 0.15 mm on the untuned seeds "
+          f"-> {'PASS' if ok else 'MISSED'}")
+    return ok
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--part", choices=("all", "corners", "conditions"), default="all")
+    ap.add_argument("--part", choices=("all", "corners", "conditions", "geometry"),
+                    default="all")
+    ap.add_argument("--geometry-seeds", type=int, nargs="+",
+                    default=[*TUNING_SEEDS, 1005, 1006, 1007, 1008, 3105, 1009, 1010],
+                    help="seeds of the geometry part (no rendering)")
+    ap.add_argument("--designs", nargs="+", choices=list(DESIGNS), default=list(DESIGNS))
+    ap.add_argument("--corner-noise-px", type=float, default=0.025)
     ap.add_argument("--seeds", type=int, nargs="+", default=[101, 102, 103, 104],
                     help="seeds of the corner benchmark")
     ap.add_argument("--condition-seeds", type=int, nargs="+", default=list(CONDITION_SEEDS),
@@ -334,6 +394,9 @@ def main(argv: list[str] | None = None) -> int:
     ok = True
     if args.part in ("all", "corners"):
         ok &= corners_benchmark(args.seeds, args.workers)
+    if args.part in ("all", "geometry"):
+        ok &= geometry_benchmark(args.geometry_seeds, noise_px=args.corner_noise_px,
+                                 designs=args.designs)
     if args.part in ("all", "conditions"):
         ok &= conditions_benchmark(args.condition_seeds, args.variants, frames=args.frames,
                                    workers=args.workers, keep=args.keep,

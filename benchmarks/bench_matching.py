@@ -16,7 +16,9 @@ with the plaster object's feature sizes, 0.8-30 mm, and no density bound), and
 ``object_fine`` (``object`` with SURF's maxima searched on the full sampling grid,
 ``search_step_factor=1``: ``object`` searches a 2x coarser grid, which on these small
 textured features finds a third fewer keypoints; ``default`` does so only where its density
-bound fills the cells, not on these views: ``features.surf``'s docstring). ``--variants``
+bound fills the cells, not on these views: ``features.surf``'s docstring). ``object`` and
+``object_fine`` leave out the skin's blob-shape tests (``SurfOptions.edge_ratio``,
+``nested_share``, ``SkinOptions.mser_nested_share``), which ``default`` has. ``--variants``
 picks some. Target: >= 97 % of all matches inside the box, with at least as many correct
 matches as before.
 
@@ -61,7 +63,13 @@ def before_options(rig) -> SkinOptions:
 
 
 def variants(rig) -> dict[str, SkinOptions]:
-    obj = SkinOptions(mole_diameter_mm=(0.8, 30.0), surf_max_per_cm2=None)
+    # the object's features are not skin spots: no blob-shape tests (they drop composite
+    # and edge-like maxima, which on this matte textured object match correctly: 41 % of
+    # object_fine's correct matches on views 2-4, 5-7 and 12-14)
+    skin = SkinOptions()
+    obj = SkinOptions(mole_diameter_mm=(0.8, 30.0), surf_max_per_cm2=None,
+                      surf=replace(skin.surf, edge_ratio=None, nested_share=None),
+                      mser_nested_share=None)
     return {"before": before_options(rig), "default": SkinOptions(), "object": obj,
             "object_fine": obj.with_(surf=replace(obj.surf, search_step_factor=1))}
 
