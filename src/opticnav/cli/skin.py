@@ -1,7 +1,7 @@
 """Localize markerless skin features (moles) in a capture: features.csv and summary.json.
 
   opticnav skin CAPTURE --out OUT [--detector surf|mser|both] [--auto-roi] [--jobs N]
-                [--frames 0,2,5-9] [--surface plane|quadric|auto]
+                [--frames 0,2,5-9] [--surface plane|quadric|auto] [--scene skin|object]
 
 Per frame: undistortion and CLAHE, SURF and/or MSER features described with SURF, matched
 along rectified epipolar lines of every camera pair, triangulated (midpoint; triangulation
@@ -10,6 +10,10 @@ triangulation of the inliers. Writes OUT/features.csv (the contract's columns; h
 if nothing was found) and OUT/summary.json (per detector: statistics of the inliers'
 triangulation error, area_cm2, features_per_cm2, discarded_ratio; per-stage timings).
 Never writes into the capture. Bad input: one line naming the file, exit code 2.
+
+``--scene object`` runs the pipeline for a textured object that is not skin (a plaster
+model, a printed texture: ``SkinOptions.for_objects``): features of 0.8-30 mm, no skin
+density bound, none of the skin's blob-shape tests.
 """
 
 from __future__ import annotations
@@ -58,6 +62,8 @@ def add_pipeline_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--depth-mm", type=float, nargs=2, default=None,
                         metavar=("MIN", "MAX"), help="working-depth range (mm)")
     parser.add_argument("--seed", type=int, default=0, help="MSAC random seed (default 0)")
+    parser.add_argument("--scene", choices=("skin", "object"), default="skin",
+                        help="skin (moles and spots; default) or a textured object")
 
 
 def pipeline_options(args):
@@ -72,7 +78,7 @@ def pipeline_options(args):
     if args.depth_mm is not None:
         kw["min_depth_mm"], kw["max_depth_mm"] = args.depth_mm
     try:
-        return SkinOptions(**kw)
+        return SkinOptions.for_objects(**kw) if args.scene == "object" else SkinOptions(**kw)
     except ValueError as e:
         raise InputError(str(e)) from None
 
