@@ -64,7 +64,8 @@ def test_rays_hit_the_warped_surface_where_they_aim(warp, waviness):
 
 def _render_and_detect(board, *, focal_px, rvec, distance_mm, backdrop_mm, sensor, win):
     """Render the board tilted by ``rvec`` with its grid centre ``distance_mm`` in front of
-    a 640 x 400 camera; its corners by findChessboardCorners + cornerSubPix (win px)."""
+    a 640 x 400 camera: (cam, world_from_board, the true corners projected, the corners
+    found by findChessboardCorners + cornerSubPix (win px) in the same order)."""
     K = np.array([[focal_px, 0, 319.5], [0, focal_px, 199.5], [0, 0, 1]])
     cam = Camera("c", 640, 400, K, np.zeros(5), Rigid3.identity())
     R = cv2.Rodrigues(np.array(rvec, dtype=float))[0]
@@ -80,25 +81,28 @@ def _render_and_detect(board, *, focal_px, rvec, distance_mm, backdrop_mm, senso
     assert ok
     corners = cv2.cornerSubPix(img, corners, (win, win), (-1, -1),
                                (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_MAX_ITER, 50, 1e-4))
-    return cam, pose, corners.reshape(-1, 2).astype(float)
+    found = corners.reshape(-1, 2).astype(float)
+    truth = cam.project(pose.apply(board.object_points()))
+    if np.linalg.norm(found[0] - truth[0]) > np.linalg.norm(found[0] - truth[-1]):
+        found = found[::-1]  # OpenCV may start from the other end
+    return cam, pose, truth, found
+
+
+def _rms_px(a: np.ndarray, b: np.ndarray) -> float:
+    return float(np.sqrt(np.mean(np.sum((a - b) ** 2, axis=1))))
 
 
 def test_rendered_corners_are_the_projected_printed_corners():
     # a strongly tilted board, warped 3 mm and printed 2 % large: the true corners project
     # over a pixel away from the nominal flat ones, and the rendered ones follow the truth
     board = Chessboard(print_scale=1.02, warp_mm=3.0)
-    cam, pose, found = _render_and_detect(
+    cam, pose, truth, found = _render_and_detect(
         board, focal_px=700.0, rvec=(0.75, -0.35, 0.1), distance_mm=480.0,
         backdrop_mm=1000.0, sensor=SensorOptions(supersample=3, read_noise_e=2.0,
                                                  full_well_e=20000.0), win=5)
-    truth = cam.project(pose.apply(board.object_points()))
     flat = cam.project(pose.apply(board.nominal_object_points()))
     unwarped = cam.project(pose.apply(Chessboard(print_scale=1.02).object_points()))
-    if np.linalg.norm(found[0] - truth[0]) > np.linalg.norm(found[0] - truth[-1]):
-        found = found[::-1]  # OpenCV may start from the other end
-    err_truth = np.sqrt(np.mean(np.sum((found - truth) ** 2, axis=1)))
-    err_flat = np.sqrt(np.mean(np.sum((found - flat) ** 2, axis=1)))
-    err_unwarped = np.sqrt(np.mean(np.sum((found - unwarped) ** 2, axis=1)))
+    err_truth, err_flat, err_unwarped = (_rms_px(found, v) for v in (truth, flat, unwarped))
     assert np.max(np.linalg.norm(truth - flat, axis=1)) > 3.0
     assert err_truth < 0.08 and err_flat > 1.0 and err_unwarped > 0.3
 
@@ -131,17 +135,13 @@ def test_rendered_corners_follow_the_print_jitter():
     # a large placement error (0.15 mm RMS, ~0.3 px here): the detected corners match the
     # displaced truth, not the nominal corners
     board = Chessboard(print_jitter_mm=0.15, waviness_seed=5)
-    cam, pose, found = _render_and_detect(
+    cam, pose, truth, found = _render_and_detect(
         board, focal_px=1400.0, rvec=(0.3, -0.2, 0.05), distance_mm=1100.0,
         backdrop_mm=1500.0, sensor=SensorOptions(supersample=4, read_noise_e=1.0,
                                                  full_well_e=40000.0), win=4)
-    truth = cam.project(pose.apply(board.object_points()))
     nominal = cam.project(pose.apply(board.nominal_object_points()))
-    if np.linalg.norm(found[0] - truth[0]) > np.linalg.norm(found[0] - truth[-1]):
-        found = found[::-1]
-    rms = {k: float(np.sqrt(np.mean(np.sum((found - v) ** 2, axis=1))))
-           for k, v in (("truth", truth), ("nominal", nominal))}
-    shift = float(np.sqrt(np.mean(np.sum((truth - nominal) ** 2, axis=1))))
+    rms = {"truth": _rms_px(found, truth), "nominal": _rms_px(found, nominal)}
+    shift = _rms_px(truth, nominal)
     print(f"\nprint jitter: corners vs truth {rms['truth']:.3f} px, vs nominal "
           f"{rms['nominal']:.3f} px (truth - nominal {shift:.3f} px)")
     assert shift > 0.2
