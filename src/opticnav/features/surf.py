@@ -411,13 +411,19 @@ _NESTED_SHRINK = (1.8, 4.5)
 _NESTED_OFFSET = (0.35, 1.0)
 
 
+def _blob_filter_sizes(options: SurfOptions) -> np.ndarray:
+    """Every octave's filter sizes, sorted, once each: the scales the blob-shape tests
+    evaluate det(H) at."""
+    return np.unique(np.concatenate([filter_sizes(o, options.n_scales_per_octave)
+                                     for o in range(options.n_octaves)]))
+
+
 def _blob_shape(ii, xs, ys, ls, resp, sign, options: SurfOptions):
     """(edge, nested) bool masks of ``SurfOptions.edge_ratio`` / ``nested_share``."""
     r = options.edge_ratio
     limit = -1.0 if r is None else (r + 1.0) ** 2 / r
     share = -1.0 if options.nested_share is None else float(options.nested_share)
-    sizes = np.unique(np.concatenate([filter_sizes(o, options.n_scales_per_octave)
-                                      for o in range(options.n_octaves)]))
+    sizes = _blob_filter_sizes(options)
     if len(xs) == 0:
         return np.zeros(0, bool), np.zeros(0, bool)
     return _kernels().blob_shape(ii, np.ascontiguousarray(xs, np.float64),
@@ -445,8 +451,7 @@ def nested_blobs(integral, keypoints: Keypoints, *, nested_share: float,
         return np.zeros(0, bool)
     ls = keypoints.scale / SIGMA_PER_FILTER_SIZE
     o = replace(options, edge_ratio=None, nested_share=float(nested_share))
-    sizes = np.unique(np.concatenate([filter_sizes(k, o.n_scales_per_octave)
-                                      for k in range(o.n_octaves)]))
+    sizes = _blob_filter_sizes(o)
     near = sizes[np.argmin(np.abs(np.log(ls[:, None] / sizes[None, :])), axis=1)]
     h, w = ii.shape[0] - 1, ii.shape[1] - 1
     xi = np.clip(np.rint(keypoints.xy[:, 0]), 0, w - 1).astype(np.int64)
